@@ -1,0 +1,1 @@
+"""MCAP logging: Foxglove well-known schemas and JSON channels; robust reading."""
