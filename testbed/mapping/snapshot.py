@@ -1,0 +1,146 @@
+"""An immutable copy of the Lambda-Field map, handed to planners and loggers.
+
+Grid convention (team rule): arrays of shape ``(ny, nx)`` indexed ``[iy, ix]``; cell ``(0, 0)``
+has its lower-left corner at ``origin_xy``; cell ``[iy, ix]`` covers
+``[x0 + ix res, x0 + (ix + 1) res) x [y0 + iy res, y0 + (iy + 1) res)`` in the world frame.
+
+Never-observed cells have ``known = False`` and, so that every array is finite, ``lambda_ = 0``,
+``height_diff_m = 0``, ``elevation_m = 0`` and zero counts: a planner MUST consult ``known`` (or
+``PathRisk.enters_unknown``) to tell unknown from safe.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+
+_ARRAYS = ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count", "known")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MapSnapshot:
+    """Frozen Lambda-Field map; all arrays are read-only copies of shape ``(ny, nx)``.
+
+    Attributes:
+        origin_xy: world position (x, y) [m] of the lower-left corner of cell ``[0, 0]``.
+        resolution_m: cell edge length [m]; the cell area is ``resolution_m ** 2``.
+        lambda_: intensity [1/m^2] (float64, finite, >= 0).
+        height_diff_m: H, the elevation difference to the known eight neighbours [m] (>= 0).
+        elevation_m: aggregated cell elevation (world z) [m].
+        safe_count, hazard_count: the s_i and h_i measurement counts (int64).
+        known: True where the cell has been observed at least once.
+        scan_count: number of scans integrated so far.
+    """
+
+    origin_xy: tuple[float, float]
+    resolution_m: float
+    lambda_: np.ndarray
+    height_diff_m: np.ndarray
+    elevation_m: np.ndarray
+    safe_count: np.ndarray
+    hazard_count: np.ndarray
+    known: np.ndarray
+    scan_count: int = 0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.resolution_m) and self.resolution_m > 0):
+            raise ValueError(f"resolution_m must be finite and > 0, got {self.resolution_m!r}")
+        ox, oy = (float(v) for v in self.origin_xy)
+        object.__setattr__(self, "origin_xy", (ox, oy))
+        shape = np.shape(self.lambda_)
+        if len(shape) != 2:
+            raise ValueError(f"lambda_ must be 2-D (ny, nx), got shape {shape}")
+        dtypes = {"safe_count": np.int64, "hazard_count": np.int64, "known": bool}
+        for name in _ARRAYS:
+            arr = np.array(getattr(self, name), dtype=dtypes.get(name, np.float64), copy=True)
+            if arr.shape != shape:
+                raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
+            arr.flags.writeable = False
+            object.__setattr__(self, name, arr)
+
+    @classmethod
+    def synthetic(
+        cls,
+        lambda_: Any,
+        height_diff_m: Any,
+        *,
+        resolution_m: float = 0.1,
+        origin_xy: tuple[float, float] = (0.0, 0.0),
+        known: Any = None,
+        elevation_m: Any = None,
+    ) -> MapSnapshot:
+        """A hand-built snapshot (tests, planners' unit tests): counts are zero, ``known``
+        defaults to all True, ``elevation_m`` to zeros."""
+        lam = np.asarray(lambda_, dtype=float)
+        zeros = np.zeros(lam.shape)
+        return cls(
+            origin_xy=origin_xy,
+            resolution_m=resolution_m,
+            lambda_=lam,
+            height_diff_m=np.broadcast_to(np.asarray(height_diff_m, dtype=float), lam.shape),
+            elevation_m=zeros if elevation_m is None else elevation_m,
+            safe_count=zeros.astype(np.int64),
+            hazard_count=zeros.astype(np.int64),
+            known=np.ones(lam.shape, bool) if known is None else known,
+        )
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(ny, nx)``."""
+        return self.lambda_.shape  # type: ignore[return-value]
+
+    @property
+    def cell_area_m2(self) -> float:
+        """``da = resolution_m ** 2`` [m^2]."""
+        return self.resolution_m * self.resolution_m
+
+    @property
+    def extent_xy(self) -> tuple[float, float, float, float]:
+        """``(x_min, x_max, y_min, y_max)`` of the window [m]."""
+        ny, nx = self.shape
+        x0, y0 = self.origin_xy
+        return (x0, x0 + nx * self.resolution_m, y0, y0 + ny * self.resolution_m)
+
+    def world_to_cell(self, x: Any, y: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Integer cell indices ``(iy, ix)`` containing world points (broadcast, floor).
+
+        Indices may lie outside the window; check them with :meth:`inside`.
+        """
+        x0, y0 = self.origin_xy
+        ix = np.floor((np.asarray(x, dtype=float) - x0) / self.resolution_m).astype(np.int64)
+        iy = np.floor((np.asarray(y, dtype=float) - y0) / self.resolution_m).astype(np.int64)
+        return iy, ix
+
+    def inside(self, iy: Any, ix: Any) -> np.ndarray:
+        """Boolean mask: which ``(iy, ix)`` are within the window."""
+        ny, nx = self.shape
+        iy = np.asarray(iy)
+        ix = np.asarray(ix)
+        return (iy >= 0) & (iy < ny) & (ix >= 0) & (ix < nx)
+
+    def cell_center(self, iy: Any, ix: Any) -> tuple[np.ndarray, np.ndarray]:
+        """World coordinates ``(x, y)`` [m] of the centres of cells ``[iy, ix]`` (broadcast)."""
+        x0, y0 = self.origin_xy
+        x = x0 + (np.asarray(ix, dtype=float) + 0.5) * self.resolution_m
+        y = y0 + (np.asarray(iy, dtype=float) + 0.5) * self.resolution_m
+        return x, y
+
+    def cell_centers(self) -> tuple[np.ndarray, np.ndarray]:
+        """Meshgrids ``(X, Y)`` of all cell centres, each of shape ``(ny, nx)``."""
+        ny, nx = self.shape
+        iy, ix = np.mgrid[0:ny, 0:nx]
+        return self.cell_center(iy, ix)
+
+    def value_at(self, name: str, x: Any, y: Any, outside: float = 0.0) -> np.ndarray:
+        """Values of array ``name`` (e.g. ``"lambda_"``) at world points; ``outside`` off-window."""
+        if name not in _ARRAYS:
+            raise ValueError(f"unknown array {name!r}; one of {', '.join(_ARRAYS)}")
+        arr = getattr(self, name)
+        iy, ix = self.world_to_cell(x, y)
+        ok = self.inside(iy, ix)
+        out = np.full(np.shape(ok), outside, dtype=float)
+        out[ok] = arr[iy[ok], ix[ok]]
+        return out
