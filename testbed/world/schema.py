@@ -1,0 +1,506 @@
+"""The world part of a scenario file: frozen, validated dataclasses (no geometry computation).
+
+Frames and conventions (all SI, world frame, z up, the road surface is z = 0):
+
+- A *profiled* object (speed bump, curb, sidewalk) has a centre ``(x_m, y_m)`` and a
+  ``heading_rad``: the direction of travel across it. ``depth_m`` is its extent along the heading,
+  ``width_m`` its extent across. Its cross-section (height against the local coordinate ``u``
+  along the heading, ``u = 0`` at the centre) is the same everywhere across its width.
+- The road (optional) is straight along +x, from ``x_start_m`` to ``x_end_m``, centred on
+  ``center_y_m``. Lane 0 is the right-most lane (smallest y) when driving towards +x. The road
+  generates a curb and a sidewalk on both sides: ``curb_right`` / ``sidewalk_right`` (y < road) and
+  ``curb_left`` / ``sidewalk_left``.
+- Every object has a unique name; an empty ``name`` in the file becomes ``<kind>_<index>``.
+
+Cross-field rules (profile shape, objects inside the world, unique names, lane indices) are checked
+in ``__post_init__`` and reported as :class:`~testbed.errors.ConfigError` naming the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from testbed.config import param, validate_fields
+from testbed.errors import ConfigError
+
+#: Depth (m) by which bumps, curbs and sidewalks reach below the road surface into the ground box,
+#: so that the meshes overlap the ground instead of touching it along a coplanar face.
+EMBED_DEPTH_M = 0.01
+
+ObstacleKind = Literal["cone", "pole", "wall", "building"]
+
+
+def _rot(heading_rad: float) -> np.ndarray:
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    return np.array([[c, -s], [s, c]])
+
+
+def _rect_corners(x: float, y: float, heading: float, depth: float, width: float) -> np.ndarray:
+    """Corners (4, 2) of a rectangle: ``depth`` along ``heading``, ``width`` across it."""
+    local = np.array([[-depth, -width], [depth, -width], [depth, width], [-depth, width]]) / 2.0
+    return local @ _rot(heading).T + np.array([x, y])
+
+
+@dataclass(frozen=True)
+class Pose2D:
+    """A planar pose: position (m) and yaw (rad, from +x towards +y)."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class ProfiledObject:
+    """Base of speed bumps, curbs and sidewalks (see the module docstring for the frame)."""
+
+    x_m: float = param(doc="centre x (m)")
+    y_m: float = param(doc="centre y (m)")
+    heading_rad: float = param(0.0, doc="direction of travel across the object (rad)")
+    name: str = ""
+
+    def profile_uz(self) -> np.ndarray:
+        """Upper surface chain (K, 2) of (u, z) with strictly increasing u, over the depth."""
+        raise NotImplementedError
+
+    @property
+    def depth(self) -> float:
+        return float(self.depth_m)  # type: ignore[attr-defined]
+
+    def corners_xy(self) -> np.ndarray:
+        """Footprint corners (4, 2) in the world frame."""
+        return _rect_corners(self.x_m, self.y_m, self.heading_rad, self.depth,
+                             self.width_m)  # type: ignore[attr-defined]
+
+
+def _dedupe_chain(points: list[tuple[float, float]]) -> np.ndarray:
+    """Drop points whose u repeats the previous one (vertical edges), keeping the higher z."""
+    out: list[tuple[float, float]] = []
+    for u, z in points:
+        if out and abs(u - out[-1][0]) <= 1e-12:
+            if z > out[-1][1]:
+                out[-1] = (u, z)
+            continue
+        out.append((u, z))
+    return np.asarray(out, dtype=float)
+
+
+@dataclass(frozen=True)
+class SpeedBump(ProfiledObject):
+    """A rubber-bump-like speed bump: steep borders, gentler ramps, a flat top.
+
+    Cross-section along the heading (u from -depth/2 to +depth/2): from z = 0 the border rises to
+    ``edge_height_m`` over a horizontal run of ``edge_run_m`` (0 = vertical), then a straight ramp
+    rises to ``height_m`` at ``u = -top_depth_m/2``; flat top; mirror image down. The profile must
+    be convex (border at least as steep as the ramp). With the defaults the border rises 6 cm within
+    2 cm (steeper than H_safe = 5 cm over a 10 cm cell) while the ramp rises 1.5 cm per 10 cm.
+    """
+
+    height_m: float = param(0.09, gt=0.0, le=0.5, doc="top height above the road (m)")
+    depth_m: float = param(0.74, gt=0.0, doc="extent along the direction of travel (m)")
+    width_m: float = param(3.0, gt=0.0, doc="extent across the direction of travel (m)")
+    edge_height_m: float = param(0.06, gt=0.0, doc="height reached by the steep border (m)")
+    edge_run_m: float = param(0.02, ge=0.0, doc="horizontal run of the border, 0 = vertical (m)")
+    top_depth_m: float = param(0.30, ge=0.0, doc="depth of the flat top (m)")
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+        if self.edge_height_m > self.height_m:
+            raise ConfigError("", "edge_height_m", "must be <= height_m", self.edge_height_m)
+        ramp = self.ramp_run_m
+        if ramp < 0 or (ramp == 0 and self.edge_height_m < self.height_m):
+            raise ConfigError(
+                "", "depth_m", "too small for top_depth_m + 2 * edge_run_m + the ramps",
+                self.depth_m)
+        if ramp > 0 and self.edge_run_m > 0:
+            edge_slope = self.edge_height_m / self.edge_run_m
+            ramp_slope = (self.height_m - self.edge_height_m) / ramp
+            if edge_slope < ramp_slope:
+                raise ConfigError(
+                    "", "edge_run_m",
+                    "the border must be at least as steep as the ramp (convex profile)",
+                    self.edge_run_m,
+                )
+
+    @property
+    def ramp_run_m(self) -> float:
+        """Horizontal run of each ramp between the border and the flat top (m)."""
+        return (self.depth_m - self.top_depth_m) / 2.0 - self.edge_run_m
+
+    def profile_uz(self) -> np.ndarray:
+        d, t, er = self.depth_m / 2, self.top_depth_m / 2, self.edge_run_m
+        pts = [(-d, 0.0), (-d + er, self.edge_height_m), (-t, self.height_m),
+               (t, self.height_m), (d - er, self.edge_height_m), (d, 0.0)]
+        return _dedupe_chain(pts)
+
+
+@dataclass(frozen=True)
+class RaisedSlab(ProfiledObject):
+    """A flat raised slab (curb stone, sidewalk, step) with optionally chamfered ends along u."""
+
+    depth_m: float = param(0.15, gt=0.0, doc="extent along the heading (m)")
+    width_m: float = param(1.0, gt=0.0, doc="extent across the heading (m)")
+    height_m: float = param(0.13, gt=0.0, le=1.0, doc="top height above the road (m)")
+    edge_run_m: float = param(0.0, ge=0.0, doc="horizontal run of the chamfer at both ends (m)")
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+        if 2 * self.edge_run_m >= self.depth_m:
+            raise ConfigError("", "edge_run_m", "must be < depth_m / 2", self.edge_run_m)
+
+    def profile_uz(self) -> np.ndarray:
+        d, er, h = self.depth_m / 2, self.edge_run_m, self.height_m
+        return _dedupe_chain([(-d, 0.0), (-d + er, h), (d - er, h), (d, 0.0)])
+
+
+@dataclass(frozen=True)
+class Curb(RaisedSlab):
+    """A curb stone or a curb step: a raised slab whose end (depth direction) is the step."""
+
+
+@dataclass(frozen=True)
+class Sidewalk(RaisedSlab):
+    """A sidewalk: a raised slab, usually behind a curb."""
+
+    depth_m: float = param(2.0, gt=0.0, doc="extent along the heading (m)")
+
+
+@dataclass(frozen=True)
+class RoadConfig:
+    """A straight road along +x with lanes, curbs and sidewalks on both sides."""
+
+    x_start_m: float
+    x_end_m: float
+    center_y_m: float = 0.0
+    lane_count: int = param(2, ge=1, le=8)
+    lane_width_m: float = param(3.0, gt=0.0, doc="width of one lane (m)")
+    curb_height_m: float = param(0.13, gt=0.0, le=0.5, doc="curb height above the road (m)")
+    curb_width_m: float = param(0.15, gt=0.0, doc="width of the curb stone (m)")
+    curb_edge_run_m: float = param(0.0, ge=0.0, doc="chamfer run of the curb edges (m)")
+    sidewalk_width_m: float = param(2.0, ge=0.0, doc="sidewalk width behind the curb, 0 = none")
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+        if not self.x_end_m > self.x_start_m:
+            raise ConfigError("", "x_end_m", "must be > x_start_m", self.x_end_m)
+        if 2 * self.curb_edge_run_m >= self.curb_width_m:
+            raise ConfigError("", "curb_edge_run_m", "must be < curb_width_m / 2",
+                              self.curb_edge_run_m)
+
+    @property
+    def half_width_m(self) -> float:
+        """Half the drivable width, from the centre line to the curb face (m)."""
+        return self.lane_count * self.lane_width_m / 2.0
+
+    def lane_y_range(self, lane: int) -> tuple[float, float]:
+        """(y_low, y_high) of lane ``lane`` (0 = right-most when driving towards +x)."""
+        y0 = self.center_y_m - self.half_width_m + lane * self.lane_width_m
+        return (y0, y0 + self.lane_width_m)
+
+    def lane_center_y(self, lane: int) -> float:
+        lo, hi = self.lane_y_range(lane)
+        return (lo + hi) / 2.0
+
+    def generated_slabs(self) -> list[tuple[str, RaisedSlab]]:
+        """The curbs and sidewalks of both sides, as (kind, slab) with their fixed names."""
+        length = self.x_end_m - self.x_start_m
+        xc = (self.x_start_m + self.x_end_m) / 2.0
+        out: list[tuple[str, RaisedSlab]] = []
+        for side, sign in (("right", -1.0), ("left", 1.0)):
+            # heading points away from the road, so depth is across the road
+            heading = sign * math.pi / 2
+            y_curb = self.center_y_m + sign * (self.half_width_m + self.curb_width_m / 2)
+            out.append(("curb", Curb(
+                x_m=xc, y_m=y_curb, heading_rad=heading, depth_m=self.curb_width_m,
+                width_m=length, height_m=self.curb_height_m, edge_run_m=self.curb_edge_run_m,
+                name=f"curb_{side}")))
+            if self.sidewalk_width_m > 0:
+                y_sw = self.center_y_m + sign * (
+                    self.half_width_m + self.curb_width_m + self.sidewalk_width_m / 2)
+                out.append(("sidewalk", Sidewalk(
+                    x_m=xc, y_m=y_sw, heading_rad=heading, depth_m=self.sidewalk_width_m,
+                    width_m=length, height_m=self.curb_height_m, name=f"sidewalk_{side}")))
+        return out
+
+
+@dataclass(frozen=True)
+class Cone:
+    """A traffic cone standing on the road (circular base)."""
+
+    x_m: float
+    y_m: float
+    base_diameter_m: float = param(0.36, gt=0.0)
+    height_m: float = param(0.70, gt=0.0, le=5.0)
+    name: str = ""
+
+    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return (x - self.x_m) ** 2 + (y - self.y_m) ** 2 <= (self.base_diameter_m / 2) ** 2
+
+    def bounds_xy(self) -> tuple[float, float, float, float]:
+        r = self.base_diameter_m / 2
+        return (self.x_m - r, self.y_m - r, self.x_m + r, self.y_m + r)
+
+
+@dataclass(frozen=True)
+class Pole:
+    """A vertical cylindrical pole (light pole, traffic-light pole)."""
+
+    x_m: float
+    y_m: float
+    diameter_m: float = param(0.15, gt=0.0)
+    height_m: float = param(5.0, gt=0.0, le=50.0)
+    name: str = ""
+
+    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return (x - self.x_m) ** 2 + (y - self.y_m) ** 2 <= (self.diameter_m / 2) ** 2
+
+    def bounds_xy(self) -> tuple[float, float, float, float]:
+        r = self.diameter_m / 2
+        return (self.x_m - r, self.y_m - r, self.x_m + r, self.y_m + r)
+
+
+@dataclass(frozen=True)
+class Wall:
+    """A straight wall from ``start_xy`` to ``end_xy`` (its centre line), standing on z = 0."""
+
+    start_xy: tuple[float, float]
+    end_xy: tuple[float, float]
+    thickness_m: float = param(0.3, gt=0.0)
+    height_m: float = param(3.0, gt=0.0, le=100.0)
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+        if math.dist(self.start_xy, self.end_xy) <= 0.0:
+            raise ConfigError("", "end_xy", "must differ from start_xy", self.end_xy)
+
+    @property
+    def length_m(self) -> float:
+        return math.dist(self.start_xy, self.end_xy)
+
+    @property
+    def heading_rad(self) -> float:
+        return math.atan2(self.end_xy[1] - self.start_xy[1], self.end_xy[0] - self.start_xy[0])
+
+    @property
+    def center_xy(self) -> tuple[float, float]:
+        return ((self.start_xy[0] + self.end_xy[0]) / 2, (self.start_xy[1] + self.end_xy[1]) / 2)
+
+    def corners_xy(self) -> np.ndarray:
+        cx, cy = self.center_xy
+        return _rect_corners(cx, cy, self.heading_rad, self.length_m, self.thickness_m)
+
+
+@dataclass(frozen=True)
+class Building:
+    """A box-shaped building: centre, footprint sizes along its own axes, heading, height."""
+
+    x_m: float
+    y_m: float
+    size_x_m: float = param(gt=0.0)
+    size_y_m: float = param(gt=0.0)
+    heading_rad: float = 0.0
+    height_m: float = param(10.0, gt=0.0, le=500.0)
+    name: str = ""
+
+    def corners_xy(self) -> np.ndarray:
+        return _rect_corners(self.x_m, self.y_m, self.heading_rad, self.size_x_m, self.size_y_m)
+
+
+@dataclass(frozen=True)
+class CustomObstacle:
+    """A non-traversable obstacle from a user mesh file (any format trimesh reads; watertight).
+
+    The mesh is scaled by ``scale``, rotated by ``yaw_rad`` about z and translated by
+    (x_m, y_m, z_m). ``mesh_file`` is relative to the scenario file.
+    """
+
+    name: str
+    mesh_file: str
+    kind: ObstacleKind = "building"
+    x_m: float = 0.0
+    y_m: float = 0.0
+    z_m: float = 0.0
+    yaw_rad: float = 0.0
+    scale: float = param(1.0, gt=0.0)
+
+
+@dataclass(frozen=True)
+class ForbiddenArea:
+    """An area the robot must not enter: a polygon (>= 3 vertices) or a whole road lane."""
+
+    name: str = ""
+    polygon_xy: tuple[tuple[float, float], ...] = ()
+    lane: int | None = param(None, ge=0)
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+        if (self.lane is None) == (len(self.polygon_xy) == 0):
+            raise ConfigError("", "polygon_xy", "give exactly one of polygon_xy or lane",
+                              self.polygon_xy)
+        if self.polygon_xy and len(self.polygon_xy) < 3:
+            raise ConfigError("", "polygon_xy", "needs at least 3 vertices", self.polygon_xy)
+
+
+def points_in_polygon(x: np.ndarray, y: np.ndarray, polygon_xy: np.ndarray) -> np.ndarray:
+    """Even-odd point-in-polygon test, vectorised over points (loop over the polygon's edges)."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    poly = np.asarray(polygon_xy, dtype=float)
+    inside = np.zeros(np.broadcast(x, y).shape, dtype=bool)
+    n = len(poly)
+    for i in range(n):
+        x1, y1 = poly[i]
+        x2, y2 = poly[(i + 1) % n]
+        if y1 == y2:
+            continue
+        crosses = (y1 > y) != (y2 > y)
+        x_at = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
+        inside ^= crosses & (x < x_at)
+    return inside
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """One world object as declared (or generated by the road), with its unique name."""
+
+    name: str
+    kind: Literal["speed_bump", "curb", "sidewalk", "cone", "pole", "wall", "building"]
+    field: str  # where it came from in the file, e.g. "speed_bumps[0]" or "road"
+    spec: object
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Bounds, road and objects of a world. See the module docstring for frames and names."""
+
+    x_min_m: float
+    x_max_m: float
+    y_min_m: float
+    y_max_m: float
+    ground_thickness_m: float = param(0.2, gt=0.0, doc="thickness of the ground box (m)")
+    road: RoadConfig | None = None
+    speed_bumps: tuple[SpeedBump, ...] = ()
+    curbs: tuple[Curb, ...] = ()
+    sidewalks: tuple[Sidewalk, ...] = ()
+    cones: tuple[Cone, ...] = ()
+    poles: tuple[Pole, ...] = ()
+    walls: tuple[Wall, ...] = ()
+    buildings: tuple[Building, ...] = ()
+    custom_obstacles: tuple[CustomObstacle, ...] = ()
+    forbidden_areas: tuple[ForbiddenArea, ...] = ()
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+        if not self.x_max_m > self.x_min_m:
+            raise ConfigError("", "x_max_m", "must be > x_min_m", self.x_max_m)
+        if not self.y_max_m > self.y_min_m:
+            raise ConfigError("", "y_max_m", "must be > y_min_m", self.y_max_m)
+        seen: dict[str, str] = {"ground": "ground"}
+        for obj in self.object_specs():
+            if obj.name in seen:
+                raise ConfigError("", f"{obj.field}.name", f"duplicate object name (also "
+                                  f"{seen[obj.name]})", obj.name)
+            seen[obj.name] = obj.field
+            if isinstance(obj.spec, CustomObstacle):
+                continue  # bounds known only once the mesh is loaded (checked by the loader)
+            xmin, ymin, xmax, ymax = _bounds_of(obj.spec)
+            if not self.contains_box(xmin, ymin, xmax, ymax):
+                raise ConfigError(
+                    "", obj.field, "lies (partly) outside the world bounds "
+                    f"x [{self.x_min_m:g}, {self.x_max_m:g}], "
+                    f"y [{self.y_min_m:g}, {self.y_max_m:g}]",
+                    (round(xmin, 6), round(ymin, 6), round(xmax, 6), round(ymax, 6)))
+        for i, area in enumerate(self.forbidden_areas):
+            if area.lane is not None:
+                if self.road is None:
+                    raise ConfigError("", f"forbidden_areas[{i}].lane", "needs a road", area.lane)
+                if area.lane >= self.road.lane_count:
+                    raise ConfigError("", f"forbidden_areas[{i}].lane",
+                                      f"must be < road.lane_count ({self.road.lane_count})",
+                                      area.lane)
+
+    def contains_box(self, xmin: float, ymin: float, xmax: float, ymax: float) -> bool:
+        """True when the axis-aligned box lies inside the world bounds (1 um tolerance)."""
+        tol = 1e-6
+        return (xmin >= self.x_min_m - tol and xmax <= self.x_max_m + tol
+                and ymin >= self.y_min_m - tol and ymax <= self.y_max_m + tol)
+
+    def contains_xy(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Vectorised: True inside the world bounds."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        return (x >= self.x_min_m) & (x <= self.x_max_m) & (y >= self.y_min_m) & (y <= self.y_max_m)
+
+    def object_specs(self) -> list[ObjectSpec]:
+        """All objects except the ground, road-generated ones first, with unique names."""
+        out: list[ObjectSpec] = []
+        if self.road is not None:
+            for kind, slab in self.road.generated_slabs():
+                out.append(ObjectSpec(slab.name, kind, "road", slab))  # type: ignore[arg-type]
+        groups: list[tuple[str, str, tuple]] = [
+            ("speed_bumps", "speed_bump", self.speed_bumps), ("curbs", "curb", self.curbs),
+            ("sidewalks", "sidewalk", self.sidewalks), ("cones", "cone", self.cones),
+            ("poles", "pole", self.poles), ("walls", "wall", self.walls),
+            ("buildings", "building", self.buildings),
+        ]
+        for field, kind, items in groups:
+            for i, spec in enumerate(items):
+                out.append(ObjectSpec(spec.name or f"{kind}_{i}", kind,  # type: ignore[arg-type]
+                                      f"{field}[{i}]", spec))
+        for i, spec in enumerate(self.custom_obstacles):
+            out.append(ObjectSpec(spec.name, spec.kind, f"custom_obstacles[{i}]", spec))
+        return out
+
+    def lane_polygon(self, lane: int) -> np.ndarray:
+        """Corners (4, 2) of a road lane (ConfigError without a road or for a bad index)."""
+        if self.road is None or not 0 <= lane < self.road.lane_count:
+            raise ConfigError("", "lane", "no such lane", lane)
+        lo, hi = self.road.lane_y_range(lane)
+        r = self.road
+        return np.array([[r.x_start_m, lo], [r.x_end_m, lo], [r.x_end_m, hi], [r.x_start_m, hi]])
+
+    def forbidden_polygons(self) -> list[np.ndarray]:
+        """The forbidden areas as polygons (M, 2) in the world frame."""
+        return [self.lane_polygon(a.lane) if a.lane is not None else np.asarray(a.polygon_xy)
+                for a in self.forbidden_areas]
+
+    def drivable_mask(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Vectorised: True on the drivable road (between the curb faces), or anywhere inside
+        the world bounds when the world has no road."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        inside = self.contains_xy(x, y)
+        if self.road is None:
+            return inside
+        r = self.road
+        return (inside & (x >= r.x_start_m) & (x <= r.x_end_m)
+                & (np.abs(y - r.center_y_m) <= r.half_width_m))
+
+    def forbidden_mask(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Vectorised (any broadcastable shapes): True inside a forbidden area (a closed lane or
+        a polygon) or outside the drivable road (see :meth:`drivable_mask`)."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        mask = ~self.drivable_mask(x, y)
+        for poly in self.forbidden_polygons():
+            mask |= points_in_polygon(x, y, poly)
+        return mask
+
+
+def _bounds_of(spec: object) -> tuple[float, float, float, float]:
+    if isinstance(spec, Cone | Pole):
+        return spec.bounds_xy()
+    corners = spec.corners_xy()  # type: ignore[attr-defined]
+    return (float(corners[:, 0].min()), float(corners[:, 1].min()),
+            float(corners[:, 0].max()), float(corners[:, 1].max()))
+
+
+def with_resolved_meshes(world: WorldConfig, resolved: tuple[CustomObstacle, ...]) -> WorldConfig:
+    """A copy of ``world`` whose custom obstacles carry absolute mesh paths."""
+    return dataclasses.replace(world, custom_obstacles=resolved)
