@@ -4,9 +4,10 @@ Grid convention (team rule): arrays of shape ``(ny, nx)`` indexed ``[iy, ix]``; 
 has its lower-left corner at ``origin_xy``; cell ``[iy, ix]`` covers
 ``[x0 + ix res, x0 + (ix + 1) res) x [y0 + iy res, y0 + (iy + 1) res)`` in the world frame.
 
-Never-observed cells have ``known = False`` and, so that every array is finite, ``lambda_ = 0``,
-``height_diff_m = 0``, ``elevation_m = 0`` and zero counts: a planner MUST consult ``known`` (or
-``PathRisk.enters_unknown``) to tell unknown from safe.
+Never-measured cells have ``known = False``, ``lambda_ = 0`` and zero counts; so that every array
+is finite, ``height_diff_m`` and ``elevation_m`` are 0 wherever they are undefined (no elevation
+yet, or no known neighbour). A planner MUST consult ``known`` (or ``PathRisk.enters_unknown``) to
+tell unknown from safe.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ class MapSnapshot:
         height_diff_m: H, the elevation difference to the known eight neighbours [m] (>= 0).
         elevation_m: aggregated cell elevation (world z) [m].
         safe_count, hazard_count: the s_i and h_i measurement counts (int64).
-        known: True where the cell has been observed at least once.
+        known: True where the cell has at least one safe/hazardous measurement.
         scan_count: number of scans integrated so far.
     """
 
