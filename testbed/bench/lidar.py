@@ -1,0 +1,95 @@
+"""``testbed bench lidar``: lidar scans per second through the sensor and through the bare backend.
+
+For each backend the same rays (a full scan of the pattern from the scenario's start pose, the
+lidar ``--height`` above the road) are cast alternately through :meth:`LidarSensor.scan` (pose ->
+rays, cast, dropouts, noise, points) and through the bare ``backend.cast`` call; the medians of the
+per-call wall times give ``rays_per_s`` and ``raw_rays_per_s``, and ``overhead`` is the sensor's
+extra time relative to the bare call. The PyBullet world is the scenario's static meshes in a
+private DIRECT client (no car), so both backends see the same scene.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+
+NAME = "lidar"
+HELP = "lidar rays per second: sensor vs bare backend, PyBullet and Embree"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from testbed.world import WORLDS_DIR
+
+    parser.add_argument("--scenario", default=str(WORLDS_DIR / "speed_bump.toml"))
+    parser.add_argument("--pattern", default="vlp16", help="preset name or pattern TOML")
+    parser.add_argument("--scans", type=int, default=40, help="Embree scans (each way)")
+    parser.add_argument("--pybullet-scans", type=int, default=6, help="PyBullet scans (each way)")
+    parser.add_argument("--threads", type=int, default=1, help="rayTestBatch numThreads")
+    parser.add_argument("--height", type=float, default=1.0, help="lidar height above road (m)")
+    parser.add_argument("--noise", type=float, default=0.01, help="range noise sigma (m)")
+    parser.add_argument("--dropout", type=float, default=0.0, help="dropout probability")
+
+
+def _measure(sensor: Any, backend: Any, pos: np.ndarray, quat: np.ndarray, n: int) -> dict:
+    starts, dirs = sensor.rays(pos, quat)
+    reach = sensor.pattern.max_range_m - sensor.pattern.min_range_m
+    sensor.scan(pos, quat, 0.0)  # warm-up (caches, lazy imports)
+    backend.cast(starts, dirs, reach)
+    t_scan, t_raw = [], []
+    points = 0
+    for _ in range(n):  # interleaved, so a load change on the machine hits both alike
+        t0 = time.perf_counter()
+        cloud = sensor.scan(pos, quat, 0.0)
+        t1 = time.perf_counter()
+        backend.cast(starts, dirs, reach)
+        t2 = time.perf_counter()
+        t_scan.append(t1 - t0)
+        t_raw.append(t2 - t1)
+        points = len(cloud)
+    rays = len(starts)
+    scan_s, raw_s = float(np.median(t_scan)), float(np.median(t_raw))
+    return {"rays_per_s": rays / scan_s, "raw_rays_per_s": rays / raw_s,
+            "overhead": scan_s / raw_s - 1.0, "scan_ms": scan_s * 1e3, "raw_ms": raw_s * 1e3,
+            "points_per_scan": points, "scans": n}
+
+
+def run(args: argparse.Namespace) -> dict:
+    import pybullet
+    from pybullet_utils.bullet_client import BulletClient
+
+    from testbed.sensors import (
+        EmbreeRayBackend,
+        LidarSensor,
+        PyBulletRayBackend,
+        add_static_objects,
+        load_pattern,
+    )
+    from testbed.world import build_static_objects, load_scenario
+
+    scenario = load_scenario(args.scenario)
+    pattern = load_pattern(args.pattern)
+    objects = build_static_objects(scenario.world)
+    s = scenario.start
+    pos = np.array([s.x_m, s.y_m, args.height])
+    quat = np.array([0.0, 0.0, np.sin(s.yaw_rad / 2), np.cos(s.yaw_rad / 2)])
+    result: dict[str, Any] = {"pattern": pattern.name, "rays_per_scan": pattern.ray_count,
+                              "scenario": scenario.name, "noise_std_m": args.noise,
+                              "dropout_prob": args.dropout, "backends": {}}
+    client = BulletClient(connection_mode=pybullet.DIRECT)
+    try:
+        add_static_objects(client, objects)
+        backends = {
+            "pybullet": (PyBulletRayBackend(client, num_threads=args.threads),
+                         args.pybullet_scans),
+            "embree": (EmbreeRayBackend(objects), args.scans),
+        }
+        for name, (backend, n) in backends.items():
+            sensor = LidarSensor(pattern, backend, range_noise_std_m=args.noise,
+                                 dropout_prob=args.dropout, rng=np.random.default_rng(0))
+            result["backends"][name] = _measure(sensor, backend, pos, quat, max(1, n))
+    finally:
+        client.disconnect()
+    return result
