@@ -1,0 +1,288 @@
+"""The simulated Ackermann car: commands, state, link poses and per-wheel tyre measurements."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from testbed.errors import SimulationError
+from testbed.robot.ackermann import wheel_speeds, wheel_steer_angles
+from testbed.robot.config import RobotConfig
+from testbed.robot.urdf import (
+    BASE_LINK,
+    LIDAR_LINK,
+    STEER_JOINT_NAMES,
+    WHEEL_JOINT_NAMES,
+    WHEEL_NAMES,
+)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class VehicleState:
+    """Ground truth of the car at ``time_s``: rear-axle centre (x_m, y_m, z_m) in the world,
+    chassis yaw/roll/pitch (rad), signed forward speed of the rear-axle centre (m/s) and the
+    bicycle-equivalent steering angle measured from the two steering joints (rad)."""
+
+    time_s: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    speed_mps: float
+    steer_rad: float
+    z_m: float
+    roll_rad: float
+    pitch_rad: float
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(x_m, y_m, yaw_rad) as a (3,) array."""
+        return np.array([self.x_m, self.y_m, self.yaw_rad])
+
+
+class ObjectContact(NamedTuple):
+    """One wheel's contact with one body during one physics step.
+
+    ``compression_m`` is the deepest penetration, ``normal`` the unit contact normal (world,
+    pointing from the object to the wheel) and ``point`` the contact point on the object at that
+    deepest point; ``energy_j`` = sum over the points of 1/2 k_point penetration^2.
+    """
+
+    name: str
+    body_id: int
+    normal_force_n: float
+    compression_m: float
+    energy_j: float
+    normal: tuple[float, float, float]
+    point: tuple[float, float, float]
+    n_points: int
+
+
+class WheelContact(NamedTuple):
+    """A wheel's tyre measurement for one step.
+
+    - ``normal_force_n``: sum of the normal forces of all its penetrating contact points (N).
+    - ``compression_m``: deepest penetration over its contact points (m). With the spherical
+      tyre each touched surface gives one point whose penetration is the radial compression.
+    - ``energy_j``: energy stored in the tyre spring, sum over the points of 1/2 k_point pen^2.
+      This is the potential of the springs the simulator actually integrates (each point is an
+      independent spring of stiffness k_point along its own normal); it equals F^2 / (2 k_r)
+      when one point carries the load, and stays correct when the wheel touches two surfaces.
+    - ``touching``: name of the object carrying the largest force ("" when airborne);
+      ``objects``: per-object detail. ``center_velocity_mps``: wheel-centre velocity (world).
+    """
+
+    name: str
+    normal_force_n: float
+    compression_m: float
+    energy_j: float
+    touching: str
+    objects: tuple[ObjectContact, ...]
+    center_position_m: tuple[float, float, float]
+    center_velocity_mps: tuple[float, float, float]
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class WheelContacts:
+    """All four wheels at ``time_s`` (order: front_left, front_right, rear_left, rear_right)."""
+
+    time_s: float
+    wheels: tuple[WheelContact, ...]
+
+    def __getitem__(self, name: str) -> WheelContact:
+        for w in self.wheels:
+            if w.name == name:
+                return w
+        raise KeyError(name)
+
+    @property
+    def total_normal_force_n(self) -> float:
+        return sum(w.normal_force_n for w in self.wheels)
+
+
+class Car:
+    """The car body in a Bullet client (created by :class:`~testbed.sim.simulation.Simulation`).
+
+    Steering: true Ackermann on the two front knuckles (position control, rate-limited); drive:
+    the two rear wheels are velocity-controlled with the differential of
+    :func:`testbed.robot.ackermann.wheel_speeds`; the front wheels roll freely.
+    """
+
+    def __init__(
+        self, client: Any, body_id: int, robot: RobotConfig, names: dict[int, str],
+        clock: Any,
+    ) -> None:
+        import pybullet as p
+
+        self._p = p
+        self.client = client
+        self.body_id = body_id
+        self.robot = robot
+        self._names = names  # body id -> object name, shared with the simulation
+        self._clock = clock  # callable returning the simulation time
+        self._joint: dict[str, int] = {}
+        self._link: dict[str, int] = {BASE_LINK: -1}
+        for j in range(client.getNumJoints(body_id)):
+            info = client.getJointInfo(body_id, j)
+            self._joint[info[1].decode()] = j
+            self._link[info[12].decode()] = j
+        self.wheel_links = tuple(self._link[n] for n in WHEEL_NAMES)
+        self._wheel_list = list(self.wheel_links)
+        self._wheel_name = dict(zip(self.wheel_links, WHEEL_NAMES, strict=True))
+        self._steer = tuple(self._joint[n] for n in STEER_JOINT_NAMES)
+        self._spin = tuple(self._joint[n] for n in WHEEL_JOINT_NAMES)
+        dyn = client.getDynamicsInfo(body_id, -1)
+        self._com_local = np.asarray(dyn[3], dtype=float)  # base inertial frame in link frame
+        self._k_point = robot.contact_stiffness_per_point_n_per_m
+        self.speed_cmd_mps = 0.0
+        self.steer_cmd_rad = 0.0
+        # Free-rolling front wheels: disable the default joint motors.
+        for j in self._spin[:2]:
+            client.setJointMotorControl2(body_id, j, p.VELOCITY_CONTROL, force=0.0)
+        self.command(0.0, 0.0)
+
+    # --- actuation --------------------------------------------------------------------------
+    def command(self, speed_mps: float, steer_rad: float) -> None:
+        """Set the rear-axle speed (m/s, clipped to +-max_speed) and the bicycle steering angle
+        (rad, clipped to +-max_steer). Held until the next command. Raises SimulationError for a
+        non-finite command."""
+        if not (math.isfinite(speed_mps) and math.isfinite(steer_rad)):
+            raise SimulationError(f"non-finite command speed={speed_mps!r} steer={steer_rad!r}")
+        r = self.robot
+        v = min(max(float(speed_mps), -r.max_speed_mps), r.max_speed_mps)
+        d = min(max(float(steer_rad), -r.max_steer_rad), r.max_steer_rad)
+        self.speed_cmd_mps, self.steer_cmd_rad = v, d
+        p, c, b = self._p, self.client, self.body_id
+        left, right = wheel_steer_angles(d, r.wheelbase_m, r.track_m)
+        for j, a in zip(self._steer, (left, right), strict=True):
+            c.setJointMotorControl2(
+                b, j, p.POSITION_CONTROL, targetPosition=a, force=r.max_steer_torque_nm,
+                maxVelocity=r.max_steer_rate_rad_per_s,
+            )
+        ws = wheel_speeds(v, d, r.wheelbase_m, r.track_m)
+        for j in self._spin[:2]:
+            c.setJointMotorControl2(b, j, p.VELOCITY_CONTROL, force=0.0)
+        for j, s in zip(self._spin[2:], (ws.rear_left, ws.rear_right), strict=True):
+            c.setJointMotorControl2(
+                b, j, p.VELOCITY_CONTROL, targetVelocity=s / r.wheel_radius_m,
+                force=r.max_wheel_torque_nm,
+            )
+
+    def brake(self) -> None:
+        """Hold all four wheels at zero spin with ``max_wheel_torque_nm`` (steering unchanged)."""
+        p, c, b = self._p, self.client, self.body_id
+        self.speed_cmd_mps = 0.0
+        for j in self._spin:
+            c.setJointMotorControl2(
+                b, j, p.VELOCITY_CONTROL, targetVelocity=0.0, force=self.robot.max_wheel_torque_nm
+            )
+
+    # --- state ------------------------------------------------------------------------------
+    def state(self) -> VehicleState:
+        """Ground-truth state (rear-axle centre, chassis attitude, signed speed, steer angle)."""
+        c = self.client
+        pos_com, orn = c.getBasePositionAndOrientation(self.body_id)
+        lin, ang = c.getBaseVelocity(self.body_id)
+        rot = np.asarray(c.getMatrixFromQuaternion(orn), dtype=float).reshape(3, 3)
+        offset = rot @ self._com_local
+        axle = np.asarray(pos_com) - offset
+        v_axle = np.asarray(lin) + np.cross(np.asarray(ang), -offset)
+        roll, pitch, yaw = c.getEulerFromQuaternion(orn)
+        heading = rot[:, 0]
+        left = c.getJointState(self.body_id, self._steer[0])[0]
+        right = c.getJointState(self.body_id, self._steer[1])[0]
+        return VehicleState(
+            time_s=self._clock(), x_m=float(axle[0]), y_m=float(axle[1]), yaw_rad=float(yaw),
+            speed_mps=float(v_axle @ heading), steer_rad=_bicycle_angle(left, right),
+            z_m=float(axle[2]), roll_rad=float(roll), pitch_rad=float(pitch),
+        )
+
+    def link_pose(self, link_name: str) -> tuple[np.ndarray, np.ndarray]:
+        """World pose of a URDF link frame: position (3,) m and quaternion (4,) x, y, z, w."""
+        try:
+            idx = self._link[link_name]
+        except KeyError:
+            raise KeyError(f"no link {link_name!r}; links: {sorted(self._link)}") from None
+        if idx == -1:
+            pos_com, orn = self.client.getBasePositionAndOrientation(self.body_id)
+            rot = np.asarray(self.client.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            return np.asarray(pos_com) - rot @ self._com_local, np.asarray(orn)
+        ls = self.client.getLinkState(self.body_id, idx, computeForwardKinematics=1)
+        return np.asarray(ls[4], dtype=float), np.asarray(ls[5], dtype=float)
+
+    def lidar_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """World pose of ``lidar_link`` (the sensor's optical centre)."""
+        return self.link_pose(LIDAR_LINK)
+
+    @property
+    def link_names(self) -> tuple[str, ...]:
+        return tuple(self._link)
+
+    # --- tyres ------------------------------------------------------------------------------
+    def wheel_contacts(self) -> WheelContacts:
+        """Per-wheel normal force, compression, stored energy and touched objects (this step)."""
+        c = self.client
+        # One query for the whole car, grouped by (wheel link, body); named tuples because this
+        # runs every physics step (frozen dataclasses cost ~1 us per field).
+        per: dict[int, dict[int, list]] = {link: {} for link in self.wheel_links}
+        for cp in c.getContactPoints(bodyA=self.body_id):
+            if cp[8] < 0.0:
+                group = per.get(cp[3])
+                if group is not None:
+                    pts = group.get(cp[2])
+                    if pts is None:
+                        group[cp[2]] = [cp]
+                    else:
+                        pts.append(cp)
+        states = c.getLinkStates(self.body_id, self._wheel_list, computeLinkVelocity=1)
+        half_k = 0.5 * self._k_point
+        names = self._names
+        wheels = []
+        for link, ls in zip(self.wheel_links, states, strict=True):
+            objs = []
+            force = 0.0
+            comp = 0.0
+            energy = 0.0
+            touching = ""
+            best = -1.0
+            for body, pts in per[link].items():
+                if len(pts) == 1:
+                    deepest = pts[0]
+                    f = deepest[9]
+                    e = half_k * deepest[8] * deepest[8]
+                else:
+                    deepest = min(pts, key=_distance)
+                    f = sum(q[9] for q in pts)
+                    e = half_k * sum(q[8] * q[8] for q in pts)
+                name = names.get(body) or f"body:{body}"
+                pen = -deepest[8]
+                objs.append(ObjectContact(name, body, f, pen, e, deepest[7], deepest[6], len(pts)))
+                force += f
+                energy += e
+                comp = max(comp, pen)
+                if f > best:
+                    best, touching = f, name
+            wheels.append(
+                WheelContact(
+                    self._wheel_name[link], force, comp, energy, touching, tuple(objs),
+                    ls[0], ls[6],
+                )
+            )
+        return WheelContacts(time_s=self._clock(), wheels=tuple(wheels))
+
+
+def _distance(cp: tuple) -> float:
+    return cp[8]
+
+
+def _bicycle_angle(left_rad: float, right_rad: float) -> float:
+    """Bicycle angle from the two wheel angles: cot(delta) = (cot(left) + cot(right)) / 2."""
+    if abs(left_rad) < 1e-9 and abs(right_rad) < 1e-9:
+        return 0.0
+    # Use tan to avoid cot singularities: tan(delta) = 2 tl tr / (tl + tr).
+    tl, tr = math.tan(left_rad), math.tan(right_rad)
+    if abs(tl + tr) < 1e-12:
+        return 0.0
+    return math.atan(2 * tl * tr / (tl + tr))

@@ -1,0 +1,235 @@
+"""Wheel-impact detection: one :class:`Impact` per wheel hitting an obstacle.
+
+An *obstacle* is any static object that is not the ground (a speed bump, curb, sidewalk, cone,
+pole, wall, ...). An impact opens when a wheel starts penetrating an obstacle it has not touched
+during the last ``rearm_s`` with a contact normal tilted at least ``min_tilt_rad`` from vertical
+(so rolling from a curb onto the sidewalk behind it at the same height is not an impact). It
+closes ``window_s`` after the first contact or when the contact is lost, and is then returned by
+:meth:`ImpactDetector.update` (or :meth:`ImpactDetector.flush`).
+
+What is reported (see :class:`Impact`):
+
+- ``psi_rad``: angle of the contact normal from horizontal at the first penetrating step (the
+  simulator's Psi; the paper's is arcsin((R - min(H, R)) / R)).
+- ``peak_compression_m``: largest penetration of that obstacle's contact during the window (raw,
+  includes the share of the static load the wheel transfers onto the obstacle).
+- ``static_compression_m``: W sin(psi) / k_r, the compression the wheel's static load W (its
+  normal force averaged over the 20 ms before contact) causes along the impact normal.
+- ``peak_energy_j``: the *dynamic* impact energy 1/2 k_r (peak - static)^2, the simulator's
+  counterpart of the paper's r (whose spring model has no gravity). ``raw_peak_energy_j`` is the
+  peak of the energy stored in the obstacle contact, 1/2 k_point sum pen^2, without subtraction.
+- ``predicted_j``: the paper's r = 1/2 k_r l_m^2, l_m = v cos(Psi) / omega, omega = sqrt(k_r / m),
+  m the robot's total mass, with the true H of the obstacle and the wheel-centre speed v at
+  first contact.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from testbed.robot.config import RobotConfig
+from testbed.sim.car import VehicleState, WheelContacts
+
+
+def paper_psi_rad(height_m: float, wheel_radius_m: float) -> float:
+    """The paper's angle of attack Psi = arcsin((R - min(H, R)) / R) (rad), H clipped at 0."""
+    h = min(max(height_m, 0.0), wheel_radius_m)
+    return math.asin((wheel_radius_m - h) / wheel_radius_m)
+
+
+def paper_energy_j(speed_mps: float, height_m: float, robot: RobotConfig) -> float:
+    """The paper's r = 1/2 k_r l_m^2 with l_m = v cos(Psi) / sqrt(k_r / m) (J)."""
+    psi = paper_psi_rad(height_m, robot.wheel_radius_m)
+    l_m = abs(speed_mps) * math.cos(psi) / robot.omega_rad_per_s
+    return 0.5 * robot.tyre_stiffness_n_per_m * l_m * l_m
+
+
+@dataclass(frozen=True)
+class Impact:
+    """One wheel hitting one obstacle (see the module docstring for every field's meaning)."""
+
+    wheel: str
+    obstacle: str
+    time_s: float
+    speed_mps: float
+    height_m: float
+    psi_rad: float
+    peak_compression_m: float
+    peak_energy_j: float
+    predicted_j: float
+    static_compression_m: float = 0.0
+    raw_peak_energy_j: float = 0.0
+    paper_psi_rad: float = 0.0
+    static_load_n: float = 0.0
+    duration_s: float = 0.0
+
+    @property
+    def energy_ratio(self) -> float:
+        """Measured dynamic energy / paper's prediction (nan when the prediction is 0)."""
+        return self.peak_energy_j / self.predicted_j if self.predicted_j > 0 else math.nan
+
+
+@dataclass
+class _Open:
+    wheel: str
+    obstacle: str
+    time_s: float
+    speed_mps: float
+    height_m: float
+    psi_rad: float
+    static_load_n: float
+    peak_pen: float = 0.0
+    peak_raw_energy: float = 0.0
+    last_contact_s: float = 0.0
+
+
+@dataclass
+class _WheelMemory:
+    loads: deque
+    last_speed: float = 0.0
+    last_touch_s: dict[str, float] = field(default_factory=dict)
+
+
+class ImpactDetector:
+    """Turns per-step :class:`~testbed.sim.car.WheelContacts` into :class:`Impact` events.
+
+    Args:
+        robot: for R, k_r and m.
+        world: a :class:`testbed.world.WorldConfig`; its :func:`build_static_objects` give
+            each object's kind and nominal height, and :func:`terrain_height_m` the true H of
+            traversable terrain at the contact. Or pass ``objects`` directly (nominal H).
+        objects: static objects (``name``, ``kind``, ``height_m``), e.g.
+            ``Simulation.static_objects.values()``; extends/overrides the world's.
+        window_s: how long after first contact the peak is searched (s).
+        rearm_s: a wheel must be off an obstacle this long before it can hit it again (s).
+        min_tilt_rad: minimal tilt of the first contact normal from vertical.
+        dt_s: physics step, to size the 20 ms static-load average.
+    """
+
+    def __init__(
+        self,
+        robot: RobotConfig,
+        world: Any | None = None,
+        *,
+        objects: Iterable[Any] = (),
+        window_s: float = 0.25,
+        rearm_s: float = 0.3,
+        min_tilt_rad: float = math.radians(5.0),
+        dt_s: float = 1.0 / 2000.0,
+    ) -> None:
+        self.robot = robot
+        self._heights: dict[str, float] = {}
+        self._traversable: set[str] = set()
+        self._ground: set[str] = set()
+        self.world = world
+        objs = list(objects)
+        if world is not None:
+            from testbed.world import build_static_objects
+
+            objs = [*build_static_objects(world), *objs]
+        for o in objs:
+            self._heights[o.name] = float(o.height_m)
+            if o.traversable:
+                self._traversable.add(o.name)
+            if o.kind == "ground":
+                self._ground.add(o.name)
+        self.window_s = window_s
+        self.rearm_s = rearm_s
+        self._max_sin = math.cos(min_tilt_rad)  # sin(psi) must stay below cos(tilt)
+        self._n_avg = max(1, round(0.02 / dt_s))
+        self._mem: dict[str, _WheelMemory] = {}
+        self._open: dict[tuple[str, str], _Open] = {}
+        self.impacts: list[Impact] = []
+
+    def _true_height(self, name: str, point: tuple[float, float, float]) -> float:
+        """True H: for traversable terrain with a world, the highest terrain within 1 cm of the
+        first contact point (a bump's border, not its crest, is what the wheel hits); otherwise
+        the object's nominal height."""
+        nominal = self._heights.get(name, math.nan)
+        if self.world is None or name not in self._traversable:
+            return nominal
+        import numpy as np
+
+        from testbed.world import terrain_height_m
+
+        ang = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+        xs = np.concatenate([[point[0]], point[0] + 0.01 * np.cos(ang)])
+        ys = np.concatenate([[point[1]], point[1] + 0.01 * np.sin(ang)])
+        h = float(np.max(terrain_height_m(self.world, xs, ys)))
+        return min(h, nominal) if math.isfinite(nominal) else h
+
+    def _is_obstacle(self, name: str) -> bool:
+        return name not in self._ground
+
+    def update(self, time_s: float, contacts: WheelContacts, state: VehicleState | None = None
+               ) -> list[Impact]:
+        """Feed one physics step; returns the impacts that closed during this step."""
+        closed: list[Impact] = []
+        for w in contacts.wheels:
+            mem = self._mem.get(w.name)
+            if mem is None:
+                mem = self._mem[w.name] = _WheelMemory(deque(maxlen=self._n_avg))
+            touching_now: set[str] = set()
+            for oc in w.objects:
+                if not self._is_obstacle(oc.name):
+                    continue
+                touching_now.add(oc.name)
+                key = (w.name, oc.name)
+                ev = self._open.get(key)
+                if ev is None:
+                    last = mem.last_touch_s.get(oc.name, -math.inf)
+                    n = oc.normal
+                    sin_psi = n[2] / math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+                    if time_s - last > self.rearm_s and sin_psi < self._max_sin:
+                        load = (sum(mem.loads) / len(mem.loads)) if mem.loads else 0.0
+                        ev = _Open(
+                            w.name, oc.name, time_s, mem.last_speed,
+                            self._true_height(oc.name, oc.point),
+                            math.asin(max(-1.0, min(1.0, sin_psi))), load,
+                        )
+                        self._open[key] = ev
+                mem.last_touch_s[oc.name] = time_s
+                if ev is not None:
+                    ev.last_contact_s = time_s
+                    ev.peak_pen = max(ev.peak_pen, oc.compression_m)
+                    ev.peak_raw_energy = max(ev.peak_raw_energy, oc.energy_j)
+            # Close this wheel's events whose window ended or whose contact was lost.
+            for key in [k for k in self._open if k[0] == w.name]:
+                ev = self._open[key]
+                lost = key[1] not in touching_now and time_s - ev.last_contact_s > 0.02
+                if lost or time_s - ev.time_s >= self.window_s:
+                    closed.append(self._close(self._open.pop(key)))
+            # Memory for the next step: pre-impact load and speed.
+            if not any(k[0] == w.name for k in self._open):
+                mem.loads.append(w.normal_force_n)
+            v = w.center_velocity_mps
+            mem.last_speed = math.hypot(v[0], v[1])
+        self.impacts.extend(closed)
+        return closed
+
+    def flush(self) -> list[Impact]:
+        """Close and return every open impact (call at the end of a run)."""
+        closed = [self._close(ev) for ev in self._open.values()]
+        self._open.clear()
+        self.impacts.extend(closed)
+        return closed
+
+    def _close(self, ev: _Open) -> Impact:
+        r = self.robot
+        k = r.tyre_stiffness_n_per_m
+        static = max(ev.static_load_n, 0.0) * math.sin(max(ev.psi_rad, 0.0)) / k
+        dyn = max(ev.peak_pen - static, 0.0)
+        h = ev.height_m
+        predicted = paper_energy_j(ev.speed_mps, h, r) if math.isfinite(h) else math.nan
+        return Impact(
+            wheel=ev.wheel, obstacle=ev.obstacle, time_s=ev.time_s, speed_mps=ev.speed_mps,
+            height_m=h, psi_rad=ev.psi_rad, peak_compression_m=ev.peak_pen,
+            peak_energy_j=0.5 * k * dyn * dyn, predicted_j=predicted,
+            static_compression_m=static, raw_peak_energy_j=ev.peak_raw_energy,
+            paper_psi_rad=paper_psi_rad(h, r.wheel_radius_m) if math.isfinite(h) else math.nan,
+            static_load_n=ev.static_load_n, duration_s=ev.last_contact_s - ev.time_s,
+        )
