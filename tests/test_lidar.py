@@ -298,3 +298,26 @@ def test_bench_lidar_reports_both_backends() -> None:
     for name in ("pybullet", "embree"):
         b = out["backends"][name]
         assert b["rays_per_s"] > 0 and b["raw_rays_per_s"] > 0 and b["points_per_scan"] > 20000
+
+
+def test_paper_scene_bump_is_seen_only_after_a_while(paper_scene) -> None:
+    """From the start (lidar 0.45 m ahead of the rear axle, 1 m up) no return lies on the bump;
+    4 m further on, the bump returns points on its border and top."""
+    sc, objects = paper_scene
+    bump = sc.world.speed_bumps[0]
+    sensor = LidarSensor(VLP16, EmbreeRayBackend(objects), rng=np.random.default_rng(0))
+
+    def on_bump(x_m: float) -> int:
+        cloud = sensor.scan(np.array([x_m, sc.start.y_m, 1.0]), IDENTITY, 0.0)
+        p = cloud.points_world
+        inside = ((np.abs(p[:, 0] - bump.x_m) <= bump.depth_m / 2)
+                  & (np.abs(p[:, 1] - bump.y_m) <= bump.width_m / 2) & (p[:, 2] > 1e-3))
+        return int(inside.sum())
+
+    assert on_bump(sc.start.x_m + 0.45) == 0
+    assert on_bump(sc.start.x_m + 4.45) > 20
+
+
+def test_scenario_lidar_pattern_setting_loads(tmp_path: Path) -> None:
+    sc = load_scenario(WORLDS_DIR / "speed_bump.toml")
+    assert load_pattern(sc.run.lidar_pattern) is VLP16

@@ -203,3 +203,26 @@ def test_extends_missing_and_circular(tmp_path: Path) -> None:
         load_scenario(c)
     assert info.value.field == "extends" and "circular" in str(info.value)
     assert info.value.source in (str(b), str(c), str(b.resolve()), str(c.resolve()))
+
+
+def test_unknown_lidar_preset(tmp_path: Path) -> None:
+    text = VALID.replace("[start]", '[run]\nlidar_pattern = "vlp61"\n[start]')
+    err = _error(_write(tmp_path, text))
+    assert err.field == "run.lidar_pattern" and "vlp61" in str(err)
+
+
+def test_missing_lidar_pattern_file(tmp_path: Path) -> None:
+    text = VALID.replace("[start]", '[run]\nlidar_pattern = "l.toml"\n[start]')
+    err = _error(_write(tmp_path, text))
+    assert err.field == "run.lidar_pattern" and "not found" in str(err)
+
+
+def test_lidar_pattern_file_relative_to_scenario(tmp_path: Path) -> None:
+    (tmp_path / "l.toml").write_text("channels = 4\ncolumns = 10\n")
+    sc = load_scenario(_write(tmp_path, VALID.replace("[start]",
+                                                      '[run]\nlidar_pattern = "l.toml"\n[start]')))
+    assert sc.lidar_pattern_path == (tmp_path / "l.toml").resolve()
+    (tmp_path / "l.toml").write_text("channels = -4\n")
+    with pytest.raises(ConfigError) as info:
+        load_scenario(tmp_path / "s.toml")
+    assert info.value.field == "channels" and info.value.source.endswith("l.toml")

@@ -214,6 +214,14 @@ def _load_scenario(path: Path, chain: tuple[Path, ...]) -> Scenario:
         if not pattern_path.is_file():
             raise ConfigError(source, "run.lidar_pattern", "lidar pattern file not found",
                               sf.run.lidar_pattern)
+    from testbed.sensors.pattern import load_pattern  # numpy only; validates preset or file
+
+    try:
+        load_pattern(sf.run.lidar_pattern)
+    except ConfigError as exc:
+        if exc.source:  # an error inside the pattern file names that file
+            raise
+        raise ConfigError(source, "run.lidar_pattern", exc.reason, exc.value) from None
     return Scenario(
         name=sf.name or path.stem,
         description=sf.description,
