@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default=str(WORLDS_DIR / "speed_bump.toml"))
     parser.add_argument("--pattern", default="vlp16", help="preset name or pattern TOML")
     parser.add_argument("--scans", type=int, default=40, help="Embree scans (each way)")
-    parser.add_argument("--pybullet-scans", type=int, default=6, help="PyBullet scans (each way)")
+    parser.add_argument("--pybullet-scans", type=int, default=12, help="PyBullet scans (each way)")
     parser.add_argument("--threads", type=int, default=1, help="rayTestBatch numThreads")
     parser.add_argument("--height", type=float, default=1.0, help="lidar height above road (m)")
     parser.add_argument("--noise", type=float, default=0.01, help="range noise sigma (m)")
