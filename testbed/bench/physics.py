@@ -29,6 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-seconds", type=float, default=14.0, help="simulated seconds")
     parser.add_argument("--scenario", default=None, help="scenario TOML (default speed_bump)")
     parser.add_argument("--skip-energy", action="store_true", help="only measure the cost")
+    parser.add_argument("--timestep", type=float, default=None,
+                        help="physics step in s (default: PhysicsConfig's 1/2000)")
 
 
 def _impact_dict(i: Any) -> dict[str, Any]:
@@ -45,16 +47,16 @@ def _impact_dict(i: Any) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from testbed.robot import load_robot
-    from testbed.sim import Simulation
-    from testbed.sim.impacts import ImpactDetector
+    from testbed.sim import PhysicsConfig, Simulation
     from testbed.sim.rigs import car_step_impacts
     from testbed.world import WORLDS_DIR, load_scenario
 
     path = args.scenario or (WORLDS_DIR / "speed_bump.toml")
     scenario = load_scenario(path)
     robot = load_robot(scenario.robot_path)
-    with Simulation(scenario, robot) as sim:
-        det = ImpactDetector(robot, scenario.world, dt_s=sim.dt_s)
+    physics = PhysicsConfig() if args.timestep is None else PhysicsConfig(timestep_s=args.timestep)
+    with Simulation(scenario, robot, physics) as sim:
+        det = sim.impact_detector()
         sim.car.command(args.speed, 0.0)
         n = round(args.sim_seconds / sim.dt_s)
         step_wall = 0.0
@@ -83,7 +85,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if not args.skip_energy:
         cases = []
         for h, v in _CASES:
-            front = [i for i in car_step_impacts(robot, height_m=h, speed_mps=v)
+            front = [i for i in car_step_impacts(robot, physics, height_m=h, speed_mps=v)
                      if i.wheel.startswith("front")]
             if not front:
                 cases.append({"height_m": h, "speed_mps": v, "error": "no front impact"})

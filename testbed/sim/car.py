@@ -71,7 +71,9 @@ class WheelContact(NamedTuple):
       independent spring of stiffness k_point along its own normal); it equals F^2 / (2 k_r)
       when one point carries the load, and stays correct when the wheel touches two surfaces.
     - ``touching``: name of the object carrying the largest force ("" when airborne);
-      ``objects``: per-object detail. ``center_velocity_mps``: wheel-centre velocity (world).
+      ``objects``: per-object detail.
+    - ``center_position_m`` / ``center_velocity_mps``: wheel-centre position and velocity (world),
+      or None when they were not requested (see :meth:`Car.wheel_contacts`).
     """
 
     name: str
@@ -80,8 +82,8 @@ class WheelContact(NamedTuple):
     energy_j: float
     touching: str
     objects: tuple[ObjectContact, ...]
-    center_position_m: tuple[float, float, float]
-    center_velocity_mps: tuple[float, float, float]
+    center_position_m: tuple[float, float, float] | None
+    center_velocity_mps: tuple[float, float, float] | None
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -121,6 +123,7 @@ class Car:
         self.body_id = body_id
         self.robot = robot
         self._names = names  # body id -> object name, shared with the simulation
+        self.ground_body_ids: frozenset[int] = frozenset()  # set by the simulation
         self._clock = clock  # callable returning the simulation time
         self._joint: dict[str, int] = {}
         self._link: dict[str, int] = {BASE_LINK: -1}
@@ -136,6 +139,9 @@ class Car:
         dyn = client.getDynamicsInfo(body_id, -1)
         self._com_local = np.asarray(dyn[3], dtype=float)  # base inertial frame in link frame
         self._k_point = robot.contact_stiffness_per_point_n_per_m
+        # Bound once: BulletClient creates a functools.partial per attribute access.
+        self._contact_fn = client.getContactPoints
+        self._link_states_fn = client.getLinkStates
         self.speed_cmd_mps = 0.0
         self.steer_cmd_rad = 0.0
         # Free-rolling front wheels: disable the default joint motors.
@@ -221,14 +227,22 @@ class Car:
         return tuple(self._link)
 
     # --- tyres ------------------------------------------------------------------------------
-    def wheel_contacts(self) -> WheelContacts:
-        """Per-wheel normal force, compression, stored energy and touched objects (this step)."""
-        c = self.client
+    def wheel_contacts(self, kinematics: bool | None = None) -> WheelContacts:
+        """Per-wheel normal force, compression, stored energy and touched objects (this step).
+
+        ``kinematics``: also fill the wheel-centre position/velocity fields. ``None`` (default)
+        fills them only on steps where some wheel touches a body that is not the ground (what
+        the impact detector needs), which saves a quarter of the measurement's cost.
+        """
         # One query for the whole car, grouped by (wheel link, body); named tuples because this
         # runs every physics step (frozen dataclasses cost ~1 us per field).
         per: dict[int, dict[int, list]] = {link: {} for link in self.wheel_links}
-        for cp in c.getContactPoints(bodyA=self.body_id):
+        ground = self.ground_body_ids
+        off_ground = False
+        for cp in self._contact_fn(bodyA=self.body_id):
             if cp[8] < 0.0:
+                if cp[2] not in ground:
+                    off_ground = True
                 group = per.get(cp[3])
                 if group is not None:
                     pts = group.get(cp[2])
@@ -236,7 +250,10 @@ class Car:
                         group[cp[2]] = [cp]
                     else:
                         pts.append(cp)
-        states = c.getLinkStates(self.body_id, self._wheel_list, computeLinkVelocity=1)
+        if kinematics or (kinematics is None and off_ground):
+            states = self._link_states_fn(self.body_id, self._wheel_list, computeLinkVelocity=1)
+        else:
+            states = _NO_KINEMATICS
         half_k = 0.5 * self._k_point
         names = self._names
         wheels = []
@@ -271,6 +288,9 @@ class Car:
                 )
             )
         return WheelContacts(time_s=self._clock(), wheels=tuple(wheels))
+
+
+_NO_KINEMATICS = ((None,) * 8,) * 4
 
 
 def _distance(cp: tuple) -> float:

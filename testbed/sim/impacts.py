@@ -20,7 +20,8 @@ What is reported (see :class:`Impact`):
   peak of the energy stored in the obstacle contact, 1/2 k_point sum pen^2, without subtraction.
 - ``predicted_j``: the paper's r = 1/2 k_r l_m^2, l_m = v cos(Psi) / omega, omega = sqrt(k_r / m),
   m the robot's total mass, with the true H of the obstacle and the wheel-centre speed v at
-  first contact.
+  first contact (horizontal; from the contacts' kinematics, else ``state.speed_mps``, else the
+  last known).
 """
 
 from __future__ import annotations
@@ -186,8 +187,15 @@ class ImpactDetector:
                     sin_psi = n[2] / math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
                     if time_s - last > self.rearm_s and sin_psi < self._max_sin:
                         load = (sum(mem.loads) / len(mem.loads)) if mem.loads else 0.0
+                        v = w.center_velocity_mps
+                        if v is not None:  # this step's wheel-centre speed (force still ~0)
+                            speed = math.hypot(v[0], v[1])
+                        elif state is not None:
+                            speed = abs(state.speed_mps)
+                        else:
+                            speed = mem.last_speed
                         ev = _Open(
-                            w.name, oc.name, time_s, mem.last_speed,
+                            w.name, oc.name, time_s, speed,
                             self._true_height(oc.name, oc.point),
                             math.asin(max(-1.0, min(1.0, sin_psi))), load,
                         )
@@ -207,7 +215,8 @@ class ImpactDetector:
             if not any(k[0] == w.name for k in self._open):
                 mem.loads.append(w.normal_force_n)
             v = w.center_velocity_mps
-            mem.last_speed = math.hypot(v[0], v[1])
+            if v is not None:
+                mem.last_speed = math.hypot(v[0], v[1])
         self.impacts.extend(closed)
         return closed
 

@@ -28,7 +28,7 @@ import trimesh
 
 from testbed.robot.config import GRAVITY_MPS2, RobotConfig
 from testbed.robot.urdf import rig_urdf
-from testbed.sim.impacts import Impact, ImpactDetector, paper_psi_rad
+from testbed.sim.impacts import Impact, paper_psi_rad
 from testbed.sim.physics import PhysicsConfig
 from testbed.sim.static_objects import load_static_objects
 
@@ -288,7 +288,7 @@ def car_step_impacts(robot: RobotConfig, physics: PhysicsConfig | None = None, *
     face_x = robot.wheelbase_m + reach + 1.0
     step = box_object("step", "curb", (face_x, -5.0, -0.05), (face_x + 5.0, 5.0, height_m))
     with Simulation(None, robot, physics, extra_objects=[step]) as sim:
-        det = ImpactDetector(robot, objects=sim.static_objects.values(), dt_s=sim.dt_s)
+        det = sim.impact_detector()
         sim.car.command(speed_mps, 0.0)
         # Accelerate to speed (the motors reach it within ~0.3 s), then run into the step.
         t_end = 1.0 / speed_mps + 0.5 + run_s

@@ -21,6 +21,7 @@ from testbed.errors import ConfigError, SimulationError
 from testbed.robot.config import RobotConfig
 from testbed.robot.urdf import car_urdf
 from testbed.sim.car import Car
+from testbed.sim.impacts import ImpactDetector
 from testbed.sim.physics import PhysicsConfig
 from testbed.sim.static_objects import StaticObjectLike, load_static_objects
 
@@ -115,7 +116,14 @@ class Simulation:
             b: c.getBasePositionAndOrientation(b) for b in self.static_objects
         }
         body = self._load_car(pose)
+        # BulletClient builds a functools.partial on every attribute access (~1 us); bind the
+        # per-step calls once.
+        self._step_fn = c.stepSimulation
+        self._pose_fn = c.getBasePositionAndOrientation
         self.car = Car(c, body, self.robot, self._names, lambda: self.time_s)
+        self.car.ground_body_ids = frozenset(
+            b for b, o in self.static_objects.items() if o.kind == "ground"
+        )
 
     def _urdf_file(self) -> tuple[str, bool]:
         text = car_urdf(self.robot)
@@ -169,12 +177,13 @@ class Simulation:
 
     def step(self, n: int = 1) -> None:
         """Advance ``n`` physics steps. Raises SimulationError if the car's state goes NaN/inf."""
-        c, body = self.client, self.car.body_id
+        step_fn, pose_fn, body = self._step_fn, self._pose_fn, self.car.body_id
         for _ in range(n):
-            c.stepSimulation()
+            step_fn()
             self._steps += 1
-            pos, orn = c.getBasePositionAndOrientation(body)
-            if not all(math.isfinite(v) for v in (*pos, *orn)):
+            pos, orn = pose_fn(body)
+            # NaN and inf propagate through the sum (inf - inf is NaN too).
+            if not math.isfinite(sum(pos) + sum(orn)):
                 raise SimulationError(
                     f"non-finite car state at t = {self.time_s:.4f} s: pos={pos}, orn={orn}"
                 )
@@ -210,6 +219,13 @@ class Simulation:
             pos, _ = self.client.getBasePositionAndOrientation(b)
             worst = max(worst, float(np.linalg.norm(np.subtract(pos, pos0))))
         return worst
+
+    def impact_detector(self, **kwargs: Any) -> ImpactDetector:
+        """An :class:`ImpactDetector` for this simulation: the scenario's world (true terrain
+        heights) when there is one, plus every loaded static object; ``kwargs`` are passed on."""
+        world = self.scenario.world if self.scenario is not None else None
+        return ImpactDetector(self.robot, world, objects=self.static_objects.values(),
+                              dt_s=self.dt_s, **kwargs)
 
     def object_name(self, body_id: int) -> str:
         return self._names.get(body_id, f"body:{body_id}")
