@@ -20,7 +20,7 @@ from testbed.mapping.synthetic import BoxScene, ring_directions, scan
 
 VLP16 = ring_directions(16, 1800)
 DENSE = ring_directions(32, 1800, (-22.5, 22.5))
-STEP_X = 2.05  # mid-cell: the DEM discontinuity lies between cells 119 and 120 (x 1.9 .. 2.1)
+STEP_X = 2.05  # mid-cell 120 (x 2.0 .. 2.1): the face and the top of the step are in that cell
 
 
 def drive(mapper, scene, rng, xs, *, noise=0.02, dirs=DENSE, y=0.0, extra=None, recenter=False):
@@ -134,23 +134,25 @@ def test_step_is_hazardous_on_its_edge_cells_only(noise: float) -> None:
     rng = np.random.default_rng(1)
     m = LambdaFieldMapper(MapperConfig(), (0.0, 0.0))
     snap = drive(m, step, rng, np.linspace(-8, -2, 30), noise=noise)
-    _, ix_edge = snap.world_to_cell(np.array([1.95, 2.05]), np.zeros(2))
-    assert list(ix_edge) == [119, 120]
+    _, ix_edge = snap.world_to_cell(np.array([STEP_X]), np.zeros(1))
+    assert list(ix_edge) == [120]  # the edge cell: it holds the face and the step's top
     cols = np.arange(200)[None, :].repeat(200, 0)
-    edge = (cols == 119) | (cols == 120)
+    edge = cols == 120
     known = snap.known
     positive = snap.lambda_ > 0
     if noise == 0.0:
         assert not np.any(positive & ~edge)  # nothing off the edge
+        assert np.all(snap.height_diff_m[known & (cols == 119)] < 0.05)  # foot of the face: safe
     else:
-        # a partially seen top-edge cell (2nd-highest point low on the face) can flag its
-        # neighbour on the top once: at most one cell further, and rarely
-        band = (cols >= 118) & (cols <= 121)
+        # with noise a partially seen edge cell (its 2nd-highest point low on the face) can
+        # flag the top cell behind it, and face points 2.5 sigma off land in the foot cell:
+        # at most one cell off the edge, and rarely
+        band = (cols >= 119) & (cols <= 121)
         assert not np.any(positive & ~band)
-        assert np.count_nonzero(positive & ~edge) <= 0.02 * np.count_nonzero(positive)
-    assert np.count_nonzero(known & edge) > 300
-    # edge cells measured before their neighbour across the step was known keep s = 1, h = 0
-    # until re-observed: allow 5 %
+        assert np.count_nonzero(positive & ~edge) <= 0.05 * np.count_nonzero(positive)
+    assert np.count_nonzero(known & edge) > 150
+    # edge cells measured before their lower neighbour was known keep s = 1, h = 0 until they
+    # are observed again: allow 5 %
     assert np.count_nonzero(positive & edge) >= 0.95 * np.count_nonzero(known & edge)
     # H on the edge is the step height (0.1 mm quantum + noise), the top is flat
     h_edge = snap.height_diff_m[known & edge]
@@ -178,13 +180,14 @@ def test_height_difference_definition_on_a_hand_built_cloud() -> None:
         pts += [(x - 0.02, y, z), (x + 0.02, y, z)]  # two points: the 2nd-highest is z
     m.update(np.array(pts), (0.0, 0.0, 1.0))
     H = m.height_diff_m
+    # H = height above the lowest known neighbour (only the upper side of a step)
     assert H[4, 4] == pytest.approx(0.10, abs=1e-4)  # vs (5, 4) at 0.0
-    assert H[4, 5] == pytest.approx(0.08, abs=1e-4)  # vs (4, 4)
-    assert H[5, 4] == pytest.approx(0.10, abs=1e-4)
+    assert H[4, 5] == pytest.approx(0.02, abs=1e-4)  # vs (5, 4), diagonal
+    assert H[5, 4] == 0.0  # every known neighbour is higher
     assert np.isnan(H[7, 7])  # no known neighbour: no H, not measured
     assert not m.known[7, 7] and m.known[4, 4]
     assert m.hazard_count[4, 4] == 1 and m.safe_count[4, 4] == 0
-    assert m.hazard_count[5, 4] == 1 and m.hazard_count[4, 5] == 1
+    assert m.safe_count[5, 4] == 1 and m.safe_count[4, 5] == 1 and m.hazard_count.sum() == 1
     snap = m.snapshot()
     assert snap.height_diff_m[7, 7] == 0.0 and snap.lambda_[7, 7] == 0.0  # finite fill
     assert snap.lambda_[4, 4] == pytest.approx(1e5 * 0.10 / 0.25, rel=1e-3)
@@ -217,7 +220,7 @@ def test_intensities_converge_as_scans_accumulate() -> None:
     m = LambdaFieldMapper(MapperConfig(), (0.0, 0.0))
     cols = np.arange(200)[None, :]
     rows = np.arange(200)[:, None]
-    edge = ((cols == 119) | (cols == 120)) & (np.abs(rows - 100) < 50)  # |y| < 5 m
+    edge = (cols == 120) & (np.abs(rows - 100) < 50)  # |y| < 5 m
     share = []
     for n, x in enumerate(np.linspace(-8.0, -1.0, 36), 1):
         d = ring_directions(16, 1800, yaw_rad=rng.uniform(0.0, 2 * math.pi / 1800))
@@ -318,8 +321,9 @@ def test_pole_and_unknown_cells() -> None:
     assert snap.known[iy, ix] and snap.lambda_[iy, ix] == pytest.approx(1e5)  # p = 1, s = 0
     hazard = snap.lambda_ > 0
     xs, ys = snap.cell_centers()
-    # 2 cm range noise on the face spreads points one cell forward, H one more: <= 0.35 m
-    near = (np.abs(xs - 3.15) < 0.36) & (np.abs(ys - 0.05) < 0.36)
+    # only the pole's own cells, plus at most one cell in front of its faces (2 cm range noise
+    # puts a few face points 2.5 sigma forward, into the foot cell)
+    near = (np.abs(xs - 3.15) < 0.21) & (np.abs(ys - 0.05) < 0.21)
     assert not np.any(hazard & ~near)
     # the pole's shadow stays unknown (and reads lambda = 0, H = 0: only `known` tells)
     assert isinstance(snap, MapSnapshot)

@@ -18,10 +18,14 @@ Per scan (:meth:`LambdaFieldMapper.update`):
    below ``H_safe`` (tested with 2 cm noise). Points above ``max_height_above_sensor_m`` over the
    sensor are dropped (overhangs the robot passes under). Stored elevations are quantised to
    0.1 mm (they pass through an integer sort key).
-3. **H_i** = ``max_j |elev_i - elev_j|`` over the *known* (having an elevation) cells among the
-   eight neighbours: symmetric, so both sides of a step are hazardous (a wheel meets the step
-   from either side, and a drop is as severe as a rise, matching ``|H_i|`` in ``p_i``). Cells with
-   no known neighbour have no H.
+3. **H_i** = ``max(0, max_j (elev_i - elev_j))`` over the *known* (having an elevation) cells
+   among the eight neighbours: the height of cell i above its lowest known neighbour. Only the
+   upper side of a discontinuity is hazardous, and that is exactly the cell holding the face:
+   a cell's elevation is the top of what it contains, so a step, curb face, pole or wall lies in
+   (or on the border of) the higher cell, and a wheel meets it, from below or rolling off the
+   top, only when its footprint enters that cell. A symmetric ``|elev_i - elev_j|`` would also
+   flag the cell at the foot of every face, doubling the hazard band (a ring of free road around
+   every pole). Cells with no known neighbour have no H.
 4. **Measurement.** Every cell observed in this scan that has an H counts one measurement: safe
    (``s_i += 1``) if ``H_i < h_safe_m``, else hazardous (``h_i += 1``), with H taken from the
    aggregated map after this scan's update. A cell observed with no known neighbour is not
@@ -172,7 +176,7 @@ class LambdaFieldMapper:
 
     @property
     def height_diff_m(self) -> np.ndarray:
-        """H (m), NaN where undefined (no elevation or no known neighbour); read-only view."""
+        """H (m) >= 0, NaN where undefined (no elevation or no known neighbour); read-only."""
         self._ensure_fields()
         return self._ro(self._H)
 
@@ -320,9 +324,9 @@ class LambdaFieldMapper:
 
         # ---- H of the observed cells from the aggregated map (gather the 8 neighbours)
         nb = E_flat[pidx[:, None] + self._nb_offsets]
-        np.subtract(nb, E_flat[pidx][:, None], out=nb)
-        np.abs(nb, out=nb)
+        np.subtract(E_flat[pidx][:, None], nb, out=nb)  # elev_i - elev_j
         H_obs = np.fmax.reduce(nb, axis=1)  # NaN only if no neighbour is known
+        np.maximum(H_obs, 0.0, out=H_obs)  # (keeps NaN)
         measured = H_obs == H_obs
         if cfg.min_known_neighbours > 1:
             measured &= (nb == nb).sum(axis=1) >= cfg.min_known_neighbours
@@ -346,8 +350,8 @@ class LambdaFieldMapper:
         d = np.empty_like(out)
         for dy, dx in _NEIGHBOURS:
             np.subtract(centre, E[1 + dy : 1 + dy + ny, 1 + dx : 1 + dx + nx], out=d)
-            np.abs(d, out=d)
             np.fmax(out, d, out=out)  # fmax ignores NaN (unknown neighbour)
+        np.maximum(out, 0.0, out=out)  # (keeps NaN)
         self._H = out
         self._lam = intensity_per_m2(
             self._s,

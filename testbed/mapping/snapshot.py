@@ -29,7 +29,7 @@ class MapSnapshot:
         origin_xy: world position (x, y) [m] of the lower-left corner of cell ``[0, 0]``.
         resolution_m: cell edge length [m]; the cell area is ``resolution_m ** 2``.
         lambda_: intensity [1/m^2] (float64, finite, >= 0).
-        height_diff_m: H, the elevation difference to the known eight neighbours [m] (>= 0).
+        height_diff_m: H, the height above the lowest known of the eight neighbours [m] (>= 0).
         elevation_m: aggregated cell elevation (world z) [m].
         safe_count, hazard_count: the s_i and h_i measurement counts (int64).
         known: True where the cell has at least one safe/hazardous measurement.
