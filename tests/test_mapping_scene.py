@@ -3,7 +3,8 @@
 The car is placed along the reference path every 0.15 m (1.5 m/s at the 10 Hz lidar rate), the
 VLP-16 lidar at the robot file's mounting point (``lidar_x_m`` ahead of the rear axle,
 ``lidar_height_m`` above the terrain), scanning the static world through the Embree backend with
-the scenario's range noise and seed; the default 200 x 200 rolling window follows the rear axle.
+the scenario's seed and range noise (1 cm), and again with 2 cm; the default 200 x 200 rolling
+window follows the rear axle.
 Snapshots are taken every ~2 m; the evaluated map holds every cell as in the last snapshot whose
 window contained it (the map "after the car has driven the path"), against ground truth:
 
@@ -61,16 +62,17 @@ def _upper_h(elev: np.ndarray) -> np.ndarray:
     return np.maximum(h, 0.0)
 
 
-@pytest.fixture(scope="module")
-def scene_run() -> dict:
+@pytest.fixture(scope="module", params=["scenario", 0.02], ids=["noise_scenario", "noise_2cm"])
+def scene_run(request: pytest.FixtureRequest) -> dict:
     scenario = load_scenario(WORLDS_DIR / "speed_bump.toml")
+    noise = scenario.run.range_noise_std_m if request.param == "scenario" else request.param
     robot = load_robot(scenario.robot_path)
     objects = build_static_objects(scenario.world)
     backend = EmbreeRayBackend(objects)
     lidar = LidarSensor(
         PRESETS[scenario.run.lidar_pattern],
         backend,
-        range_noise_std_m=scenario.run.range_noise_std_m,
+        range_noise_std_m=noise,
         dropout_prob=scenario.run.dropout_prob,
         rng=np.random.default_rng(scenario.run.seed),
     )
