@@ -9,6 +9,10 @@ each time, as in the closed loop); the median wall time per update gives ``point
 clouds are float64 (what ``testbed.sensors`` produces). ``snapshot_ms`` is the separate cost of
 :meth:`LambdaFieldMapper.snapshot` (full-window H and lambda plus copies), paid once per planner
 call, not per scan. One thread (numpy without multithreaded kernels here).
+
+``path_risk_ms``: :func:`testbed.risk.path_risk` on the last map for a 31-pose NMPC-like plan
+(0.15 m apart, gentle curve, per-segment speeds) with the default car's two-axle footprint
+(0.7 m wide): the exact discrete model the NMPC verifier evaluates.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import numpy as np
 
 from testbed.mapping import LambdaFieldMapper, MapperConfig
 from testbed.mapping.synthetic import BoxScene, ring_directions, scan
+from testbed.risk import Footprint, WheelModel, path_risk
 
 NAME = "mapping"
 HELP = "Lambda-Field mapper ingest: points per second for 30k..260k-point clouds"
@@ -93,11 +98,24 @@ def run(args: argparse.Namespace) -> dict:
         rates[str(n_points)] = size / med
         update_ms[str(n_points)] = med * 1e3
         observed[str(n_points)] = cells
+    snap = mapper.snapshot()
+    t = np.arange(31) * 0.15
+    poses = np.column_stack([t, -1.5 + 0.02 * t**2, np.arctan(0.04 * t)])
+    speeds = np.full(30, 1.2)
+    wheel = WheelModel(150_000.0, 50.0, 0.25)
+    footprint = Footprint(0.7, row_offsets_m=(0.9, 0.0))
+    path_risk(snap, poses, speeds, wheel, footprint)
+    risk_times = []
+    for _ in range(200):
+        t0 = time.perf_counter()
+        path_risk(snap, poses, speeds, wheel, footprint)
+        risk_times.append(time.perf_counter() - t0)
     return {
         "points_per_s": rates,
         "update_ms": update_ms,
         "cells_observed_last_scan": observed,
         "snapshot_ms": float(np.median(snapshot_ms)),
+        "path_risk_ms": float(np.median(risk_times)) * 1e3,
         "grid": "200x200 cells of 0.10 m",
         "dtype": "float64",
         "scans": args.scans,
