@@ -164,3 +164,27 @@ def test_stale_urdf_is_refused(tmp_path) -> None:
     (tmp_path / "ackermann_car.urdf").write_text(ROBOT.urdf_path.read_text())
     with pytest.raises(ConfigError, match="URDF differs"):
         Simulation(None, load_robot(toml))
+
+
+def test_collision_reports_forbidden_contacts_only() -> None:
+    """Driving over a curb-like step is not a collision; driving into a wall is."""
+    from testbed.sim.rigs import box_object
+
+    step = box_object("kerb", "curb", (2.0, -5.0, -0.05), (7.0, 5.0, 0.06))
+    wall = box_object("wall", "wall", (1.5, -5.0, 0.0), (1.7, 5.0, 2.0))
+    with Simulation(None, ROBOT, extra_objects=[step]) as sim:
+        sim.car.command(1.0, 0.0)
+        for _ in range(sim.steps_per_period(3.0)):
+            sim.step()
+            assert sim.collision() is None
+        assert sim.car.state().x_m > 2.0
+    with Simulation(None, ROBOT, extra_objects=[wall]) as sim:
+        sim.car.command(1.0, 0.0)
+        hit = None
+        for _ in range(sim.steps_per_period(2.0)):
+            sim.step()
+            sim.car.wheel_contacts()
+            hit = sim.collision()
+            if hit:
+                break
+    assert hit is not None and "wall" in hit and "front" in hit

@@ -141,6 +141,7 @@ class Car:
         self._k_point = robot.contact_stiffness_per_point_n_per_m
         # Bound once: BulletClient creates a functools.partial per attribute access.
         self._contact_fn = client.getContactPoints
+        self._cached_points: tuple[float, tuple] = (-1.0, ())
         self._link_states_fn = client.getLinkStates
         self.speed_cmd_mps = 0.0
         self.steer_cmd_rad = 0.0
@@ -222,9 +223,26 @@ class Car:
         """World pose of ``lidar_link`` (the sensor's optical centre)."""
         return self.link_pose(LIDAR_LINK)
 
+    def link_name(self, link_index: int) -> str:
+        """URDF name of a link index (-1 = base_link)."""
+        for name, idx in self._link.items():
+            if idx == link_index:
+                return name
+        return f"link:{link_index}"
+
     @property
     def link_names(self) -> tuple[str, ...]:
         return tuple(self._link)
+
+    # --- contacts -----------------------------------------------------------------------------
+    def contact_points(self) -> tuple:
+        """Raw Bullet contact points of the car this step (reuses the query made by
+        :meth:`wheel_contacts` in the same step). Fields as ``getContactPoints``."""
+        t, points = self._cached_points
+        if t != self._clock():
+            points = self._contact_fn(bodyA=self.body_id)
+            self._cached_points = (self._clock(), points)
+        return points
 
     # --- tyres ------------------------------------------------------------------------------
     def wheel_contacts(self, kinematics: bool | None = None) -> WheelContacts:
@@ -239,7 +257,9 @@ class Car:
         per: dict[int, dict[int, list]] = {link: {} for link in self.wheel_links}
         ground = self.ground_body_ids
         off_ground = False
-        for cp in self._contact_fn(bodyA=self.body_id):
+        points = self._contact_fn(bodyA=self.body_id)
+        self._cached_points = (self._clock(), points)
+        for cp in points:
             if cp[8] < 0.0:
                 if cp[2] not in ground:
                     off_ground = True

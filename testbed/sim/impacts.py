@@ -4,7 +4,9 @@ An *obstacle* is any static object that is not the ground (a speed bump, curb, s
 pole, wall, ...). An impact opens when a wheel starts penetrating an obstacle it has not touched
 during the last ``rearm_s`` with a contact normal tilted at least ``min_tilt_rad`` from vertical
 (so rolling from a curb onto the sidewalk behind it at the same height is not an impact). It
-closes ``window_s`` after the first contact or when the contact is lost, and is then returned by
+closes ``window_s`` (at least; longer for a slow wheel: until its centre has passed above the
+first contact point, R cos(psi) / v, at most 2 s) after the first contact or when the contact
+is lost, and is then returned by
 :meth:`ImpactDetector.update` (or :meth:`ImpactDetector.flush`).
 
 What is reported (see :class:`Impact`):
@@ -83,6 +85,7 @@ class _Open:
     height_m: float
     psi_rad: float
     static_load_n: float
+    window_s: float = 0.25
     peak_pen: float = 0.0
     peak_raw_energy: float = 0.0
     last_contact_s: float = 0.0
@@ -199,6 +202,10 @@ class ImpactDetector:
                             self._true_height(oc.name, oc.point),
                             math.asin(max(-1.0, min(1.0, sin_psi))), load,
                         )
+                        # Slow wheels take longer to climb the edge: keep the window open
+                        # until the centre has passed above it (R cos(psi) / v), max 2 s.
+                        climb = self.robot.wheel_radius_m * math.cos(ev.psi_rad)
+                        ev.window_s = max(self.window_s, min(2.0, climb / max(speed, 0.05)))
                         self._open[key] = ev
                 mem.last_touch_s[oc.name] = time_s
                 if ev is not None:
@@ -209,7 +216,7 @@ class ImpactDetector:
             for key in [k for k in self._open if k[0] == w.name]:
                 ev = self._open[key]
                 lost = key[1] not in touching_now and time_s - ev.last_contact_s > 0.02
-                if lost or time_s - ev.time_s >= self.window_s:
+                if lost or time_s - ev.time_s >= ev.window_s:
                     closed.append(self._close(self._open.pop(key)))
             # Memory for the next step: pre-impact load and speed.
             if not any(k[0] == w.name for k in self._open):

@@ -220,6 +220,28 @@ class Simulation:
             worst = max(worst, float(np.linalg.norm(np.subtract(pos, pos0))))
         return worst
 
+    def collision(self) -> str | None:
+        """What the car touches that it must not, this step, as one line; None if nothing.
+
+        A collision is a penetrating contact of any non-wheel link (chassis, knuckle, lidar)
+        with anything, or of a wheel with a non-traversable object (cone, pole, wall, building,
+        custom obstacle). Wheels on the ground, bumps, curbs and sidewalks are not collisions.
+        """
+        car = self.car
+        wheels = car.wheel_links
+        for cp in car.contact_points():
+            if cp[8] >= 0.0:
+                continue
+            link, body = cp[3], cp[2]
+            obj = self.static_objects.get(body)
+            if link in wheels and obj is not None and obj.traversable:
+                continue
+            link_name = car.link_name(link)
+            what = obj.name if obj is not None else f"body:{body}"
+            return (f"{link_name} hit {what} at t = {self.time_s:.3f} s "
+                    f"(penetration {-cp[8] * 1e3:.1f} mm)")
+        return None
+
     def impact_detector(self, **kwargs: Any) -> ImpactDetector:
         """An :class:`ImpactDetector` for this simulation: the scenario's world (true terrain
         heights) when there is one, plus every loaded static object; ``kwargs`` are passed on."""
