@@ -330,3 +330,25 @@ def test_pole_and_unknown_cells() -> None:
     iy0, ix0 = snap.world_to_cell(4.0, 0.05)
     assert not snap.known[iy0, ix0]
     assert snap.lambda_[iy0, ix0] == 0.0 and snap.height_diff_m[iy0, ix0] == 0.0
+
+
+def test_seed_flat_ground_is_opt_in_and_never_overrides_observations() -> None:
+    m = LambdaFieldMapper(MapperConfig(), (0.0, 0.0))
+    step = BoxScene(((STEP_X, 30.0, -30.0, 30.0, 0.0, 0.15),))
+    drive(m, step, np.random.default_rng(8), [0.0])
+    before = m.snapshot()
+    iy, ix = before.world_to_cell(0.0, 0.0)
+    assert not before.known[iy, ix]  # under the lidar: never seen
+    n = m.seed_flat_ground((0.0, 0.0), 3.0)
+    after = m.snapshot()
+    xs, ys = after.cell_centers()
+    disk = np.hypot(xs, ys) <= 3.0
+    assert n == np.count_nonzero(disk & ~before.known) and n > 500
+    assert np.all(after.known[disk]) and np.all(after.lambda_[disk & ~before.known] == 0)
+    # observed cells are untouched (same counts and elevation), the step edge stays hazardous
+    obs = before.known
+    np.testing.assert_array_equal(after.safe_count[obs], before.safe_count[obs])
+    np.testing.assert_array_equal(after.elevation_m[obs], before.elevation_m[obs])
+    assert np.count_nonzero(after.lambda_ > 0) >= np.count_nonzero(before.lambda_ > 0)
+    with pytest.raises(ValueError):
+        m.seed_flat_ground((0.0, 0.0), -1.0)
