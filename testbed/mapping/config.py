@@ -28,6 +28,9 @@ class MapperConfig:
             ``min_points_per_cell - 1`` stray points per cell and scan are ignored.
         max_height_above_sensor_m: points higher than this above the sensor origin are dropped
             (overhangs the robot passes under: canopies, signal arms, ceilings).
+        min_known_neighbours: an observed cell is measured only with at least this many of its
+            eight neighbours having an elevation (1: any comparison at all; higher values trade
+            coverage for fewer measurements against a half-seen neighbourhood).
     """
 
     size_x_cells: int = param(200, ge=3, doc="window width nx (cells)")

@@ -25,11 +25,14 @@ Per scan (:meth:`LambdaFieldMapper.update`):
    (or on the border of) the higher cell, and a wheel meets it, from below or rolling off the
    top, only when its footprint enters that cell. A symmetric ``|elev_i - elev_j|`` would also
    flag the cell at the foot of every face, doubling the hazard band (a ring of free road around
-   every pole). Cells with no known neighbour have no H.
+   every pole). Cells with no known neighbour have no H. (A face lying exactly on a cell
+   border, with range noise, puts points in both cells; then the foot cell may be the one
+   flagged: the hazard is still within one cell of the face.)
 4. **Measurement.** Every cell observed in this scan that has an H counts one measurement: safe
    (``s_i += 1``) if ``H_i < h_safe_m``, else hazardous (``h_i += 1``), with H taken from the
-   aggregated map after this scan's update. A cell observed with no known neighbour is not
-   measured (it would be called safe for lack of comparison: an isolated pole top).
+   aggregated map after this scan's update. A cell observed with fewer than
+   ``min_known_neighbours`` (default 1) known neighbours is not measured (with none it would be
+   called safe for lack of comparison: an isolated pole top seen from afar).
 5. **Intensity** ``lambda_i = min((1/e) ln(1 + h_i/s_i), lambda_max) p_i``,
    ``p_i = min(|H_i|/R, 1)``; ``h_i = 0`` gives exactly 0; ``s_i = 0 < h_i`` gives
    ``lambda_max p_i`` (finite cap). Never-measured cells (``s_i + h_i = 0``) have
