@@ -352,3 +352,23 @@ def test_seed_flat_ground_is_opt_in_and_never_overrides_observations() -> None:
     assert np.count_nonzero(after.lambda_ > 0) >= np.count_nonzero(before.lambda_ > 0)
     with pytest.raises(ValueError):
         m.seed_flat_ground((0.0, 0.0), -1.0)
+
+
+def test_min_known_neighbours_defers_measurements() -> None:
+    cfg = MapperConfig(size_x_cells=10, size_y_cells=10, min_known_neighbours=2)
+    m = LambdaFieldMapper(cfg, (0.5, 0.5))
+
+    def cloud(cells: dict) -> np.ndarray:
+        pts = []
+        for (iy, ix), z in cells.items():
+            x, y = m.cell_center(iy, ix)
+            pts += [(x, y, z), (x, y, z)]
+        return np.array(pts)
+
+    m.update(cloud({(4, 4): 0.1, (4, 5): 0.0}), (0, 0, 1))  # each has one known neighbour
+    assert m.safe_count.sum() == 0 and m.hazard_count.sum() == 0
+    m.update(cloud({(4, 4): 0.1, (5, 4): 0.0}), (0, 0, 1))  # now (4, 4) has two
+    # (4, 4) now has (4, 5) and (5, 4); (5, 4) has (4, 4) and (4, 5) (diagonal)
+    assert m.hazard_count[4, 4] == 1 and m.safe_count[4, 4] == 0
+    assert m.safe_count[5, 4] == 1 and m.hazard_count[5, 4] == 0
+    assert m.safe_count[4, 5] == 0  # not observed in the second scan
