@@ -100,3 +100,21 @@ def test_angled_impact_fast(height: float, tolerance: float) -> None:
     assert math.degrees(a.psi_rad) == pytest.approx(math.degrees(a.paper_psi_rad), abs=0.5)
     assert a.peak_compression_m == pytest.approx(a.paper_l_m, rel=tolerance)
     assert a.psi_at_peak_rad > a.psi_rad  # the normal turns upwards during the compression
+
+
+def test_why_a_sphere_not_a_cylinder() -> None:
+    """The choice of tyre collision shape, measured (same per-point stiffness, same rigs):
+
+    an implicit cylinder rests on flat ground on 1 or 2 points depending on the set-up
+    (radial stiffness k_point or 2 k_point; 1 in this rig, 2 in a createMultiBody prototype)
+    and hits a step edge with 1-4 points that change from step to step, so no single per-point
+    value gives k_r on the flat and on edges; its angled-impact compression falls to ~0.65 l_m
+    (sphere: 0.91). The sphere has exactly one point everywhere (tests above)."""
+    flat = measure_static_stiffness(ROBOT, wheel_collision="cylinder")
+    assert flat.n_points in (1, 2)
+    assert flat.stiffness_n_per_m == pytest.approx(
+        flat.n_points * ROBOT.contact_stiffness_per_point_n_per_m, rel=0.05)
+    cyl = angled_impact(ROBOT, speed_mps=1.0, height_m=0.06, wheel_collision="cylinder")
+    sph = angled_impact(ROBOT, speed_mps=1.0, height_m=0.06)
+    assert len(cyl.n_points) > 1 and sph.n_points == (1,)
+    assert abs(cyl.compression_ratio - 1) > abs(sph.compression_ratio - 1) + 0.15

@@ -16,8 +16,10 @@ Model (x forward, y left, z up; the base frame is the rear-axle centre at wheel-
   ``<contact><stiffness/><damping/></contact>``. A sphere touches flat ground, a step edge or a
   ramp at exactly one point whose normal passes through the wheel centre, so the per-point
   stiffness is the radial stiffness and the contact normal is the paper's angle of attack. A
-  cylinder gives 1-3 points that change from step to step (measured; see testbed.sim.rigs), i.e.
-  a radial stiffness that jumps between k and 3k. The visual is a cylinder of the tyre width.
+  cylinder gives 1-2 points on flat ground and 1-4 on a step edge, changing from step to step
+  (measured: tests/test_physics_tyre.py::test_why_a_sphere_not_a_cylinder), i.e. a radial
+  stiffness that jumps between k and 4k, and its angled-impact compression is ~0.65 l_m against
+  the sphere's ~0.91. The visual is a cylinder of the tyre width.
 - ``lidar_link``: fixed to the chassis at ``lidar_height_m`` above the (undeformed) ground.
 """
 
@@ -66,8 +68,10 @@ def _box_inertia(m: float, lx: float, ly: float, lz: float) -> tuple[float, floa
     return (m * (ly**2 + lz**2) / 12, m * (lx**2 + lz**2) / 12, m * (lx**2 + ly**2) / 12)
 
 
-def wheel_link(robot: RobotConfig, name: str) -> ET.Element:
-    """The wheel link: disc inertia about +y, sphere collision with the soft tyre contact."""
+def wheel_link(robot: RobotConfig, name: str, collision: str = "sphere") -> ET.Element:
+    """The wheel link: disc inertia about +y, soft tyre contact, collision ``"sphere"`` (the
+    car's) or ``"cylinder"`` (only for the rig comparison in the tests; load it with
+    ``URDF_USE_IMPLICIT_CYLINDER``)."""
     link = ET.Element("link", name=name)
     m, r, w = robot.wheel_mass_kg, robot.wheel_radius_m, robot.wheel_width_m
     i_axle = 0.5 * m * r * r
@@ -79,9 +83,15 @@ def wheel_link(robot: RobotConfig, name: str) -> ET.Element:
     ET.SubElement(geom, "cylinder", radius=_f(r), length=_f(w))
     mat = ET.SubElement(visual, "material", name="tyre")
     ET.SubElement(mat, "color", rgba="0.1 0.1 0.1 1")
-    collision = ET.SubElement(link, "collision")
-    _origin(collision)
-    ET.SubElement(ET.SubElement(collision, "geometry"), "sphere", radius=_f(r))
+    col = ET.SubElement(link, "collision")
+    if collision == "sphere":
+        _origin(col)
+        ET.SubElement(ET.SubElement(col, "geometry"), "sphere", radius=_f(r))
+    elif collision == "cylinder":
+        _origin(col, rpy=(math.pi / 2, 0.0, 0.0))
+        ET.SubElement(ET.SubElement(col, "geometry"), "cylinder", radius=_f(r), length=_f(w))
+    else:
+        raise ValueError(f"unknown wheel collision {collision!r}")
     contact = ET.SubElement(link, "contact")
     ET.SubElement(contact, "lateral_friction", value=_f(robot.tyre_friction))
     ET.SubElement(contact, "rolling_friction", value="0")
@@ -167,7 +177,8 @@ def car_urdf(robot: RobotConfig) -> str:
     return _to_text(root)
 
 
-def rig_urdf(robot: RobotConfig, payload_kg: float, *, planar: bool) -> str:
+def rig_urdf(robot: RobotConfig, payload_kg: float, *, planar: bool,
+             wheel_collision: str = "sphere") -> str:
     """A test rig: one car wheel under a carriage of total moving mass ``payload_kg``.
 
     The carriage slides on a vertical prismatic joint (``planar=False``, the drop rig) or on an
@@ -190,7 +201,7 @@ def rig_urdf(robot: RobotConfig, payload_kg: float, *, planar: bool) -> str:
     _inertial(carriage, mc, mc * 0.01, mc * 0.01, mc * 0.01)
     _joint(root, "rig_z", "prismatic", parent, "carriage", axis=(0, 0, 1),
            limit={"lower": -100.0, "upper": 100.0, "effort": 0.0, "velocity": 100.0})
-    root.append(wheel_link(robot, "wheel"))
+    root.append(wheel_link(robot, "wheel", wheel_collision))
     _joint(root, "wheel_spin", "continuous", "carriage", "wheel", axis=(0, 1, 0))
     return _to_text(root)
 

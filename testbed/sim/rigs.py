@@ -62,7 +62,8 @@ class WheelRig:
 
     def __init__(self, robot: RobotConfig, physics: PhysicsConfig | None = None, *,
                  payload_kg: float, planar: bool, gravity: bool,
-                 step_height_m: float | None = None, step_x_m: float = 0.5) -> None:
+                 step_height_m: float | None = None, step_x_m: float = 0.5,
+                 wheel_collision: str = "sphere") -> None:
         import pybullet as p
         from pybullet_utils import bullet_client
 
@@ -82,9 +83,10 @@ class WheelRig:
         self.ids = {o.name: b for b, o in self.objects.items()}
         fd, name = tempfile.mkstemp(suffix=".urdf", prefix="testbed_rig_")
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(rig_urdf(robot, payload_kg, planar=planar))
+            fh.write(rig_urdf(robot, payload_kg, planar=planar, wheel_collision=wheel_collision))
+        flags = c.URDF_USE_INERTIA_FROM_FILE | c.URDF_USE_IMPLICIT_CYLINDER
         try:
-            self.body = c.loadURDF(name, useFixedBase=True, flags=c.URDF_USE_INERTIA_FROM_FILE)
+            self.body = c.loadURDF(name, useFixedBase=True, flags=flags)
         finally:
             Path(name).unlink(missing_ok=True)
         self.planar = planar
@@ -120,12 +122,13 @@ class StiffnessResult:
 
 
 def measure_static_stiffness(robot: RobotConfig, physics: PhysicsConfig | None = None, *,
-                             load_n: float | None = None) -> StiffnessResult:
+                             load_n: float | None = None, wheel_collision: str = "sphere"
+                             ) -> StiffnessResult:
     """Rest one wheel under ``load_n`` (default its share of the car, m g / 4) on flat ground for
     0.5 s and measure normal force / compression."""
     load = robot.static_wheel_load_n if load_n is None else load_n
-    with WheelRig(robot, physics, payload_kg=load / GRAVITY_MPS2, planar=False, gravity=True
-                  ) as rig:
+    with WheelRig(robot, physics, payload_kg=load / GRAVITY_MPS2, planar=False, gravity=True,
+                  wheel_collision=wheel_collision) as rig:
         k = robot.contact_stiffness_per_point_n_per_m
         rig.client.resetJointState(rig.body, 0, robot.wheel_radius_m - load / k)
         for _ in range(round(0.5 / rig.dt_s)):
@@ -216,7 +219,8 @@ class AngledResult:
 
 
 def angled_impact(robot: RobotConfig, physics: PhysicsConfig | None = None, *, speed_mps: float,
-                  height_m: float, mass_kg: float | None = None) -> AngledResult:
+                  height_m: float, mass_kg: float | None = None,
+                  wheel_collision: str = "sphere") -> AngledResult:
     """A wheel carrying mass m (default the robot's total) rolls at v into a step of height H.
 
     No gravity (the paper's spring model has none): the wheel glides at centre height R with its
@@ -226,7 +230,7 @@ def angled_impact(robot: RobotConfig, physics: PhysicsConfig | None = None, *, s
     m = robot.mass_kg if mass_kg is None else mass_kg
     R = robot.wheel_radius_m
     with WheelRig(robot, physics, payload_kg=m, planar=True, gravity=False,
-                  step_height_m=height_m, step_x_m=0.5) as rig:
+                  step_height_m=height_m, step_x_m=0.5, wheel_collision=wheel_collision) as rig:
         c = rig.client
         reach = math.sqrt(R * R - (R - min(height_m, R)) ** 2)
         c.resetJointState(rig.body, 0, 0.5 - reach - 0.002, speed_mps)
