@@ -136,6 +136,7 @@ class Car:
         self._wheel_name = dict(zip(self.wheel_links, WHEEL_NAMES, strict=True))
         self._steer = tuple(self._joint[n] for n in STEER_JOINT_NAMES)
         self._spin = tuple(self._joint[n] for n in WHEEL_JOINT_NAMES)
+        self._steer_list = list(self._steer)
         dyn = client.getDynamicsInfo(body_id, -1)
         self._com_local = np.asarray(dyn[3], dtype=float)  # base inertial frame in link frame
         self._k_point = robot.contact_stiffness_per_point_n_per_m
@@ -143,6 +144,10 @@ class Car:
         self._contact_fn = client.getContactPoints
         self._cached_points: tuple[float, tuple] = (-1.0, ())
         self._link_states_fn = client.getLinkStates
+        self._pose_fn = client.getBasePositionAndOrientation
+        self._vel_fn = client.getBaseVelocity
+        self._joint_states_fn = client.getJointStates
+        self._com_local_t = tuple(float(v) for v in self._com_local)
         self.speed_cmd_mps = 0.0
         self.steer_cmd_rad = 0.0
         # Free-rolling front wheels: disable the default joint motors.
@@ -188,22 +193,37 @@ class Car:
 
     # --- state ------------------------------------------------------------------------------
     def state(self) -> VehicleState:
-        """Ground-truth state (rear-axle centre, chassis attitude, signed speed, steer angle)."""
-        c = self.client
-        pos_com, orn = c.getBasePositionAndOrientation(self.body_id)
-        lin, ang = c.getBaseVelocity(self.body_id)
-        rot = np.asarray(c.getMatrixFromQuaternion(orn), dtype=float).reshape(3, 3)
-        offset = rot @ self._com_local
-        axle = np.asarray(pos_com) - offset
-        v_axle = np.asarray(lin) + np.cross(np.asarray(ang), -offset)
-        roll, pitch, yaw = c.getEulerFromQuaternion(orn)
-        heading = rot[:, 0]
-        left = c.getJointState(self.body_id, self._steer[0])[0]
-        right = c.getJointState(self.body_id, self._steer[1])[0]
+        """Ground-truth state (rear-axle centre, chassis attitude, signed speed, steer angle).
+
+        Pure-Python arithmetic on bound client calls: cheap enough (~6 us) to call every step.
+        """
+        body = self.body_id
+        (px, py, pz), orn = self._pose_fn(body)
+        (vx, vy, vz), (wx, wy, wz) = self._vel_fn(body)
+        qx, qy, qz, qw = orn
+        # Rotation matrix columns from the quaternion (x forward axis and the full matrix).
+        r00 = 1 - 2 * (qy * qy + qz * qz)
+        r01 = 2 * (qx * qy - qz * qw)
+        r02 = 2 * (qx * qz + qy * qw)
+        r10 = 2 * (qx * qy + qz * qw)
+        r11 = 1 - 2 * (qx * qx + qz * qz)
+        r12 = 2 * (qy * qz - qx * qw)
+        r20 = 2 * (qx * qz - qy * qw)
+        r21 = 2 * (qy * qz + qx * qw)
+        r22 = 1 - 2 * (qx * qx + qy * qy)
+        cx, cy, cz = self._com_local_t
+        ox = r00 * cx + r01 * cy + r02 * cz  # world offset rear axle -> centre of mass
+        oy = r10 * cx + r11 * cy + r12 * cz
+        oz = r20 * cx + r21 * cy + r22 * cz
+        # Velocity of the rear-axle centre: v_com + w x (axle - com) = v_com - w x offset.
+        ax = vx - (wy * oz - wz * oy)
+        ay = vy - (wz * ox - wx * oz)
+        az = vz - (wx * oy - wy * ox)
+        roll, pitch, yaw = _euler_xyz(qx, qy, qz, qw)
+        (left, *_), (right, *_) = self._joint_states_fn(body, self._steer_list)
         return VehicleState(
-            time_s=self._clock(), x_m=float(axle[0]), y_m=float(axle[1]), yaw_rad=float(yaw),
-            speed_mps=float(v_axle @ heading), steer_rad=_bicycle_angle(left, right),
-            z_m=float(axle[2]), roll_rad=float(roll), pitch_rad=float(pitch),
+            self._clock(), px - ox, py - oy, yaw, ax * r00 + ay * r10 + az * r20,
+            _bicycle_angle(left, right), pz - oz, roll, pitch,
         )
 
     def link_pose(self, link_name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -311,6 +331,15 @@ class Car:
 
 
 _NO_KINEMATICS = ((None,) * 8,) * 4
+
+
+def _euler_xyz(qx: float, qy: float, qz: float, qw: float) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad) of a quaternion, the convention of getEulerFromQuaternion."""
+    roll = math.atan2(2 * (qw * qx + qy * qz), 1 - 2 * (qx * qx + qy * qy))
+    sp = 2 * (qw * qy - qz * qx)
+    pitch = math.copysign(math.pi / 2, sp) if abs(sp) >= 1 else math.asin(sp)
+    yaw = math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+    return roll, pitch, yaw
 
 
 def _distance(cp: tuple) -> float:
