@@ -7,9 +7,10 @@ Default step 1/2000 s, chosen from the tyre calibration (``testbed check-robot``
   rig keeps 91.6 % of the energy at 1 kHz, 95.6 % at 2 kHz, 97.7 % at 4 kHz (peak compression
   95.8 / 97.9 / 98.9 % of v/omega). 2 kHz is the slowest rate that passes the issue's drop-rig
   tolerances (3 % compression, 5 % energy).
-- In a car the wheel's effective impact mass is a fraction of 50 kg (11-25 kg measured from the
-  full-car step impacts), so omega_eff * dt is 0.04-0.06 at 2 kHz: a further few % of numerical
-  loss that is reported, not hidden (``testbed bench physics``).
+- In a car the wheel's effective impact mass is a fraction of 50 kg: 9-22 kg for H = 3-15 cm,
+  inferred from the full-car step impacts as k_r (l_dyn / (v cos Psi))^2. So omega_eff * dt is
+  0.04-0.065 at 2 kHz: a further few % of numerical loss, reported, not hidden
+  (``testbed bench physics``).
 - 4 kHz would halve that loss but doubles the cost (the bench target is <= 0.1 s per simulated
   second on this 2-core machine).
 Control and sensor periods must be integer multiples of the step
