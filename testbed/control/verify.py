@@ -1,0 +1,101 @@
+"""Exact verification of a plan with the discrete path-risk model (:func:`testbed.risk.path_risk`).
+
+A plan passes when its exact ``E[r]`` is within the threshold and its footprint never touches an
+unknown, off-window or forbidden cell, except the cells under the footprint at the current pose
+(the robot already stands there; a roof lidar cannot see them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from testbed.mapping.snapshot import MapSnapshot
+from testbed.risk.path import Footprint, PathRisk, path_risk
+
+
+def sanitize(snapshot: MapSnapshot) -> tuple[MapSnapshot, int]:
+    """A copy in which non-finite ``lambda_`` / ``H`` cells are unknown (lambda = H = 0).
+
+    Returns the snapshot (the same object when everything is finite) and the count of bad cells.
+    """
+    lam = np.asarray(snapshot.lambda_, float)
+    hgt = np.asarray(snapshot.height_diff_m, float)
+    bad = ~(np.isfinite(lam) & np.isfinite(hgt))
+    count = int(bad.sum())
+    if count == 0:
+        return snapshot, 0
+    fixed = dataclasses.replace(
+        snapshot,
+        lambda_=np.where(bad, 0.0, lam),
+        height_diff_m=np.where(bad, 0.0, hgt),
+        known=np.asarray(snapshot.known, bool) & ~bad,
+    )
+    return fixed, count
+
+
+@dataclasses.dataclass(frozen=True)
+class Verdict:
+    """Outcome of :func:`verify_plan`: ``ok``, the reason when not, and the exact risk."""
+
+    ok: bool
+    reason: str
+    exact_risk_j: float
+    risk: PathRisk | None
+
+
+def _cell_keys(cells: np.ndarray, nx: int) -> np.ndarray:
+    return (cells[:, 0].astype(np.int64) + (1 << 20)) * (1 << 21) + cells[:, 1] + (1 << 20)
+
+
+def start_cells(snapshot: MapSnapshot, pose: np.ndarray, wheel: Any, fp: Footprint) -> np.ndarray:
+    """Keys of the cells under the footprint at ``pose`` (exempt from the unknown check)."""
+    pr = path_risk(snapshot, np.asarray(pose, float).reshape(1, 3), [0.0], wheel, fp)
+    return _cell_keys(pr.cells, snapshot.shape[1])
+
+
+def verify_plan(
+    snapshot: MapSnapshot,
+    poses: np.ndarray,
+    speeds: np.ndarray,
+    threshold_j: float,
+    wheel: Any,
+    footprint: Footprint,
+    forbidden: np.ndarray | None,
+    exempt_keys: np.ndarray,
+    *,
+    atol_j: float = 1e-9,
+) -> Verdict:
+    """Check a plan ``poses (N+1, 3)`` with per-segment ``speeds (N,)`` against the exact model."""
+    if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(speeds))):
+        return Verdict(False, "plan is not finite", float("nan"), None)
+    pr = path_risk(snapshot, poses, speeds, wheel, footprint)
+    cells = pr.cells
+    iy, ix = cells[:, 0], cells[:, 1]
+    inside = snapshot.inside(iy, ix)
+    ok_cell = np.zeros(cells.shape[0], bool)
+    ok_cell[inside] = snapshot.known[iy[inside], ix[inside]]
+    if forbidden is not None:
+        fb = np.zeros(cells.shape[0], bool)
+        fb[inside] = np.asarray(forbidden, bool)[iy[inside], ix[inside]]
+        ok_cell &= ~fb
+    bad = ~ok_cell & ~np.isin(_cell_keys(cells, snapshot.shape[1]), exempt_keys)
+    if bad.any():
+        first = cells[int(np.argmax(bad))]
+        what = "forbidden" if (forbidden is not None and inside[np.argmax(bad)] and
+                               forbidden[first[0], first[1]]) else "unknown"
+        return Verdict(
+            False, f"enters an {what} cell {tuple(int(c) for c in first)}", pr.expected_j, pr
+        )
+    if not np.isfinite(pr.expected_j):
+        return Verdict(False, "exact risk is not finite", pr.expected_j, pr)
+    if pr.expected_j > threshold_j + atol_j:
+        return Verdict(
+            False,
+            f"exact risk {pr.expected_j:.3f} J over the threshold {threshold_j:.3f} J",
+            pr.expected_j,
+            pr,
+        )
+    return Verdict(True, "", pr.expected_j, pr)
