@@ -49,13 +49,18 @@ class WheelModel:
 
         Accepts any object with ``mass_kg``, ``wheel_radius_m`` and ``tyre_stiffness_n_per_m``
         (the ``RobotConfig`` names) or ``stiffness_n_per_m``. Raises ``TypeError`` otherwise.
+        A ``risk_mass_kg`` attribute (``RobotConfig``: the selected risk model's mass, the
+        fitted effective mass when ``risk_model = "fitted"``) takes precedence over
+        ``mass_kg``.
         """
         if isinstance(robot, WheelModel):
             return robot
         stiffness = getattr(robot, "tyre_stiffness_n_per_m", None)
         if stiffness is None:
             stiffness = getattr(robot, "stiffness_n_per_m", None)
-        mass = getattr(robot, "mass_kg", None)
+        mass = getattr(robot, "risk_mass_kg", None)
+        if mass is None:
+            mass = getattr(robot, "mass_kg", None)
         radius = getattr(robot, "wheel_radius_m", None)
         if stiffness is None or mass is None or radius is None:
             raise TypeError(

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
+from typing import Literal
 
 from testbed.config import load_dataclass, param, validate_fields
 from testbed.errors import ConfigError
@@ -66,6 +67,15 @@ class RobotConfig:
     max_wheel_torque_nm: float = param(25.0, gt=0.0, doc="drive/brake torque per rear wheel")
     max_steer_torque_nm: float = param(50.0, gt=0.0, doc="steering actuator torque per knuckle")
     max_steer_rate_rad_per_s: float = param(2.0, gt=0.0, doc="steering joint speed limit")
+    # --- risk model (planner side; the simulation is unaffected) ----------------------------
+    risk_model: Literal["paper", "fitted"] = "paper"
+    risk_fitted_mass_kg: float = param(
+        50.0, gt=0.0, doc="effective mass of the fitted risk model (kg), see testbed validate"
+    )
+    risk_fitted_error: float = param(
+        0.0, ge=0.0, doc="stated error of the fitted model: 99 % of the validation impacts "
+        "measure at most (1 + error) x its prediction"
+    )
 
     # Set by load_robot(); not a TOML key. dataclasses.replace() resets it (the copy no longer
     # matches the file, so the simulation generates a fresh URDF for it).
@@ -95,6 +105,12 @@ class RobotConfig:
     def omega_rad_per_s(self) -> float:
         """The paper's natural frequency sqrt(k_r / m) with the total mass (rad/s)."""
         return math.sqrt(self.tyre_stiffness_n_per_m / self.mass_kg)
+
+    @property
+    def risk_mass_kg(self) -> float:
+        """Mass the planner's risk model puts on the tyre spring (kg): ``mass_kg`` for the
+        paper's model (the default), ``risk_fitted_mass_kg`` for ``risk_model = "fitted"``."""
+        return self.risk_fitted_mass_kg if self.risk_model == "fitted" else self.mass_kg
 
     @property
     def chassis_mass_kg(self) -> float:

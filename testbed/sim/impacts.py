@@ -24,6 +24,8 @@ What is reported (see :class:`Impact`):
   m the robot's total mass, with the true H of the obstacle and the wheel-centre speed v at
   first contact (horizontal; from the contacts' kinematics, else ``state.speed_mps``, else the
   last known).
+- ``contact_point_m``: world (x, y, z) of the deepest contact point at the first penetrating
+  step (on the obstacle's face), e.g. to look up the mapped H there; None if not recorded.
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ class Impact:
     paper_psi_rad: float = 0.0
     static_load_n: float = 0.0
     duration_s: float = 0.0
+    contact_point_m: tuple[float, float, float] | None = None
 
     @property
     def energy_ratio(self) -> float:
@@ -89,6 +92,7 @@ class _Open:
     peak_pen: float = 0.0
     peak_raw_energy: float = 0.0
     last_contact_s: float = 0.0
+    point: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -201,6 +205,7 @@ class ImpactDetector:
                             w.name, oc.name, time_s, speed,
                             self._true_height(oc.name, oc.point),
                             math.asin(max(-1.0, min(1.0, sin_psi))), load,
+                            point=(float(oc.point[0]), float(oc.point[1]), float(oc.point[2])),
                         )
                         # Slow wheels take longer to climb the edge: keep the window open
                         # until the centre has passed above it (R cos(psi) / v), max 2 s.
@@ -248,4 +253,5 @@ class ImpactDetector:
             static_compression_m=static, raw_peak_energy_j=ev.peak_raw_energy,
             paper_psi_rad=paper_psi_rad(h, r.wheel_radius_m) if math.isfinite(h) else math.nan,
             static_load_n=ev.static_load_n, duration_s=ev.last_contact_s - ev.time_s,
+            contact_point_m=ev.point,
         )

@@ -1,0 +1,280 @@
+"""Findings of a validation sweep: numbers (:func:`analyse`), PNG plots (:func:`write_plots`)
+and ``summary.md`` (:func:`write_summary`).
+
+Mapped-H accuracy is reported over *border impacts*: each wheel's first impact of a case (its
+first contact with the face; later impacts of a car bouncing off a step it cannot climb are
+``repeat``). :data:`MAPPED_H_TOLERANCE_M` is the tolerance the summary (and the CI test) uses.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from testbed.robot.config import RobotConfig
+from testbed.validation import fit
+from testbed.validation.closed_loop import RunCheck
+
+#: |mapped H - true H| tolerance for border impacts (m): two 1 cm noise sigmas plus the rise of a
+#: rubber bump's ramp within one 10 cm cell (1.5 cm at 9 cm).
+MAPPED_H_TOLERANCE_M = 0.03
+
+PLOTS = {
+    "predicted_vs_measured.png": "measured impact energy against the paper's prediction "
+                                 "(and the fitted model's), log-log, with y = x",
+    "ratio_vs_height.png": "measured / predicted against the true H",
+    "ratio_vs_speed.png": "measured / predicted against the contact speed",
+    "mapped_vs_true_height.png": "the mapper's H at the impact point against the true H",
+}
+
+
+def derived_columns(rows: list[Mapping[str, Any]], robot: RobotConfig) -> list[dict[str, Any]]:
+    """Per row: ratio (measured / paper), fitted_j and fitted_from_map_j (the robot file's
+    fitted effective mass), impact_order (first / second / repeat)."""
+    R = robot.wheel_radius_m
+    meas = fit.column(rows, "measured_j")
+    pred = fit.column(rows, "predicted_j")
+    v = fit.column(rows, "speed_mps")
+    fitted = fit.fitted_energy_j(v, fit.column(rows, "height_m"), robot.risk_fitted_mass_kg, R)
+    mh = fit.column(rows, "mapped_height_m")
+    fitted_map = np.where(np.isfinite(mh),
+                          fit.fitted_energy_j(v, np.nan_to_num(mh), robot.risk_fitted_mass_kg, R),
+                          np.nan)
+    order = fit.wheel_order(list(rows)) if rows else []
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(pred > 0, meas / pred, np.nan)
+    return [{"ratio": float(ratio[i]), "fitted_j": float(fitted[i]),
+             "fitted_from_map_j": float(fitted_map[i]), "impact_order": order[i]}
+            for i in range(len(rows))]
+
+
+def analyse(rows: list[Mapping[str, Any]], cases: Mapping[str, Mapping[str, str]],
+            robot: RobotConfig, checks: list[RunCheck] | None = None) -> dict[str, Any]:
+    """All the numbers of the summary as one JSON-able dict (see :func:`write_summary`)."""
+    R = robot.wheel_radius_m
+    rows = list(rows)
+    derived = derived_columns(rows, robot)
+    meas = fit.column(rows, "measured_j")
+    pred = fit.column(rows, "predicted_j")
+    pred_map = fit.column(rows, "predicted_from_map_j")
+    fitted = np.array([d["fitted_j"] for d in derived], float)
+    h = fit.column(rows, "height_m")
+    mh = fit.column(rows, "mapped_height_m")
+    order = np.array([d["impact_order"] for d in derived])
+    out: dict[str, Any] = {"impacts": len(rows), "cases": len(cases)}
+    outcomes: dict[str, int] = {}
+    for c in cases.values():
+        outcomes[c["outcome"]] = outcomes.get(c["outcome"], 0) + 1
+    out["outcomes"] = outcomes
+    out["paper"] = fit.ratio_stats(meas, pred).as_dict()
+    out["paper_error"] = fit.stated_error(meas, pred)
+    out["paper_from_map"] = fit.ratio_stats(meas, pred_map).as_dict()
+    out["stored_fit"] = {"mass_kg": robot.risk_fitted_mass_kg, "error": robot.risk_fitted_error,
+                         "selected_model": robot.risk_model}
+    out["fitted_stored"] = fit.ratio_stats(meas, fitted).as_dict()
+    groups: dict[str, dict[str, Any]] = {}
+    for col in ("axle", "obstacle", "angle_deg"):
+        vals = np.array([str(r.get(col, "")) for r in rows])
+        groups[col] = {k: fit.ratio_stats(meas[vals == k], pred[vals == k]).as_dict()
+                       for k in sorted(set(vals), key=lambda s: (len(s), s))}
+    groups["impact_order"] = {k: fit.ratio_stats(meas[order == k], pred[order == k]).as_dict()
+                              for k in ("first", "second", "repeat") if (order == k).any()}
+    out["by"] = groups
+    try:
+        fresh = fit.fit_effective_mass(rows, R)
+        out["fresh_fit"] = fresh.as_dict()
+        stored = robot.risk_fitted_mass_kg
+        out["fit_drift"] = {"mass_rel": (fresh.mass_kg - stored) / stored,
+                            "error_abs": fresh.error - robot.risk_fitted_error}
+        out["fitted_fresh"] = fit.ratio_stats(
+            meas, fit.fitted_energy_j(fit.column(rows, "speed_mps"), h, fresh.mass_kg, R)
+        ).as_dict()
+    except ValueError:
+        out["fresh_fit"] = None
+    cos2 = {}
+    for axle in ("front", "rear"):
+        f = fit.fit_cos2_mass(rows, R, axle)
+        if f is not None:
+            cos2[axle] = {"a_kg": f.a_kg, "b_kg": f.b_kg, "n": f.n,
+                          "rms_relative_error": f.rms_relative_error}
+    out["cos2_fit"] = cos2
+    border = order != "repeat"
+    ok = border & np.isfinite(mh)
+    err = mh[ok] - h[ok]
+    out["mapped_height"] = {
+        "border_impacts": int(border.sum()), "with_map": int(ok.sum()),
+        "unknown": int((border & ~np.isfinite(mh)).sum()),
+        "median_error_m": float(np.median(err)) if err.size else math.nan,
+        "p95_abs_error_m": float(np.percentile(np.abs(err), 95)) if err.size else math.nan,
+        "max_abs_error_m": float(np.max(np.abs(err))) if err.size else math.nan,
+        "tolerance_m": MAPPED_H_TOLERANCE_M,
+        "share_within_tolerance": float(np.mean(np.abs(err) <= MAPPED_H_TOLERANCE_M))
+        if err.size else math.nan,
+    }
+    if checks is not None:
+        error = robot.risk_fitted_error if robot.risk_model == "fitted" else out["paper_error"]
+        out["closed_loop"] = {
+            "selected_model": robot.risk_model, "error": error,
+            "runs": [c.__dict__ for c in checks],
+            "violations": [c.key for c in checks if c.exceeds],
+        }
+    return out
+
+
+def write_plots(rows: list[Mapping[str, Any]], robot: RobotConfig, out_dir: Path) -> list[Path]:
+    """The four PNGs of :data:`PLOTS` in ``out_dir``; returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(rows)
+    derived = derived_columns(rows, robot)
+    meas = fit.column(rows, "measured_j")
+    pred = fit.column(rows, "predicted_j")
+    fitted = np.array([d["fitted_j"] for d in derived], float)
+    ratio = np.array([d["ratio"] for d in derived], float)
+    h = fit.column(rows, "height_m")
+    v = fit.column(rows, "speed_mps")
+    mh = fit.column(rows, "mapped_height_m")
+    obstacle = np.array([str(r["obstacle"]) for r in rows])
+    axle = np.array([str(r["axle"]) for r in rows])
+    colours = {"bump_rubber": "tab:orange", "bump_block": "tab:green", "curb_step": "tab:blue"}
+    paths = []
+
+    def _save(fig: Any, name: str) -> None:
+        p = out_dir / name
+        fig.tight_layout()
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+
+    fig, ax = plt.subplots(figsize=(6, 5.5))
+    pos = (pred > 0) & (meas > 0)
+    for ob, col in colours.items():
+        s = pos & (obstacle == ob)
+        ax.scatter(pred[s], meas[s], s=14, c=col, label=f"paper model, {ob}", alpha=0.8)
+    sf = (fitted > 0) & (meas > 0)
+    if robot.risk_fitted_mass_kg != robot.mass_kg and sf.any():
+        ax.scatter(fitted[sf], meas[sf], s=10, marker="x", c="0.4", alpha=0.6,
+                   label=f"fitted model (m = {robot.risk_fitted_mass_kg:.1f} kg)")
+    lo = max(1e-3, float(np.nanmin(meas[pos]))) if pos.any() else 1e-2
+    hi = float(np.nanmax(np.r_[pred[pos], meas[pos], 1.0]))
+    ax.plot([lo, hi], [lo, hi], "k-", lw=1, label="y = x")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("predicted energy (J)")
+    ax.set_ylabel("measured dynamic impact energy (J)")
+    ax.set_title(f"{len(rows)} wheel impacts")
+    ax.legend(fontsize=7)
+    _save(fig, "predicted_vs_measured.png")
+
+    for name, x, xlabel in (("ratio_vs_height.png", h, "true H at the impact (m)"),
+                            ("ratio_vs_speed.png", v, "speed at first contact (m/s)")):
+        fig, ax = plt.subplots(figsize=(6.5, 4.2))
+        for ax_name, marker in (("front", "o"), ("rear", "^")):
+            for ob, col in colours.items():
+                s = (axle == ax_name) & (obstacle == ob) & np.isfinite(ratio)
+                if s.any():
+                    ax.scatter(x[s], ratio[s], s=14, c=col, marker=marker,
+                               label=f"{ax_name}, {ob}", alpha=0.8)
+        ax.axhline(1.0, color="k", lw=1)
+        if name == "ratio_vs_height.png":
+            ax.axvline(robot.wheel_radius_m, color="0.5", ls="--", lw=1, label="R")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("measured / predicted (paper)")
+        ax.legend(fontsize=7, ncol=2)
+        _save(fig, name)
+
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    ok = np.isfinite(mh)
+    for ob, col in colours.items():
+        s = ok & (obstacle == ob)
+        ax.scatter(h[s], mh[s], s=14, c=col, label=ob, alpha=0.8)
+    top = float(np.nanmax(np.r_[h, mh[ok], 0.05]))
+    xs = np.array([0.0, top])
+    ax.plot(xs, xs, "k-", lw=1, label="y = x")
+    tol = MAPPED_H_TOLERANCE_M
+    ax.fill_between(xs, xs - tol, xs + tol, color="0.85", label=f"+-{tol * 100:.0f} cm")
+    ax.set_xlabel("true H (m)")
+    ax.set_ylabel("mapped H at the impact point (m)")
+    ax.legend(fontsize=7)
+    _save(fig, "mapped_vs_true_height.png")
+    return paths
+
+
+def _stats_line(name: str, s: Mapping[str, float]) -> str:
+    if not s or not s.get("n"):
+        return f"| {name} | 0 | | | | | |"
+    return (f"| {name} | {s['n']} | {s['median']:.3f} | {s['p5']:.3f} | {s['p95']:.3f} | "
+            f"{s['max']:.3f} | {100 * s['conservative_share']:.1f} % |")
+
+
+def write_summary(findings: Mapping[str, Any], out_path: Path, *, title: str) -> None:
+    """``summary.md``: the findings of :func:`analyse` as Markdown tables."""
+    f = findings
+    head = "| impacts | N | median | p5 | p95 | max | conservative |\n|---|---|---|---|---|---|---|"
+    lines = [f"# {title}", "",
+             f"{f['impacts']} wheel impacts from {f['cases']} open-loop cases "
+             f"(outcomes: {', '.join(f'{k} {v}' for k, v in sorted(f['outcomes'].items()))}).",
+             "", "## measured / predicted (the paper's model, whole 50 kg on one tyre)", "",
+             head, _stats_line("all, true H", f["paper"]),
+             _stats_line("all, mapped H", f["paper_from_map"])]
+    for group, stats in f["by"].items():
+        for k, s in stats.items():
+            lines.append(_stats_line(f"{group} = {k}", s))
+    lines += ["", f"Stated error of the paper's model (99th percentile of measured / predicted, "
+              f"minus 1, floored at 0): {f['paper_error']:.3f}.", ""]
+    ff = f.get("fresh_fit")
+    st = f["stored_fit"]
+    lines += ["## fitted model (effective mass on the tyre spring)", ""]
+    if ff:
+        lines += [
+            f"- fresh fit: m_fit = {ff['mass_kg']:.2f} kg (the {ff['quantile']:.0%} quantile of "
+            f"the per-impact effective masses, median {ff['median_mass_kg']:.2f} kg; N = "
+            f"{ff['n']}), conservative for {100 * ff['conservative_share']:.1f} % of the "
+            f"impacts, stated error {ff['error']:.3f}.",
+            "- per axle: " + ", ".join(
+                f"{a} median {ff['per_axle_median_kg'][a]:.2f} kg / "
+                f"{ff['quantile']:.0%} {ff['per_axle_quantile_kg'][a]:.2f} kg"
+                for a in ff["per_axle_median_kg"]),
+            f"- stored in the robot file: m_fit = {st['mass_kg']:.2f} kg, error "
+            f"{st['error']:.3f} (selected model: {st['selected_model']}); the fresh fit is "
+            f"{100 * f['fit_drift']['mass_rel']:+.1f} % in mass and "
+            f"{f['fit_drift']['error_abs']:+.3f} in error from it.",
+        ]
+    lines += ["", head, _stats_line("stored fitted model", f["fitted_stored"])]
+    if f.get("fitted_fresh"):
+        lines.append(_stats_line("fresh fitted model", f["fitted_fresh"]))
+    if f["cos2_fit"]:
+        lines += ["", "Descriptive per-axle fit m_eff = a + b cos^2(Psi):"]
+        for a, c in f["cos2_fit"].items():
+            lines.append(f"- {a}: a = {c['a_kg']:.2f} kg, b = {c['b_kg']:.2f} kg (N = {c['n']}, "
+                         f"RMS relative error {c['rms_relative_error']:.2f})")
+    m = f["mapped_height"]
+    lines += ["", "## mapped H at the impact point (border impacts)", "",
+              f"{m['with_map']} of {m['border_impacts']} border impacts had a mapped H "
+              f"({m['unknown']} unknown); mapped - true: median {1000 * m['median_error_m']:.1f}"
+              f" mm, 95th percentile of |error| {1000 * m['p95_abs_error_m']:.1f} mm, max "
+              f"{1000 * m['max_abs_error_m']:.1f} mm; {100 * m['share_within_tolerance']:.1f} % "
+              f"within {1000 * m['tolerance_m']:.0f} mm."]
+    cl = f.get("closed_loop")
+    if cl is not None:
+        lines += ["", "## closed-loop safety", "",
+                  f"Selected model: {cl['selected_model']} (stated error {cl['error']:.3f}). "
+                  "measured = largest dynamic impact energy of the run; raw = largest energy "
+                  "ever stored in a tyre (static load included).", "",
+                  "| run | outcome | threshold (J) | measured (J) | raw (J) | impacts | "
+                  "exceeds |", "|---|---|---|---|---|---|---|"]
+        for r in cl["runs"]:
+            lines.append(f"| {r['key']} | {r['outcome']} | {r['threshold_j']:g} | "
+                         f"{r['measured_j']:.3f} | {r['max_wheel_energy_j']:.3f} | "
+                         f"{r['impacts']} | {'YES' if r['exceeds'] else 'no'} |")
+        lines += ["", "Runs exceeding threshold x (1 + error): "
+                  + (", ".join(cl["violations"]) if cl["violations"] else "none") + "."]
+    lines += ["", "## plots", ""] + [f"- `{k}`: {v}" for k, v in PLOTS.items()]
+    out_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
