@@ -76,6 +76,7 @@ class NMPCConfig:
     zero_threshold_j: float = param(1e-6, ge=0.0, doc="thr <= this: lambda > 0 cells blocked")
     solver_floor_j: float = param(1e-3, gt=0.0, doc="smallest threshold given to the solver")
     multi_start: Literal["never", "auto", "always"] = "auto"
+    avoid_offset_m: float = param(1.8, gt=0.0, doc="lateral offset of the left/right guesses")
     multi_start_period: int = param(
         5, ge=1, doc="auto: also try the other guesses every this many steps near hazards"
     )
@@ -131,8 +132,11 @@ def simulate(state: np.ndarray, controls: np.ndarray, dt: float, wheelbase: floa
     out[0] = state
     for k, (v, d) in enumerate(controls):
         x, y, th = out[k]
-        out[k + 1] = (x + dt * v * math.cos(th), y + dt * v * math.sin(th),
-                      th + dt * v * math.tan(d) / wheelbase)
+        out[k + 1] = (
+            x + dt * v * math.cos(th),
+            y + dt * v * math.sin(th),
+            th + dt * v * math.tan(d) / wheelbase,
+        )
     return out
 
 
@@ -181,6 +185,7 @@ class RiskNMPC:
         self._last_w: np.ndarray | None = None
         self._last_lam: np.ndarray | None = None
         self._steps = 0
+        self.last_problem: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # -- construction -----------------------------------------------------------------------
     def _spec(self, res: float) -> OcpSpec:
@@ -252,22 +257,48 @@ class RiskNMPC:
         controls[:, 1] = np.clip(controls[:, 1], -self.steer_max, self.steer_max)
         return poses, controls, float(w[N * st + 4])
 
-    def _guesses(self, state: np.ndarray, want_all: bool) -> list[tuple[str, np.ndarray]]:
+    def _pursuit(
+        self, st: np.ndarray, ref: np.ndarray, offset_m: float, speed: float
+    ) -> np.ndarray:
+        """Controls of a pure-pursuit rollout along the reference states shifted sideways by
+        ``offset_m`` (left positive): the shape of "go around on the left/right"."""
+        c = self.config
+        N = c.horizon_steps
+        nrm = np.stack((-np.sin(ref[:, 2]), np.cos(ref[:, 2])), axis=1)
+        path = ref[:, :2] + offset_m * nrm
+        # extend the path straight ahead so the look-ahead point always exists
+        ext = path[-1] + np.outer(np.arange(1, 30) * 0.3, [np.cos(ref[-1, 2]), np.sin(ref[-1, 2])])
+        path = np.vstack((path, ext))
+        look = max(2.0, 1.5 * speed)
+        u = np.zeros((N, 2))
+        x = st.copy()
+        for k in range(N):
+            d = np.hypot(path[:, 0] - x[0], path[:, 1] - x[1])
+            i = int(np.argmin(d))
+            j = i + int(np.argmax(d[i:] >= look)) if np.any(d[i:] >= look) else len(path) - 1
+            alpha = math.atan2(path[j, 1] - x[1], path[j, 0] - x[0]) - x[2]
+            alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
+            delta = math.atan2(2.0 * self.wheelbase * math.sin(alpha), max(d[j], 1e-6))
+            u[k] = (speed, float(np.clip(delta, -self.steer_max, self.steer_max)))
+            x = simulate(x, u[k : k + 1], c.dt_s, self.wheelbase)[1]
+        return u
+
+    def _guesses(
+        self, st: np.ndarray, ref: np.ndarray, want_all: bool
+    ) -> list[tuple[str, np.ndarray]]:
         N = self.config.horizon_steps
         out: list[tuple[str, np.ndarray]] = []
         if self._last is not None:
             shifted = np.vstack((self._last.controls[1:], self._last.controls[-1:]))
             out.append(("warm", shifted))
         else:
-            out.append(("straight", np.tile([self.v_max, 0.0], (N, 1))))
+            out.append(("straight", self._pursuit(st, ref, 0.0, self.v_max)))
         if want_all:
-            out.append(("slow", np.tile([0.3 * self.v_max, 0.0], (N, 1))))
-            third = max(1, N // 3)
-            for name, sgn in (("left", 1.0), ("right", -1.0)):
-                u = np.tile([0.7 * self.v_max, 0.0], (N, 1))
-                u[:third, 1] = sgn * self.steer_max
-                u[third : 2 * third, 1] = -sgn * self.steer_max
-                out.append((name, u))
+            side = self.config.avoid_offset_m
+            out.append(("slow", self._pursuit(st, ref, 0.0, 0.3 * self.v_max)))
+            out.append(("left", self._pursuit(st, ref, side, 0.7 * self.v_max)))
+            out.append(("right", self._pursuit(st, ref, -side, 0.7 * self.v_max)))
+        del N
         return out
 
     # -- the control step -------------------------------------------------------------------
@@ -331,8 +362,12 @@ class RiskNMPC:
             return out
 
         ref, _ = reference_states(
-            np.asarray(reference_xy, float), tuple(st), c.horizon_steps, self.v_max * c.dt_s,
-            known_fn, 0.5 * snap.resolution_m,
+            np.asarray(reference_xy, float),
+            tuple(st),
+            c.horizon_steps,
+            self.v_max * c.dt_s,
+            known_fn,
+            0.5 * snap.resolution_m,
         )
         # the cells under the footprint now: exact sigma_0 and E(v_0) = q0 v_0^2
         pr0 = path_risk(snap, st.reshape(1, 3), [1.0], self.wheel, self.footprint)
@@ -357,8 +392,15 @@ class RiskNMPC:
                 controls = self._safe_speeds(st, controls, crop, thr_s)
                 poses0 = simulate(st, controls, c.dt_s, self.wheelbase)
                 w0 = self._pack(poses0, controls, sigma0, origin)
+            if not cands:  # the problem as posed this step (the bench replays it)
+                self.last_problem = (w0.copy(), p_small.copy(), coeffs.copy())
             out = ocp.solve(
-                w0, p_small, coeffs, lam0, trust_m=c.trust_m, max_outer=c.max_outer,
+                w0,
+                p_small,
+                coeffs,
+                lam0,
+                trust_m=c.trust_m,
+                max_outer=c.max_outer,
                 deadline_s=deadline,
             )
             solver_ms += out.wall_ms
@@ -366,15 +408,17 @@ class RiskNMPC:
             poses, u, e_s = self._unpack(out.w, origin)
             # execute the model's own rollout of the controls: exactly what the verifier sees
             poses = simulate(st, u, c.dt_s, self.wheelbase)
-            cand = _Candidate(name, poses, u, out.cost, e_s, out.status, False, "", float("nan"),
-                              out.w, out.lam_g)
+            cand = _Candidate(
+                name, poses, u, out.cost, e_s, out.status, False, "", float("nan"), out.w, out.lam_g
+            )
             if not out.success:
                 cand.reason = f"solve failed ({out.status})"
             elif time.perf_counter() > deadline:
                 cand.reason = f"solve over the time budget ({c.time_budget_ms:g} ms)"
             else:
-                v = verify_plan(snap, poses, u[:, 0], thr, self.wheel, self.footprint,
-                                forbidden, exempt)
+                v = verify_plan(
+                    snap, poses, u[:, 0], thr, self.wheel, self.footprint, forbidden, exempt
+                )
                 cand.exact_j = v.exact_risk_j
                 cand.ok = v.ok
                 cand.reason = v.reason
@@ -382,7 +426,7 @@ class RiskNMPC:
             return cand
 
         # warm attempt first
-        guesses = self._guesses(st, c.multi_start == "always")
+        guesses = self._guesses(st, ref, c.multi_start == "always")
         first_name, first_u = guesses[0]
         first = attempt(first_name, first_u, None, None)
         more = c.multi_start == "always"
@@ -391,13 +435,14 @@ class RiskNMPC:
             periodic = self._steps % c.multi_start_period == 1 or c.multi_start_period == 1
             more = (not first.ok) or (periodic and self._constraints_active(first, thr_s, crop))
         if more:
-            for name, u in self._guesses(st, True)[1:]:
+            for name, u in self._guesses(st, ref, True)[1:]:
                 if time.perf_counter() > deadline:
                     break
                 attempt(name, u, None, None)
         good = [x for x in cands if x.ok]
         lines = tuple(
-            f"{x.name}: {x.status}; " + ("ok" if x.ok else x.reason)
+            f"{x.name}: {x.status}; "
+            + ("ok" if x.ok else x.reason)
             + (f"; E={x.exact_j:.3f} J" if math.isfinite(x.exact_j) else "")
             for x in cands
         )
@@ -424,8 +469,21 @@ class RiskNMPC:
                 reference_xy_yaw=ref,
             )
         why = "; ".join(f"{x.name}: {x.reason}" for x in cands)
-        return self._fallback(st, snap, thr, forbidden, exempt, cands, why, notes, t_start,
-                              solver_ms, iters, ref, lines)
+        return self._fallback(
+            st,
+            snap,
+            thr,
+            forbidden,
+            exempt,
+            cands,
+            why,
+            notes,
+            t_start,
+            solver_ms,
+            iters,
+            ref,
+            lines,
+        )
 
     def _dilate_cells(self, res: float) -> int:
         r = self.config.height_dilate_m
@@ -476,8 +534,12 @@ class RiskNMPC:
     def _blocked_now(self, crop: FieldCrop, st: np.ndarray) -> float:
         """Summed blocked field at the stage-0 sample points with v = 0 (relaxes stage 0)."""
         N = self.config.horizon_steps
-        w = self._pack(simulate(st, np.zeros((N, 2)), self.config.dt_s, self.wheelbase),
-                       np.zeros((N, 2)), 1.0, crop.origin_xy)
+        w = self._pack(
+            simulate(st, np.zeros((N, 2)), self.config.dt_s, self.wheelbase),
+            np.zeros((N, 2)),
+            1.0,
+            crop.origin_xy,
+        )
         px, py = self._ocp.points_fn(w)  # type: ignore[union-attr]
         per_stage = self._ocp.n_pts // N  # type: ignore[union-attr]
         px = np.asarray(px, float).reshape(-1)[:per_stage]
@@ -492,18 +554,33 @@ class RiskNMPC:
         # hazards or blocked cells near the planned footprint
         xy = cand.poses[:, :2] - np.asarray(crop.origin_xy)
         vals = evaluate_numpy(crop.coeffs, xy[:, 0], xy[:, 1], crop.resolution_m)
-        reach_hazard = np.any(vals[0] > 0.0) or np.any(vals[2] > 0.0)
-        return bool(reach_hazard or not cand.ok)
+        # blocked cells (curbs, closed lanes) are always near on a road: only hazards count
+        return bool(np.any(vals[0] > 0.0) or not cand.ok)
 
-    def _fallback(self, st, snap, thr, forbidden, exempt, cands, why, notes, t_start,
-                  solver_ms, iters, ref, lines) -> ControlResult:
+    def _fallback(
+        self,
+        st,
+        snap,
+        thr,
+        forbidden,
+        exempt,
+        cands,
+        why,
+        notes,
+        t_start,
+        solver_ms,
+        iters,
+        ref,
+        lines,
+    ) -> ControlResult:
         c = self.config
         N = c.horizon_steps
 
         def check(u: np.ndarray) -> tuple[bool, np.ndarray, float]:
             poses = simulate(st, u, c.dt_s, self.wheelbase)
-            v = verify_plan(snap, poses, u[:, 0], thr, self.wheel, self.footprint, forbidden,
-                            exempt)
+            v = verify_plan(
+                snap, poses, u[:, 0], thr, self.wheel, self.footprint, forbidden, exempt
+            )
             return v.ok, poses, v.exact_risk_j
 
         chosen: tuple[str, np.ndarray, np.ndarray, float] | None = None
@@ -532,8 +609,10 @@ class RiskNMPC:
                     else:
                         hi = mid - 1
                 if best_u is not None and lo > 0:
-                    chosen = (f"braking to a stop before the first hazard ({name}, "
-                              f"{lo} steps)", *best_u)
+                    chosen = (
+                        f"braking to a stop before the first hazard ({name}, {lo} steps)",
+                        *best_u,
+                    )
                     break
         if chosen is None:
             u = np.zeros((N, 2))

@@ -28,7 +28,8 @@ may slow down where the smooth field first rises and speed up again inside the e
 which the exact model then rejects; where ``psi ~ 1`` it is ``r <= thr``, and ``r <= thr`` on
 every hazardous strip implies ``E[r] <= thr`` for the exact first-visit model). Being a function
 of position times ``v^2``, it stays well conditioned at low speed; per stage
-``sum blocked(p) <= b`` over both footprint rows (unknown and forbidden cells); bounds ``0 <= v <= v_max``, ``|delta| <= delta_max``; positions inside the
+``sum blocked(p) <= b`` over both footprint rows (unknown and forbidden cells); bounds
+``0 <= v <= v_max``, ``|delta| <= delta_max``; positions inside the
 crop. The risk is not in the cost (Z1 + Z2 + Z3 of the paper, plus optional rate terms).
 
 Two builders share the same expressions:
@@ -185,9 +186,7 @@ def _trace(
             local.append(psi * r - thr)
         if k == 0:
             E = E + q0 * v * v  # cells under the footprint at the current pose
-        x_next = ca.vertcat(
-            xk[0] + ds * ca.cos(th), xk[1] + ds * ca.sin(th), th + dth, sigma, E
-        )
+        x_next = ca.vertcat(xk[0] + ds * ca.cos(th), xk[1] + ds * ca.sin(th), th + dth, sigma, E)
         carry = x_next[3:5]
         g.append(X(k + 1) - x_next)
         g.append(ca.vertcat(*local))

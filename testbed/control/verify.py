@@ -84,8 +84,11 @@ def verify_plan(
     bad = ~ok_cell & ~np.isin(_cell_keys(cells, snapshot.shape[1]), exempt_keys)
     if bad.any():
         first = cells[int(np.argmax(bad))]
-        what = "forbidden" if (forbidden is not None and inside[np.argmax(bad)] and
-                               forbidden[first[0], first[1]]) else "unknown"
+        what = (
+            "forbidden"
+            if (forbidden is not None and inside[np.argmax(bad)] and forbidden[first[0], first[1]])
+            else "unknown"
+        )
         return Verdict(
             False, f"enters an {what} cell {tuple(int(c) for c in first)}", pr.expected_j, pr
         )

@@ -1,0 +1,182 @@
+"""``testbed bench nmpc``: NMPC solve times over a closed-loop replay of the 3 J speed bump.
+
+The car follows its own kinematic model (no physics). When the scenario file, the analytic
+terrain and the Lambda-Field mapper are available, the map is built each step by feeding the
+mapper points sampled from the true terrain in a lidar-like ring around the car (3.7 m to 10 m,
+every ``--point-spacing`` metres; the blind disc is seeded flat at the start), and the closed
+lane / off-road mask comes from the world. Otherwise a synthetic bump map is used. The JSON
+says which (``map_source``).
+
+``solve_ms`` is the whole control step (all solves, verification, fallbacks);
+``baseline_solve_ms`` is the plain Opti + IPOPT formulation of the same NMPC on a subset of the
+same problems (the first attempt of every ``--baseline-every``-th step, warm-started with its
+own previous solution).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from testbed.control import NMPCConfig, RiskNMPC, simulate
+
+NAME = "nmpc"
+HELP = "NMPC solve times (p50/p99/max) vs a plain Opti + IPOPT baseline, 3 J speed bump replay"
+
+_WORLD = Path(__file__).resolve().parents[2] / "worlds" / "speed_bump.toml"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--steps", type=int, default=150, help="control steps to replay")
+    parser.add_argument("--threshold", type=float, default=3.0, help="risk threshold [J]")
+    parser.add_argument("--solver", choices=("ipopt", "fatrop"), default="ipopt")
+    parser.add_argument("--baseline-every", type=int, default=5, help="replay every n-th step")
+    parser.add_argument("--baseline-max", type=int, default=12, help="at most this many")
+    parser.add_argument("--synthetic", action="store_true", help="force the synthetic map")
+    parser.add_argument("--point-spacing", type=float, default=0.04, help="terrain sampling [m]")
+
+
+def _stats(ms: list[float]) -> dict[str, float]:
+    a = np.asarray(ms, float)
+    if a.size == 0:
+        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan"), "n": 0}
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+        "mean": float(a.mean()),
+        "n": int(a.size),
+    }
+
+
+class _SyntheticBump:
+    """A 9 cm bump across the lane as the mapper would see it: hazardous 2-cell borders
+    (H = 6 cm, lambda of h = s = 1) at both edges, known everywhere."""
+
+    def __init__(self) -> None:
+        from testbed.mapping.snapshot import MapSnapshot
+
+        ny, nx = 120, 500  # x in [-5, 45), y in [-6, 6)
+        lam = np.zeros((ny, nx))
+        hgt = np.zeros((ny, nx))
+        for x0 in (10.13, 10.77):
+            i = round((x0 + 5.0) / 0.1)
+            lam[15:45, i : i + 2] = 1e4 * np.log(2.0) * 0.06 / 0.25
+            hgt[15:45, i : i + 2] = 0.06
+        self.snapshot = MapSnapshot.synthetic(lam, hgt, resolution_m=0.1, origin_xy=(-5.0, -6.0))
+        self.forbidden = np.zeros((ny, nx), bool)
+        self.forbidden[:15, :] = True  # off the road below y = -4.5 m
+        self.start = np.array([0.0, -1.5, 0.0])
+        self.reference = np.array([[0.0, -1.5], [36.0, -1.5]])
+
+    def update(self, state: np.ndarray) -> tuple[Any, np.ndarray]:
+        return self.snapshot, self.forbidden
+
+
+class _MappedWorld:
+    """The speed-bump scenario mapped by the Lambda-Field mapper from true-terrain samples."""
+
+    def __init__(self, spacing_m: float) -> None:
+        from testbed.mapping.config import MapperConfig
+        from testbed.mapping.mapper import LambdaFieldMapper
+        from testbed.world import load_scenario
+        from testbed.world.geometry import terrain_height_m
+
+        sc = load_scenario(_WORLD)
+        self.world = sc.world
+        self._terrain = terrain_height_m
+        self.start = np.array([sc.start.x_m, sc.start.y_m, sc.start.yaw_rad])
+        self.reference = np.asarray(sc.reference_path_xy, float)
+        self.mapper = LambdaFieldMapper(MapperConfig(), (self.start[0], self.start[1]))
+        self.mapper.seed_flat_ground((self.start[0], self.start[1]), 3.7)
+        r = np.arange(-10.0, 10.0 + 1e-9, spacing_m)
+        gx, gy = np.meshgrid(r, r)
+        d = np.hypot(gx, gy)
+        ring = (d >= 3.7) & (d <= 10.0)
+        self._dx, self._dy = gx[ring], gy[ring]
+
+    def update(self, state: np.ndarray) -> tuple[Any, np.ndarray]:
+        x = state[0] + self._dx
+        y = state[1] + self._dy
+        z = self._terrain(self.world, x, y)
+        ok = np.isfinite(z)
+        pts = np.stack((x[ok], y[ok], z[ok]), axis=1)
+        origin = np.array([state[0], state[1], 1.0])
+        self.mapper.update(pts, origin, robot_xy=(state[0], state[1]))
+        snap = self.mapper.snapshot()
+        cx, cy = snap.cell_centers()
+        return snap, np.asarray(self.world.forbidden_mask(cx, cy), bool)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from testbed.robot import DEFAULT_ROBOT_PATH, load_robot
+
+    robot = load_robot(DEFAULT_ROBOT_PATH)
+    source = "synthetic bump map"
+    scene: Any
+    if not args.synthetic:
+        try:
+            scene = _MappedWorld(args.point_spacing)
+            source = "mapper fed with worlds/speed_bump.toml terrain samples"
+        except (ImportError, OSError, AttributeError) as exc:  # pieces not there: synthetic
+            scene = _SyntheticBump()
+            source = f"synthetic bump map ({type(exc).__name__}: {exc})"
+    else:
+        scene = _SyntheticBump()
+    cfg = NMPCConfig(solver=args.solver)
+    ctl = RiskNMPC(cfg, robot, baseline=True)
+    t0 = time.perf_counter()
+    ctl.ensure_built(0.1)
+    build_s = time.perf_counter() - t0
+    st = scene.start.copy()
+    solve_ms: list[float] = []
+    solver_ms: list[float] = []
+    problems = []
+    fallbacks = 0
+    max_exact = 0.0
+    crossing = []
+    for k in range(args.steps):
+        snap, forbidden = scene.update(st)
+        r = ctl.step(st, snap, scene.reference, args.threshold, forbidden)
+        solve_ms.append(r.solve_ms)
+        solver_ms.append(r.solver_ms)
+        fallbacks += r.fallback is not None
+        max_exact = max(max_exact, r.exact_risk_j)
+        if k % args.baseline_every == 0 and ctl.last_problem is not None:
+            problems.append(ctl.last_problem)
+        if r.exact_risk_j > 0.0 and r.speed_mps > 0:
+            crossing.append(r.speed_mps)
+        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), cfg.dt_s, robot.wheelbase_m)[1]
+    base_ms: list[float] = []
+    base_ok = 0
+    w_prev = None
+    assert ctl.baseline is not None
+    for w0, p_small, coeffs in problems[: args.baseline_max]:
+        out = ctl.baseline.solve(w0 if w_prev is None else w_prev, p_small, coeffs)
+        base_ms.append(out.wall_ms)
+        base_ok += out.success
+        w_prev = None  # each replayed problem is a different step: start from its own guess
+    fast = _stats(solve_ms)
+    base = _stats(base_ms)
+    return {
+        "solve_ms": fast,
+        "solver_only_ms": _stats(solver_ms),
+        "baseline_solve_ms": base,
+        "speedup_p50": base["p50"] / fast["p50"] if fast["n"] and base["n"] else float("nan"),
+        "baseline_converged": base_ok,
+        "map_source": source,
+        "solver": args.solver,
+        "steps": args.steps,
+        "fallbacks": fallbacks,
+        "threshold_j": args.threshold,
+        "max_exact_risk_j": max_exact,
+        "max_speed_with_risk_mps": max(crossing) if crossing else 0.0,
+        "final_x_m": float(st[0]),
+        "build_s": build_s,
+        "horizon_steps": cfg.horizon_steps,
+        "time_budget_ms": cfg.time_budget_ms,
+    }

@@ -1,0 +1,243 @@
+"""Closed-loop checks of the risk-constrained NMPC on synthetic Lambda-Field maps.
+
+The loop integrates the NMPC's own kinematic model (testbed.control.simulate) with the first
+control of each step; maps are hand-built MapSnapshots. Time budgets are generous so the
+results do not depend on this machine's load (speed is measured by `testbed bench nmpc`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from testbed.control import NMPCConfig, RiskNMPC, simulate
+from testbed.control.ocp import FastOCP
+from testbed.mapping.snapshot import MapSnapshot
+from testbed.risk import Footprint, max_speed_for_energy_mps, path_risk
+
+
+@dataclasses.dataclass(frozen=True)
+class _Car:
+    """The paper's robot (R, m, k_r) with the testbed car's geometry (P's RobotConfig values)."""
+
+    wheel_radius_m: float = 0.25
+    mass_kg: float = 50.0
+    tyre_stiffness_n_per_m: float = 150_000.0
+    wheelbase_m: float = 0.9
+    track_m: float = 0.6
+    wheel_width_m: float = 0.10
+    max_speed_mps: float = 1.5
+    max_steer_rad: float = math.radians(11.0)
+
+
+CAR = _Car()
+FOOT = Footprint.for_robot(CAR)
+BUMP_X = (15.0, 15.2)  # a 2-cell hazardous border across the road
+H_BORDER = 0.07
+LAMBDA_BORDER = 1941.0  # h = s = 1 and p = H / R: (1/e) ln 2 * 0.28
+REF = np.array([[0.0, 4.0], [40.0, 4.0]])
+
+
+def _map(hazard: bool = True, lane_only: bool = False) -> MapSnapshot:
+    """An 8 m x 40 m map; the border spans the whole width, or only y in [3, 5) m."""
+    ny, nx = 80, 400
+    lam = np.zeros((ny, nx))
+    hgt = np.zeros((ny, nx))
+    if hazard:
+        i0, i1 = round(BUMP_X[0] / 0.1), round(BUMP_X[1] / 0.1)
+        rows = slice(30, 50) if lane_only else slice(None)
+        lam[rows, i0:i1] = LAMBDA_BORDER
+        hgt[rows, i0:i1] = H_BORDER
+    return MapSnapshot.synthetic(lam, hgt, resolution_m=0.1)
+
+
+def _config(**kw) -> NMPCConfig:
+    base = {"time_budget_ms": 5000.0}
+    base.update(kw)
+    return NMPCConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def nmpc() -> RiskNMPC:
+    ctl = RiskNMPC(_config(), CAR)
+    ctl.ensure_built(0.1)
+    return ctl
+
+
+def _run(ctl, snap, start, thr, steps, forbidden=None, ref=REF):
+    ctl.reset()
+    st = np.asarray(start, float)
+    out = []
+    for _ in range(steps):
+        r = ctl.step(st, snap, ref, thr, forbidden)
+        out.append((st.copy(), r))
+        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
+    return out, st
+
+
+def _touches_hazard(snap, pose) -> bool:
+    pr = path_risk(snap, np.asarray(pose).reshape(1, 3), [0.0], CAR, FOOT)
+    return bool(np.any(pr.lambdas > 0))
+
+
+def test_free_road_tracks_reference_at_vmax(nmpc):
+    # start 20 cm beside the reference; after settling the lateral error is < 5 cm and the
+    # speed is v_max within 1 % (Z3 against the tracking terms)
+    snap = _map(hazard=False)
+    hist, _ = _run(nmpc, snap, (2.0, 4.2, 0.0), 3.0, 45)
+    lateral = [abs(s[1] - 4.0) for s, _ in hist[25:]]
+    speeds = [r.speed_mps for _, r in hist[5:]]
+    assert max(lateral) < 0.05
+    assert min(speeds) >= 0.99 * CAR.max_speed_mps
+    assert all(r.fallback is None for _, r in hist)
+
+
+def test_zero_threshold_never_enters_a_hazard_cell(nmpc):
+    # the border blocks the car's lane (y in [3, 5) m); the other lane is free
+    snap = _map(lane_only=True)
+    hist, st = _run(nmpc, snap, (11.0, 4.0, 0.0), 0.0, 30)
+    for s, r in hist:
+        # exact model: the plan sweeps no cell with lambda > 0 while moving (that would give
+        # E[r] > 0), and the executed footprint never touches one
+        pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, FOOT)
+        assert pr.expected_j == 0.0 and r.exact_risk_j == 0.0, r.fallback
+        assert not _touches_hazard(snap, s)
+    # it went around, or stopped in front (from 4 m away a 1.4 m lane change does not fit in
+    # front of the border at |delta| <= 11 deg)
+    passed = st[0] > BUMP_X[1]
+    assert passed or (hist[-1][1].speed_mps < 0.5 and st[0] + CAR.wheelbase_m < BUMP_X[0])
+
+
+def _crossing_speeds(hist, snap):
+    return [r.speed_mps for s, r in hist if _touches_hazard(snap, s)]
+
+
+def test_three_joules_crosses_at_the_analytic_speed(nmpc):
+    snap = _map()
+    v_max3 = float(
+        max_speed_for_energy_mps(
+            3.0, H_BORDER, stiffness_n_per_m=150_000.0, mass_kg=50.0, wheel_radius_m=0.25
+        )
+    )
+    assert v_max3 == pytest.approx(0.499, abs=1e-3)  # notes' table
+    hist, st = _run(nmpc, snap, (12.5, 4.0, 0.0), 3.0, 55)
+    speeds = _crossing_speeds(hist, snap)
+    assert speeds, "the car never reached the border"
+    assert st[0] > BUMP_X[1], "the car did not cross"
+    # the planned (and executed) speed on the border: <= the analytic limit, >= 80 % of it
+    assert max(speeds) <= v_max3 * (1 + 1e-6)
+    assert max(speeds) >= 0.8 * v_max3
+    assert all(r.exact_risk_j <= 3.0 + 1e-9 for _, r in hist)
+
+
+def test_crossing_speed_grows_with_the_threshold(nmpc):
+    # one plan from the same state per threshold; crossing speed = largest planned speed on a
+    # segment whose footprint touches the border (0 when the plan avoids or stops before it)
+    snap = _map()
+    crossing = []
+    for thr in (0.0, 3.0, 10.0, 40.0):
+        nmpc.reset()
+        r = nmpc.step((12.8, 4.0, 0.0), snap, REF, thr, None)
+        assert r.exact_risk_j <= thr + 1e-9
+        v = 0.0
+        for k in range(len(r.plan_speeds)):
+            seg = r.plan_xy_yaw[k : k + 2]
+            pr = path_risk(snap, seg, [r.plan_speeds[k]], CAR, FOOT)
+            if np.any(pr.lambdas > 0):
+                v = max(v, float(r.plan_speeds[k]))
+        crossing.append(v)
+    assert all(b >= a - 1e-6 for a, b in itertools.pairwise(crossing)), crossing
+    assert crossing[-1] > crossing[1]
+
+
+def test_closed_lane_at_zero_joules_stops_before_the_hazard(nmpc):
+    snap = _map()
+    forbidden = np.zeros(snap.shape, bool)
+    forbidden[47:, :] = True  # y >= 4.7 m: the other lane is closed
+    forbidden[:33, :] = True  # y < 3.3 m: off the road
+    hist, st = _run(nmpc, snap, (11.0, 4.0, 0.0), 0.0, 40, forbidden)
+    for s, r in hist:
+        assert r.exact_risk_j == 0.0
+        assert not _touches_hazard(snap, s)
+    assert hist[-1][1].speed_mps == 0.0
+    front = st[0] + CAR.wheelbase_m
+    assert front < BUMP_X[0]
+    assert front > BUMP_X[0] - 1.5  # it drove up to the hazard before stopping
+
+
+def _safe(r, snap, thr):
+    pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, FOOT)
+    return pr.expected_j <= thr + 1e-9 and math.isfinite(r.speed_mps)
+
+
+def test_injected_solver_failure_falls_back_and_reports():
+    ctl = RiskNMPC(_config(max_iter=1, max_outer=1, multi_start="never"), CAR)
+    snap = _map()
+    r = ctl.step((13.0, 4.0, 0.0), snap, REF, 3.0, None)
+    assert r.fallback is not None and "solve failed" in r.fallback
+    assert _safe(r, snap, 3.0)
+
+
+def test_solver_exception_falls_back(monkeypatch):
+    ctl = RiskNMPC(_config(multi_start="never"), CAR)
+    ctl.ensure_built(0.1)
+    snap = _map()
+    r0 = ctl.step((12.0, 4.0, 0.0), snap, REF, 3.0, None)
+    assert r0.fallback is None
+
+    def boom(**kw):
+        raise RuntimeError("injected")
+
+    monkeypatch.setattr(ctl._ocp, "nlp", boom)
+    st = simulate(np.array([12.0, 4.0, 0.0]), np.array([[r0.speed_mps, r0.steer_rad]]), 0.1, 0.9)
+    r = ctl.step(st[1], snap, REF, 3.0, None)
+    assert r.fallback is not None and "solver error" in r.fallback
+    assert r.fallback.startswith("last good plan shifted")
+    assert _safe(r, snap, 3.0)
+
+
+def test_time_out_falls_back():
+    ctl = RiskNMPC(_config(time_budget_ms=1e-3, multi_start="never"), CAR)
+    snap = _map()
+    r = ctl.step((13.0, 4.0, 0.0), snap, REF, 3.0, None)
+    assert r.fallback is not None and "time budget" in r.fallback
+    assert _safe(r, snap, 3.0)
+
+
+def test_nan_map_is_unknown_reported_and_never_entered(nmpc):
+    snap = _map()
+    lam = np.array(snap.lambda_)
+    lam[:, 130:140] = np.nan  # 2 m ahead of the car, across the road
+    bad = MapSnapshot.synthetic(lam, snap.height_diff_m, resolution_m=0.1)
+    nmpc.reset()
+    r = nmpc.step((11.0, 4.0, 0.0), bad, REF, 40.0, None)
+    assert "non-finite" in r.status or (r.fallback and "non-finite" in r.fallback)
+    # the plan's footprint never reaches x = 13.0 m (the first NaN column)
+    front = r.plan_xy_yaw[:, 0] + CAR.wheelbase_m * np.cos(r.plan_xy_yaw[:, 2])
+    assert np.all(front < 13.0)
+    # an all-NaN map: nothing is known, the only safe plan is to stand still
+    allnan = MapSnapshot.synthetic(np.full(snap.shape, np.nan), 0.0, resolution_m=0.1)
+    nmpc.reset()
+    r2 = nmpc.step((11.0, 4.0, 0.0), allnan, REF, 40.0, None)
+    assert r2.speed_mps == 0.0 and np.all(r2.plan_speeds == 0.0)
+    assert "non-finite" in (r2.fallback or r2.status)
+
+
+def test_bad_inputs_raise(nmpc):
+    snap = _map()
+    with pytest.raises(ValueError):
+        nmpc.step((np.nan, 0.0, 0.0), snap, REF, 3.0, None)
+    with pytest.raises(ValueError):
+        nmpc.step((1.0, 4.0, 0.0), snap, REF, -1.0, None)
+    with pytest.raises(ValueError):
+        nmpc.step((1.0, 4.0, 0.0), snap, REF, 3.0, np.zeros((3, 3), bool))
+
+
+def test_fast_ocp_rejects_unknown_solver():
+    ctl = RiskNMPC(_config(), CAR)
+    with pytest.raises(ValueError):
+        FastOCP(ctl._spec(0.1), "nope")
