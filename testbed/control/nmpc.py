@@ -75,6 +75,7 @@ class NMPCConfig:
     risk_margin: float = param(0.05, ge=0.0, lt=1.0, doc="solver threshold = (1 - margin) thr")
     zero_threshold_j: float = param(1e-6, ge=0.0, doc="thr <= this: lambda > 0 cells blocked")
     solver_floor_j: float = param(1e-3, gt=0.0, doc="smallest threshold given to the solver")
+    warm_duals: bool = False  # shifted multipliers as IPOPT warm start (measured: no gain)
     multi_start: Literal["never", "auto", "always"] = "auto"
     avoid_offset_m: float = param(1.8, gt=0.0, doc="lateral offset of the left/right guesses")
     multi_start_period: int = param(
@@ -153,6 +154,7 @@ class _Candidate:
     exact_j: float
     w_local: np.ndarray | None = None
     lam: np.ndarray | None = None
+    lamx: np.ndarray | None = None
 
 
 class RiskNMPC:
@@ -232,6 +234,7 @@ class RiskNMPC:
         self._last = None
         self._last_w = None
         self._last_lam = None
+        self._last_lamx = None
         self._steps = 0
 
     # -- helpers ----------------------------------------------------------------------------
@@ -394,11 +397,15 @@ class RiskNMPC:
                 w0 = self._pack(poses0, controls, sigma0, origin)
             if not cands:  # the problem as posed this step (the bench replays it)
                 self.last_problem = (w0.copy(), p_small.copy(), coeffs.copy())
+            lamx0 = None
+            if name == "warm" and self._last_lam is not None and self._last_lamx is not None:
+                lam0, lamx0 = self._shift_duals(self._last_lam, self._last_lamx)
             out = ocp.solve(
                 w0,
                 p_small,
                 coeffs,
                 lam0,
+                lamx0,
                 trust_m=c.trust_m,
                 max_outer=c.max_outer,
                 deadline_s=deadline,
@@ -422,6 +429,7 @@ class RiskNMPC:
                 cand.exact_j = v.exact_risk_j
                 cand.ok = v.ok
                 cand.reason = v.reason
+            cand.lamx = out.lam_x
             cands.append(cand)
             return cand
 
@@ -451,6 +459,7 @@ class RiskNMPC:
             self._last = best
             self._last_w = best.w_local
             self._last_lam = best.lam
+            self._last_lamx = best.lamx if c.warm_duals else None
             return ControlResult(
                 speed_mps=float(best.controls[0, 0]),
                 steer_rad=float(best.controls[0, 1]),
@@ -484,6 +493,19 @@ class RiskNMPC:
             ref,
             lines,
         )
+
+    def _shift_duals(self, lam_g: np.ndarray, lam_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Multipliers of the previous plan moved one stage earlier (last stage repeated)."""
+        st = NX + NU
+        per = NX + 2 + 1  # dynamics, two local risk rows, blocked
+        g = lam_g.copy()
+        N = self.config.horizon_steps
+        body = lam_g[NX : NX + per * N].reshape(N, per)
+        g[NX : NX + per * N] = np.vstack((body[1:], body[-1:])).reshape(-1)
+        x = lam_x.copy()
+        xb = lam_x[: st * N].reshape(N, st)
+        x[: st * N] = np.vstack((xb[1:], xb[-1:])).reshape(-1)
+        return g, x
 
     def _dilate_cells(self, res: float) -> int:
         r = self.config.height_dilate_m
@@ -624,6 +646,7 @@ class RiskNMPC:
         self._last = _Candidate(name, poses, u, float("nan"), float("nan"), "fallback", True, "", e)
         self._last_w = None
         self._last_lam = None
+        self._last_lamx = None
         status = "; ".join([cands[-1].status if cands else "not solved", *notes])
         return ControlResult(
             speed_mps=float(u[0, 0]),

@@ -255,6 +255,7 @@ class SolveOutput:
     status: str
     iterations: int
     wall_ms: float
+    lam_x: np.ndarray | None = None
 
 
 class FastOCP:
@@ -400,6 +401,7 @@ class FastOCP:
         p_small: np.ndarray,
         coeffs: np.ndarray,
         lam_g0: np.ndarray | None = None,
+        lam_x0: np.ndarray | None = None,
         *,
         trust_m: float = 0.12,
         max_outer: int = 6,
@@ -409,7 +411,7 @@ class FastOCP:
         t0 = time.perf_counter()
         w = np.asarray(w0, float).copy()
         lam = lam_g0
-        lam_x = None
+        lam_x = lam_x0
         iters = 0
         status = "not started"
         out_ok = False
@@ -419,7 +421,7 @@ class FastOCP:
         for k in range(self.spec.horizon_steps + 1):
             pos[k * stride : k * stride + 2] = True
         base, vals = self.gather(w, coeffs)
-        if lam is None:  # a fresh guess: make sigma and E consistent with it
+        if True:  # make sigma and E of the guess consistent with its motion
             se = np.asarray(self.rollout_fn(w, p_small, base, vals), float)
             for k in range(self.spec.horizon_steps + 1):
                 w[k * stride + 3 : k * stride + 5] = se[:, k]
@@ -477,7 +479,7 @@ class FastOCP:
                 out_ok = False
         ms = (time.perf_counter() - t0) * 1e3
         lam_out = lam if lam is not None else np.zeros(self.lbg.size)
-        return SolveOutput(w, lam_out, cost, out_ok, status, iters, ms)
+        return SolveOutput(w, lam_out, cost, out_ok, status, iters, ms, lam_x)
 
 
 def nlpsol_cached(nlp: dict[str, Any], solver: str, opts: dict[str, Any]) -> ca.Function:
