@@ -32,10 +32,11 @@ of position times ``v^2``, it stays well conditioned at low speed; per stage
 ``0 <= v <= v_max``, ``|delta| <= delta_max``; positions inside the
 crop. The risk is not in the cost (Z1 + Z2 + Z3 of the paper, plus optional rate terms).
 
-Two builders share the same expressions:
-:class:`FastOCP` (``nlpsol`` with fatrop or ipopt; the smooth part is an SX function whose
-inputs include the gathered control points, so every derivative is SX-fast) and
-:class:`OptiBaseline` (plain ``casadi.Opti`` + IPOPT, MX throughout; the naive baseline).
+Two builders share the same expressions (:func:`_trace`):
+:class:`FastOCP` (an all-SX ``nlpsol``, ipopt or fatrop: the 16 control points around every
+sample point and its cell are run-time parameters gathered in numpy, re-gathered until the
+cells stop changing) and :class:`OptiBaseline` (plain ``casadi.Opti`` + IPOPT with MX
+parametric indexing into the whole crop: the true NLP in one solve; the naive baseline).
 """
 
 from __future__ import annotations
