@@ -8,6 +8,7 @@ first contact with the face; later impacts of a car bouncing off a step it canno
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -17,7 +18,7 @@ import numpy as np
 
 from testbed.robot.config import RobotConfig
 from testbed.validation import fit
-from testbed.validation.closed_loop import RunCheck
+from testbed.validation.closed_loop import check_runs
 
 #: |mapped H - true H| tolerance for border impacts (m): two 1 cm noise sigmas plus the rise of a
 #: rubber bump's ramp within one 10 cm cell (1.5 cm at 9 cm).
@@ -53,8 +54,14 @@ def derived_columns(rows: list[Mapping[str, Any]], robot: RobotConfig) -> list[d
 
 
 def analyse(rows: list[Mapping[str, Any]], cases: Mapping[str, Mapping[str, str]],
-            robot: RobotConfig, checks: list[RunCheck] | None = None) -> dict[str, Any]:
-    """All the numbers of the summary as one JSON-able dict (see :func:`write_summary`)."""
+            robot: RobotConfig, closed_loop_results: list[dict[str, Any]] | None = None
+            ) -> dict[str, Any]:
+    """All the numbers of the summary as one JSON-able dict (see :func:`write_summary`).
+
+    ``closed_loop_results``: the runner's result dicts; each run is checked against its
+    threshold with the selected model's stated error (the robot file's ``risk_fitted_error``
+    for ``risk_model = "fitted"``, else the paper model's error measured by this sweep).
+    """
     R = robot.wheel_radius_m
     rows = list(rows)
     derived = derived_columns(rows, robot)
@@ -70,12 +77,17 @@ def analyse(rows: list[Mapping[str, Any]], cases: Mapping[str, Mapping[str, str]
     for c in cases.values():
         outcomes[c["outcome"]] = outcomes.get(c["outcome"], 0) + 1
     out["outcomes"] = outcomes
+    border = order != "repeat"
+    border_rows = [r for r, b in zip(rows, border, strict=True) if b]
+    out["border_impacts"] = int(border.sum())
     out["paper"] = fit.ratio_stats(meas, pred).as_dict()
-    out["paper_error"] = fit.stated_error(meas, pred)
+    out["paper_border"] = fit.ratio_stats(meas[border], pred[border]).as_dict()
+    out["paper_error"] = fit.stated_error(meas[border], pred[border])
     out["paper_from_map"] = fit.ratio_stats(meas, pred_map).as_dict()
     out["stored_fit"] = {"mass_kg": robot.risk_fitted_mass_kg, "error": robot.risk_fitted_error,
                          "selected_model": robot.risk_model}
     out["fitted_stored"] = fit.ratio_stats(meas, fitted).as_dict()
+    out["fitted_stored_border"] = fit.ratio_stats(meas[border], fitted[border]).as_dict()
     groups: dict[str, dict[str, Any]] = {}
     for col in ("axle", "obstacle", "angle_deg"):
         vals = np.array([str(r.get(col, "")) for r in rows])
@@ -85,24 +97,23 @@ def analyse(rows: list[Mapping[str, Any]], cases: Mapping[str, Mapping[str, str]
                               for k in ("first", "second", "repeat") if (order == k).any()}
     out["by"] = groups
     try:
-        fresh = fit.fit_effective_mass(rows, R)
+        fresh = fit.fit_effective_mass(border_rows, R)
         out["fresh_fit"] = fresh.as_dict()
         stored = robot.risk_fitted_mass_kg
         out["fit_drift"] = {"mass_rel": (fresh.mass_kg - stored) / stored,
                             "error_abs": fresh.error - robot.risk_fitted_error}
-        out["fitted_fresh"] = fit.ratio_stats(
-            meas, fit.fitted_energy_j(fit.column(rows, "speed_mps"), h, fresh.mass_kg, R)
-        ).as_dict()
+        fresh_j = fit.fitted_energy_j(fit.column(rows, "speed_mps"), h, fresh.mass_kg, R)
+        out["fitted_fresh"] = fit.ratio_stats(meas, fresh_j).as_dict()
+        out["fitted_fresh_border"] = fit.ratio_stats(meas[border], fresh_j[border]).as_dict()
     except ValueError:
         out["fresh_fit"] = None
     cos2 = {}
     for axle in ("front", "rear"):
-        f = fit.fit_cos2_mass(rows, R, axle)
+        f = fit.fit_cos2_mass(border_rows, R, axle)
         if f is not None:
             cos2[axle] = {"a_kg": f.a_kg, "b_kg": f.b_kg, "n": f.n,
                           "rms_relative_error": f.rms_relative_error}
     out["cos2_fit"] = cos2
-    border = order != "repeat"
     ok = border & np.isfinite(mh)
     err = mh[ok] - h[ok]
     out["mapped_height"] = {
@@ -115,11 +126,13 @@ def analyse(rows: list[Mapping[str, Any]], cases: Mapping[str, Mapping[str, str]
         "share_within_tolerance": float(np.mean(np.abs(err) <= MAPPED_H_TOLERANCE_M))
         if err.size else math.nan,
     }
-    if checks is not None:
-        error = robot.risk_fitted_error if robot.risk_model == "fitted" else out["paper_error"]
+    if closed_loop_results is not None:
+        paper_err = 0.0 if math.isnan(out["paper_error"]) else out["paper_error"]
+        error = robot.risk_fitted_error if robot.risk_model == "fitted" else paper_err
+        checks = check_runs(closed_loop_results, error)
         out["closed_loop"] = {
             "selected_model": robot.risk_model, "error": error,
-            "runs": [c.__dict__ for c in checks],
+            "runs": [dataclasses.asdict(c) for c in checks],
             "violations": [c.key for c in checks if c.exceeds],
         }
     return out
@@ -223,21 +236,29 @@ def write_summary(findings: Mapping[str, Any], out_path: Path, *, title: str) ->
              f"(outcomes: {', '.join(f'{k} {v}' for k, v in sorted(f['outcomes'].items()))}).",
              "", "## measured / predicted (the paper's model, whole 50 kg on one tyre)", "",
              head, _stats_line("all, true H", f["paper"]),
+             _stats_line("border impacts, true H", f["paper_border"]),
              _stats_line("all, mapped H", f["paper_from_map"])]
     for group, stats in f["by"].items():
         for k, s in stats.items():
             lines.append(_stats_line(f"{group} = {k}", s))
-    lines += ["", f"Stated error of the paper's model (99th percentile of measured / predicted, "
-              f"minus 1, floored at 0): {f['paper_error']:.3f}.", ""]
+    lines += ["", "Border impacts: each wheel's first contact with the face in a case "
+              "(impact_order "
+              "first / second: the first / the other wheel of its axle); repeat: a wheel's "
+              "later impacts (bouncing back from a step it cannot climb with the motors "
+              "pushing, or landing on a bump's ramp after being thrown up), which the paper's "
+              "model (a wheel rolling into a step at v) does not describe.", "",
+              f"Stated error of the paper's model (99th percentile of measured / predicted "
+              f"over the border impacts, minus 1, floored at 0): {f['paper_error']:.3f}.", ""]
     ff = f.get("fresh_fit")
     st = f["stored_fit"]
     lines += ["## fitted model (effective mass on the tyre spring)", ""]
     if ff:
         lines += [
             f"- fresh fit: m_fit = {ff['mass_kg']:.2f} kg (the {ff['quantile']:.0%} quantile of "
-            f"the per-impact effective masses, median {ff['median_mass_kg']:.2f} kg; N = "
-            f"{ff['n']}), conservative for {100 * ff['conservative_share']:.1f} % of the "
-            f"impacts, stated error {ff['error']:.3f}.",
+            f"the effective masses of the border impacts, median {ff['median_mass_kg']:.2f} kg;"
+            f" N = {ff['n']}), conservative for {100 * ff['conservative_share']:.1f} % of them,"
+            f" stated error {ff['error']:.3f} (99 % of them measure at most "
+            f"{1 + ff['error']:.2f} x its prediction).",
             "- per axle: " + ", ".join(
                 f"{a} median {ff['per_axle_median_kg'][a]:.2f} kg / "
                 f"{ff['quantile']:.0%} {ff['per_axle_quantile_kg'][a]:.2f} kg"
@@ -247,11 +268,14 @@ def write_summary(findings: Mapping[str, Any], out_path: Path, *, title: str) ->
             f"{100 * f['fit_drift']['mass_rel']:+.1f} % in mass and "
             f"{f['fit_drift']['error_abs']:+.3f} in error from it.",
         ]
-    lines += ["", head, _stats_line("stored fitted model", f["fitted_stored"])]
+    lines += ["", head, _stats_line("stored fitted model, all", f["fitted_stored"]),
+              _stats_line("stored fitted model, border", f["fitted_stored_border"])]
     if f.get("fitted_fresh"):
-        lines.append(_stats_line("fresh fitted model", f["fitted_fresh"]))
+        lines += [_stats_line("fresh fitted model, all", f["fitted_fresh"]),
+                  _stats_line("fresh fitted model, border", f["fitted_fresh_border"])]
     if f["cos2_fit"]:
-        lines += ["", "Descriptive per-axle fit m_eff = a + b cos^2(Psi):"]
+        lines += ["", "Descriptive per-axle least-squares fit over the border impacts, "
+                  "m_eff = a + b cos^2(Psi) (not selectable; the planner's formula has one mass):"]
         for a, c in f["cos2_fit"].items():
             lines.append(f"- {a}: a = {c['a_kg']:.2f} kg, b = {c['b_kg']:.2f} kg (N = {c['n']}, "
                          f"RMS relative error {c['rms_relative_error']:.2f})")

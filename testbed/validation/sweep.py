@@ -19,7 +19,6 @@ from testbed.validation.cases import ValidationCase, full_sweep, quick_sweep
 from testbed.validation.closed_loop import (
     ClosedLoopCache,
     ClosedLoopSpec,
-    check_runs,
     full_specs,
     quick_specs,
     run_closed_loop,
@@ -46,6 +45,7 @@ class ValidateOptions:
     closed_loop: bool = True
     progress: bool = True
     lidar: bool = True
+    fresh_closed_loop: bool = False
     cases: tuple[ValidationCase, ...] | None = None
     closed_loop_specs: tuple[ClosedLoopSpec, ...] | None = None
 
@@ -106,7 +106,7 @@ def validate(opts: ValidateOptions) -> dict[str, Any]:
         specs = list(opts.closed_loop_specs) if opts.closed_loop_specs is not None else (
             quick_specs(out / "closed_loop") if opts.quick else full_specs(out / "closed_loop"))
         cache = ClosedLoopCache(out / "closed_loop.json")
-        todo = [s for s in specs if s.key not in cache.results]
+        todo = [s for s in specs if opts.fresh_closed_loop or s.key not in cache.results]
         try:
             import testbed.loop.runner  # noqa: F401
         except ImportError as exc:
@@ -127,10 +127,7 @@ def validate(opts: ValidateOptions) -> dict[str, Any]:
     rows = [r for r in store.rows if r["case_id"] in wanted]
     case_rows = {k: v for k, v in store.cases.items() if k in wanted}
     store.write_derived(report.derived_columns(store.rows, robot))
-    paper_error = _paper_error(rows)
-    error = robot.risk_fitted_error if robot.risk_model == "fitted" else paper_error
-    checks = check_runs(cl_results, error) if cl_results is not None else None
-    findings = report.analyse(rows, case_rows, robot, checks)
+    findings = report.analyse(rows, case_rows, robot, cl_results)
     findings.update(computed_cases=len(pending), reused_cases=len(cases) - len(pending),
                     computed_runs=computed_runs, reused_runs=reused_runs,
                     closed_loop_note=cl_note, out_dir=str(out))
@@ -142,13 +139,6 @@ def validate(opts: ValidateOptions) -> dict[str, Any]:
     (out / "findings.json").write_text(json.dumps(_jsonable(findings), indent=1),
                                        encoding="utf-8")
     return findings
-
-
-def _paper_error(rows: list[dict[str, str]]) -> float:
-    from testbed.validation import fit
-
-    e = fit.stated_error(fit.column(rows, "measured_j"), fit.column(rows, "predicted_j"))
-    return 0.0 if math.isnan(e) else e
 
 
 def _jsonable(obj: Any) -> Any:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 from testbed.errors import ConfigError
@@ -31,9 +32,14 @@ def _handle(args: argparse.Namespace) -> int:
     opts = ValidateOptions(
         out_dir=out, quick=args.quick, jobs=args.jobs, executor=args.executor,
         address=args.address, robot_path=robot, closed_loop=not args.no_closed_loop,
-        progress=not (args.json or args.quiet),
+        progress=not (args.json or args.quiet), fresh_closed_loop=args.fresh_closed_loop,
     )
     f = validate(opts)
+    if args.write_fit:
+        ff = f.get("fresh_fit")
+        if not ff:
+            raise ConfigError(str(robot), "risk_fitted_mass_kg", "no impacts to fit")
+        write_fit(robot, ff["mass_kg"], ff["error"])
     if args.json:
         print(json.dumps(_jsonable(f)))
         return 0
@@ -66,6 +72,20 @@ def _handle(args: argparse.Namespace) -> int:
     return 0
 
 
+def write_fit(robot_path: Path, mass_kg: float, error: float) -> None:
+    """Replace the ``risk_fitted_mass_kg`` and ``risk_fitted_error`` lines of a robot TOML
+    (keeping their comments). Raises ConfigError when a line is missing."""
+    text = robot_path.read_text(encoding="utf-8")
+    for key, value in (("risk_fitted_mass_kg", f"{mass_kg:.2f}"),
+                       ("risk_fitted_error", f"{error:.3f}")):
+        pattern = re.compile(rf"^{key}\s*=\s*[^#\n]*?(\s*#.*)?$", re.MULTILINE)
+        if not pattern.search(text):
+            raise ConfigError(str(robot_path), key, "line not found; add it to write the fit")
+        text = pattern.sub(lambda m, k=key, v=value: f"{k} = {v}{m.group(1) or ''}", text,
+                           count=1)
+    robot_path.write_text(text, encoding="utf-8")
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "validate", help="physics validation of the Joule risk (open-loop sweep + closed loop)",
@@ -85,6 +105,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="robot file (default robots/ackermann_car.toml)")
     p.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop runs")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--write-fit", action="store_true",
+                   help="store the fresh fit (risk_fitted_mass_kg, risk_fitted_error) in the "
+                        "robot file")
+    p.add_argument("--fresh-closed-loop", action="store_true",
+                   help="rerun the closed-loop runs even if cached")
     p.add_argument("--json", action="store_true",
                    help="print the findings as one JSON object on the last line")
     p.set_defaults(handler=_handle)
