@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from testbed.control import NMPCConfig, RiskNMPC, simulate
+from testbed.risk import path_risk
 
 NAME = "nmpc"
 HELP = "NMPC solve times (p50/p99/max) vs a plain Opti + IPOPT baseline, 3 J speed bump replay"
@@ -38,6 +39,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--baseline-max", type=int, default=12, help="at most this many")
     parser.add_argument("--synthetic", action="store_true", help="force the synthetic map")
     parser.add_argument("--point-spacing", type=float, default=0.04, help="terrain sampling [m]")
+    parser.add_argument(
+        "--time-budget-ms",
+        type=float,
+        default=1000.0,
+        help="NMPC time budget for the replay (the controller's default is 80 ms; over-time "
+        "plans fall back, which would change the replayed trajectory on a slow machine)",
+    )
 
 
 def _stats(ms: list[float]) -> dict[str, float]:
@@ -127,7 +135,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             source = f"synthetic bump map ({type(exc).__name__}: {exc})"
     else:
         scene = _SyntheticBump()
-    cfg = NMPCConfig(solver=args.solver)
+    cfg = NMPCConfig(solver=args.solver, time_budget_ms=args.time_budget_ms)
     ctl = RiskNMPC(cfg, robot, baseline=True)
     t0 = time.perf_counter()
     ctl.ensure_built(0.1)
@@ -148,7 +156,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         max_exact = max(max_exact, r.exact_risk_j)
         if k % args.baseline_every == 0 and ctl.last_problem is not None:
             problems.append(ctl.last_problem)
-        if r.exact_risk_j > 0.0 and r.speed_mps > 0:
+        on = path_risk(snap, st.reshape(1, 3), [0.0], ctl.wheel, ctl.footprint)
+        if np.any(on.lambdas > 0.0):  # the footprint is on a hazardous cell now
             crossing.append(r.speed_mps)
         st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), cfg.dt_s, robot.wheelbase_m)[1]
     base_ms: list[float] = []
@@ -174,9 +183,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "fallbacks": fallbacks,
         "threshold_j": args.threshold,
         "max_exact_risk_j": max_exact,
-        "max_speed_with_risk_mps": max(crossing) if crossing else 0.0,
+        "max_speed_on_hazard_mps": max(crossing) if crossing else 0.0,
+        "steps_on_hazard": len(crossing),
         "final_x_m": float(st[0]),
         "build_s": build_s,
         "horizon_steps": cfg.horizon_steps,
         "time_budget_ms": cfg.time_budget_ms,
+        "over_80ms_steps": int(np.sum(np.asarray(solve_ms) > 80.0)),
     }
