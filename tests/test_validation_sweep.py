@@ -14,8 +14,10 @@ from testbed.cli.main import main
 from testbed.robot import load_robot
 from testbed.sim.impacts import paper_energy_j
 from testbed.validation.cases import ValidationCase, quick_sweep
+from testbed.validation.closed_loop import ClosedLoopCache, quick_specs
 from testbed.validation.report import MAPPED_H_TOLERANCE_M
 from testbed.validation.runner import run_case
+from testbed.validation.sweep import ValidateOptions, validate
 
 ROBOT = load_robot()
 
@@ -88,6 +90,26 @@ def test_quick_sweep_findings_and_resume(quick, capsys) -> None:
     assert f2["computed_cases"] == 0 and f2["reused_cases"] == len(quick_sweep())
     assert _rows(out / "impacts.csv") == before
     assert f2["paper"] == p
+
+
+def test_cached_closed_loop_result_is_reused_and_checked(quick, capsys) -> None:
+    """A cached closed-loop result (closed_loop.json, keyed by scenario/threshold/seed/duration)
+    is not rerun; it is checked against threshold x (1 + the selected model's error)."""
+    out, argv = quick
+    if not (out / "impacts.csv").exists():
+        _run_json(argv, capsys)
+    spec = quick_specs(out / "closed_loop")[0]
+    fake = {"key": spec.key, "scenario": "speed_bump", "outcome": "goal",
+            "risk_threshold_j": spec.risk_threshold_j, "max_wheel_energy_j": 50.0,
+            "impacts": [{"measured_j": 1.5 * spec.risk_threshold_j}]}
+    ClosedLoopCache(out / "closed_loop.json").add(fake)
+    f = validate(ValidateOptions(out_dir=out, quick=True, progress=False))
+    assert f["computed_cases"] == 0 and f["computed_runs"] == 0 and f["reused_runs"] == 1
+    cl = f["closed_loop"]
+    assert cl["selected_model"] == "paper"
+    assert cl["violations"] == [spec.key]  # 1.5 x threshold > threshold x (1 + error)
+    assert cl["error"] == f["paper_error"] < 0.5
+    assert spec.key in (out / "summary.md").read_text()
 
 
 def test_quick_sweep_physics_relations(quick, capsys) -> None:

@@ -212,9 +212,12 @@ def write_plots(rows: list[Mapping[str, Any]], robot: RobotConfig, out_dir: Path
     xs = np.array([0.0, top])
     ax.plot(xs, xs, "k-", lw=1, label="y = x")
     tol = MAPPED_H_TOLERANCE_M
-    ax.fill_between(xs, xs - tol, xs + tol, color="0.85", label=f"+-{tol * 100:.0f} cm")
+    ax.fill_between(xs, xs - tol, xs + tol, color="0.88", zorder=0,
+                    label=f"+-{tol * 100:.0f} cm")
+    ax.axvline(robot.wheel_radius_m, color="0.5", ls="--", lw=1, label="R")
     ax.set_xlabel("true H (m)")
     ax.set_ylabel("mapped H at the impact point (m)")
+    ax.set_title(f"{int(ok.sum())} impacts with a mapped H")
     ax.legend(fontsize=7)
     _save(fig, "mapped_vs_true_height.png")
     return paths
