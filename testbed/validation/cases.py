@@ -187,16 +187,26 @@ def full_sweep() -> list[ValidationCase]:
 
 
 def quick_sweep() -> list[ValidationCase]:
-    """A small sweep (8 cases, >= 26 impacts) spanning every obstacle type, H 4-27 cm (one above
-    R), v 0.5-1.5 m/s and angles 0-45 deg."""
+    """A small sweep (16 cases, about 70 impacts) spanning every obstacle type, H 2-30 cm (two
+    above R), v 0.2-1.5 m/s and angles 0-45 deg. It leaves out the slow (0.2 m/s) slanted
+    approaches, where the full sweep finds the drive torque pushing a wheel into the face
+    beyond the paper's bound (see the README section)."""
     spec = [
         ("bump_rubber", 0.09, 1.0, 0.0),   # the paper's bump
         ("bump_rubber", 0.09, 0.5, 30.0),
+        ("bump_rubber", 0.06, 1.5, 45.0),
+        ("bump_rubber", 0.12, 0.2, 0.0),
+        ("bump_block", 0.02, 0.6, 0.0),
         ("bump_block", 0.04, 1.5, 0.0),
         ("bump_block", 0.12, 0.8, 45.0),
+        ("bump_block", 0.08, 1.2, 20.0),
+        ("curb_step", 0.02, 1.5, 0.0),
         ("curb_step", 0.06, 0.5, 0.0),
+        ("curb_step", 0.10, 0.2, 0.0),
         ("curb_step", 0.12, 1.2, 20.0),
+        ("curb_step", 0.15, 1.5, 45.0),
         ("curb_step", 0.18, 1.0, 0.0),
         ("curb_step", 0.27, 0.6, 0.0),     # above R: not climbable
+        ("curb_step", 0.30, 1.5, 0.0),     # above R, full speed
     ]
     return [ValidationCase(o, h, v, a) for o, h, v, a in spec]  # type: ignore[arg-type]

@@ -92,7 +92,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__.split("\n\n")[1] if __doc__ else None,
     )
     p.add_argument("--quick", action="store_true",
-                   help="small sweep (8 cases, >= 20 impacts) and one short closed-loop run")
+                   help="small sweep (16 cases, ~70 impacts) and one short closed-loop run")
     p.add_argument("--out", metavar="DIR",
                    help=f"output directory (default {DEFAULT_OUT}, {DEFAULT_OUT / 'quick'} "
                         "with --quick)")
