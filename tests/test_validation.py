@@ -260,3 +260,37 @@ def test_impact_records_its_contact_point() -> None:
     det.flush()
     assert len(det.impacts) == 1
     assert det.impacts[0].contact_point_m == pytest.approx((0.05, 0.2, 0.06))
+
+
+@pytest.mark.parametrize("argv", [
+    ["validate", "--jobs", "0"],
+    ["validate", "--robot", "/nonexistent/robot.toml"],
+])
+def test_cli_bad_flags_exit_2(argv, capsys) -> None:
+    from testbed.cli.main import main
+
+    assert main(argv) == 2
+    assert "testbed: error:" in capsys.readouterr().err
+
+
+def test_cli_address_needs_ray_executor(tmp_path, capsys) -> None:
+    from testbed.cli.main import main
+
+    argv = ["validate", "--out", str(tmp_path), "--address", "auto", "--no-closed-loop",
+            "--quiet"]
+    assert main(argv) == 2
+    assert "--address needs --executor ray" in capsys.readouterr().err
+
+
+def test_write_fit_replaces_the_two_lines(tmp_path) -> None:
+    from testbed.cli.commands.validate import write_fit
+
+    p = tmp_path / "r.toml"
+    p.write_text('mass_kg = 50.0\nrisk_fitted_mass_kg = 50.0   # kg\nrisk_fitted_error = 0.0\n')
+    write_fit(p, 31.234, 0.5871)
+    assert p.read_text() == ('mass_kg = 50.0\nrisk_fitted_mass_kg = 31.23   # kg\n'
+                             'risk_fitted_error = 0.587\n')
+    q = tmp_path / "q.toml"
+    q.write_text("mass_kg = 50.0\n")
+    with pytest.raises(ConfigError):
+        write_fit(q, 30.0, 0.1)

@@ -89,13 +89,20 @@ def analyse(rows: list[Mapping[str, Any]], cases: Mapping[str, Mapping[str, str]
     out["fitted_stored"] = fit.ratio_stats(meas, fitted).as_dict()
     out["fitted_stored_border"] = fit.ratio_stats(meas[border], fitted[border]).as_dict()
     groups: dict[str, dict[str, Any]] = {}
-    for col in ("axle", "obstacle", "angle_deg"):
+    for col in ("axle", "obstacle", "angle_deg", "commanded_speed_mps"):
         vals = np.array([str(r.get(col, "")) for r in rows])
         groups[col] = {k: fit.ratio_stats(meas[vals == k], pred[vals == k]).as_dict()
                        for k in sorted(set(vals), key=lambda s: (len(s), s))}
     groups["impact_order"] = {k: fit.ratio_stats(meas[order == k], pred[order == k]).as_dict()
                               for k in ("first", "second", "repeat") if (order == k).any()}
     out["by"] = groups
+    with np.errstate(divide="ignore", invalid="ignore"):
+        over = border & (pred > 0) & (meas > pred)
+    out["non_conservative_border"] = {
+        "n": int(over.sum()),
+        **{col: sorted({str(r.get(col, "")) for r, o in zip(rows, over, strict=True) if o})
+           for col in ("commanded_speed_mps", "obstacle", "angle_deg", "axle")},
+    }
     try:
         fresh = fit.fit_effective_mass(border_rows, R)
         out["fresh_fit"] = fresh.as_dict()
@@ -237,7 +244,35 @@ def write_summary(findings: Mapping[str, Any], out_path: Path, *, title: str) ->
     lines = [f"# {title}", "",
              f"{f['impacts']} wheel impacts from {f['cases']} open-loop cases "
              f"(outcomes: {', '.join(f'{k} {v}' for k, v in sorted(f['outcomes'].items()))}).",
-             "", "## measured / predicted (the paper's model, whole 50 kg on one tyre)", "",
+             ""]
+    p, pb, nc = f["paper"], f["paper_border"], f["non_conservative_border"]
+    if p["n"]:
+        lines += [
+            "## findings", "",
+            f"- The paper's model (whole mass on one tyre) is conservative for "
+            f"{100 * p['conservative_share']:.1f} % of all {p['n']} impacts and "
+            f"{100 * pb['conservative_share']:.1f} % of the {pb['n']} border impacts; "
+            f"measured / predicted: median {p['median']:.3f} (a factor "
+            f"{1 / p['median']:.1f} conservative), p5 {p['p5']:.3f}, p95 {p['p95']:.3f}, "
+            f"max {p['max']:.3f}.",
+            f"- Border impacts above the paper's prediction: {nc['n']}"
+            + (f" (commanded speeds {', '.join(nc['commanded_speed_mps'])} m/s; angles "
+               f"{', '.join(nc['angle_deg'])} deg; {', '.join(nc['obstacle'])})."
+               if nc["n"] else "."),
+        ]
+        ff = f.get("fresh_fit")
+        if ff:
+            lines.append(f"- Fitted effective mass {ff['mass_kg']:.2f} kg (conservative for "
+                         f"{100 * ff['conservative_share']:.1f} % of the border impacts, stated "
+                         f"error {ff['error']:.3f}); stored: {f['stored_fit']['mass_kg']:.2f} kg.")
+        m = f["mapped_height"]
+        if m["with_map"]:
+            lines.append(f"- Mapped H at border impacts: median error "
+                         f"{1000 * m['median_error_m']:.1f} mm, "
+                         f"{100 * m['share_within_tolerance']:.1f} % within "
+                         f"{1000 * m['tolerance_m']:.0f} mm, {m['unknown']} unknown.")
+        lines.append("")
+    lines += ["## measured / predicted (the paper's model, whole 50 kg on one tyre)", "",
              head, _stats_line("all, true H", f["paper"]),
              _stats_line("border impacts, true H", f["paper_border"]),
              _stats_line("all, mapped H", f["paper_from_map"])]
