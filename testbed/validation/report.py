@@ -24,6 +24,9 @@ from testbed.validation.closed_loop import check_runs
 #: rubber bump's ramp within one 10 cm cell (1.5 cm at 9 cm).
 MAPPED_H_TOLERANCE_M = 0.03
 
+#: Height bins (m) of the effective-mass table.
+H_BINS_M = ((0.0, 0.03), (0.03, 0.05), (0.05, 0.08), (0.08, 0.12), (0.12, 0.2), (0.2, 1.0))
+
 PLOTS = {
     "predicted_vs_measured.png": "measured impact energy against the paper's prediction "
                                  "(and the fitted model's), log-log, with y = x",
@@ -121,6 +124,15 @@ def analyse(rows: list[Mapping[str, Any]], cases: Mapping[str, Mapping[str, str]
             cos2[axle] = {"a_kg": f.a_kg, "b_kg": f.b_kg, "n": f.n,
                           "rms_relative_error": f.rms_relative_error}
     out["cos2_fit"] = cos2
+    m_eff = fit.effective_mass_kg(meas, fit.column(rows, "speed_mps"), h, R)
+    bins = []
+    for lo, hi in H_BINS_M:
+        sel = border & np.isfinite(m_eff) & (h >= lo) & (h < hi)
+        if sel.any():
+            bins.append({"h_lo_m": lo, "h_hi_m": hi, "n": int(sel.sum()),
+                         "median_kg": float(np.median(m_eff[sel])),
+                         "q95_kg": float(np.quantile(m_eff[sel], fit.FIT_QUANTILE))})
+    out["effective_mass_by_height"] = bins
     ok = border & np.isfinite(mh)
     err = mh[ok] - h[ok]
     out["mapped_height"] = {
@@ -317,6 +329,12 @@ def write_summary(findings: Mapping[str, Any], out_path: Path, *, title: str) ->
         for a, c in f["cos2_fit"].items():
             lines.append(f"- {a}: a = {c['a_kg']:.2f} kg, b = {c['b_kg']:.2f} kg (N = {c['n']}, "
                          f"RMS relative error {c['rms_relative_error']:.2f})")
+    if f.get("effective_mass_by_height"):
+        lines += ["", "Effective mass of the border impacts by true H (kg):", "",
+                  "| H (m) | N | median | 95 % |", "|---|---|---|---|"]
+        for b in f["effective_mass_by_height"]:
+            lines.append(f"| {b['h_lo_m']:.2f}-{b['h_hi_m']:.2f} | {b['n']} | "
+                         f"{b['median_kg']:.1f} | {b['q95_kg']:.1f} |")
     m = f["mapped_height"]
     lines += ["", "## mapped H at the impact point (border impacts)", "",
               f"{m['with_map']} of {m['border_impacts']} border impacts had a mapped H "
