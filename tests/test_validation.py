@@ -294,3 +294,15 @@ def test_write_fit_replaces_the_two_lines(tmp_path) -> None:
     q.write_text("mass_kg = 50.0\n")
     with pytest.raises(ConfigError):
         write_fit(q, 30.0, 0.1)
+
+
+def test_failing_closed_loop_run_is_reported_not_raised(tmp_path) -> None:
+    """A scenario the runner cannot load gives outcome "error" with the message."""
+    from testbed.validation.closed_loop import run_closed_loop
+
+    pytest.importorskip("testbed.loop.runner", reason="the closed loop is not in this tree")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("this is not toml [")
+    res = run_closed_loop(ClosedLoopSpec(str(bad), 3.0, 0, 1.0, str(tmp_path)))
+    assert res["outcome"] == "error" and res["key"] == "bad-thr3-s0-1s"
+    assert res["error"] and res["impacts"] == []

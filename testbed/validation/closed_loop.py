@@ -4,8 +4,9 @@ check against the risk threshold.
 Each run goes through the lead's runner (:class:`testbed.loop.runner.ClosedLoop`) and writes
 its MCAP log to ``DIR/closed_loop/<key>.mcap``. Results are cached in
 ``DIR/closed_loop.json`` keyed by :attr:`ClosedLoopSpec.key` (scenario file name, threshold,
-seed, duration): a run whose key is cached is never repeated, so ``--quick`` after a full
-validate, or a second ``--quick``, costs nothing.
+seed, duration): a run whose key is cached is not repeated (``--fresh-closed-loop`` reruns
+it), so a second ``--quick`` costs nothing. Runs that ended in an exception are reported but
+not cached.
 
 Safety check (:func:`check_runs`): the *measured* energy of a run is the largest dynamic impact
 energy of its wheel impacts (``measured_j``, the simulator's counterpart of r; 0 without
@@ -58,7 +59,8 @@ def quick_specs(log_dir: Path) -> list[ClosedLoopSpec]:
 
 
 def run_closed_loop(spec: ClosedLoopSpec) -> dict[str, Any]:
-    """Run one closed loop; returns the runner's result as a JSON-able dict plus ``key``.
+    """Run one closed loop; returns the runner's result as a JSON-able dict plus ``key``. An
+    exception inside the run gives ``outcome = "error"`` with the message in ``error``.
 
     Raises:
         ImportError: the closed loop (``testbed.loop``) is not available.
@@ -72,7 +74,12 @@ def run_closed_loop(spec: ClosedLoopSpec) -> dict[str, Any]:
                       out_path=log_dir / f"{spec.key}.mcap",
                       risk_threshold_j=spec.risk_threshold_j, seed=spec.seed,
                       duration_s=spec.duration_s)
-    res = ClosedLoop(opts).run()
+    try:
+        res = ClosedLoop(opts).run()
+    except Exception as exc:  # a failing run is reported (and not cached), not fatal
+        return {"key": spec.key, "scenario": Path(spec.scenario_path).stem, "outcome": "error",
+                "error": f"{type(exc).__name__}: {exc}", "risk_threshold_j":
+                spec.risk_threshold_j, "max_wheel_energy_j": math.nan, "impacts": []}
     out = res.to_json() if hasattr(res, "to_json") else dict(vars(res))
     out = json.loads(json.dumps(out, default=str))
     out["key"] = spec.key

@@ -113,15 +113,21 @@ def validate(opts: ValidateOptions) -> dict[str, Any]:
             cl_note = f"closed loop not available ({exc}); skipped"
             todo = []
         with _progress(opts.progress, len(todo), "closed-loop runs") as advance:
+            failed: dict[str, dict[str, Any]] = {}
+
             def _cl_done(task: Any, result: dict[str, Any]) -> None:
-                cache.add(result)
+                if result.get("outcome") == "error":
+                    failed[result["key"]] = result
+                else:
+                    cache.add(result)
                 advance()
 
             execute(run_closed_loop, todo, jobs=opts.jobs, executor=opts.executor,
                     address=opts.address, on_result=_cl_done)
         computed_runs = len(todo)
-        reused_runs = sum(1 for s in specs if s.key in cache.results) - computed_runs
-        cl_results = [cache.results[s.key] for s in specs if s.key in cache.results]
+        reused_runs = sum(1 for s in specs if s.key in cache.results and s not in todo)
+        cl_results = [failed.get(s.key) or cache.results[s.key] for s in specs
+                      if s.key in failed or s.key in cache.results]
 
     wanted = {c.case_id for c in cases}
     rows = [r for r in store.rows if r["case_id"] in wanted]
