@@ -208,12 +208,18 @@ def write_plots(rows: list[Mapping[str, Any]], robot: RobotConfig, out_dir: Path
     for name, x, xlabel in (("ratio_vs_height.png", h, "true H at the impact (m)"),
                             ("ratio_vs_speed.png", v, "speed at first contact (m/s)")):
         fig, ax = plt.subplots(figsize=(6.5, 4.2))
+        repeat = np.array([d["impact_order"] == "repeat" for d in derived])
         for ax_name, marker in (("front", "o"), ("rear", "^")):
             for ob, col in colours.items():
                 s = (axle == ax_name) & (obstacle == ob) & np.isfinite(ratio)
-                if s.any():
-                    ax.scatter(x[s], ratio[s], s=14, c=col, marker=marker,
+                if (s & ~repeat).any():
+                    ax.scatter(x[s & ~repeat], ratio[s & ~repeat], s=14, c=col, marker=marker,
                                label=f"{ax_name}, {ob}", alpha=0.8)
+                if (s & repeat).any():  # hollow: a wheel's later impacts in its case
+                    ax.scatter(x[s & repeat], ratio[s & repeat], s=16, marker=marker,
+                               facecolors="none", edgecolors=col, alpha=0.8)
+        ax.scatter([], [], s=16, marker="o", facecolors="none", edgecolors="k",
+                   label="hollow: repeat impacts")
         ax.axhline(1.0, color="k", lw=1)
         if name == "ratio_vs_height.png":
             ax.axvline(robot.wheel_radius_m, color="0.5", ls="--", lw=1, label="R")
