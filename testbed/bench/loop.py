@@ -1,0 +1,66 @@
+"""``testbed bench loop``: the 3 J speed-bump closed loop, real-time factor and its breakdown.
+
+The full run (VLP-16-like lidar at 10 Hz, mapper, NMPC at 10 Hz, physics at its rate, MCAP
+logging on) is run once per lidar backend; ``breakdown_s`` is the wall time spent in each part
+and ``share`` its fraction of the run's wall time. The headline ``real_time_factor`` is that of
+the default (Embree) backend.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+from typing import Any
+
+NAME = "loop"
+HELP = "closed-loop real-time factor (3 J speed bump) per lidar backend, with breakdown"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default=None, help="scenario (default speed_bump.toml)")
+    parser.add_argument("--risk", type=float, default=3.0, help="risk threshold (J)")
+    parser.add_argument("--duration", type=float, default=None, help="sim-time limit (s)")
+    parser.add_argument(
+        "--backends", default="embree,pybullet", help="comma-separated lidar backends to run"
+    )
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from testbed.loop.config import RunOptions
+    from testbed.loop.runner import ClosedLoop
+    from testbed.world.scenario import WORLDS_DIR
+
+    scenario = Path(args.scenario) if args.scenario else WORLDS_DIR / "speed_bump.toml"
+    per_backend: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for backend in [b.strip() for b in args.backends.split(",") if b.strip()]:
+            options = RunOptions(
+                scenario_path=scenario,
+                out_path=Path(tmp) / f"bench-{backend}.mcap",
+                risk_threshold_j=args.risk,
+                duration_s=args.duration,
+                lidar_backend=backend,
+            )
+            result = ClosedLoop(options).run()
+            wall = result.wall_time_s
+            accounted = sum(result.breakdown_s.values())
+            breakdown = {**result.breakdown_s, "other": max(wall - accounted, 0.0)}
+            per_backend[backend] = {
+                "real_time_factor": result.sim_time_s / wall,
+                "sim_time_s": result.sim_time_s,
+                "wall_time_s": wall,
+                "outcome": result.outcome,
+                "breakdown_s": breakdown,
+                "share": {k: v / wall for k, v in breakdown.items()},
+                "log_bytes": (Path(tmp) / f"bench-{backend}.mcap").stat().st_size,
+            }
+    first = next(iter(per_backend.values()))
+    return {
+        "scenario": scenario.stem,
+        "risk_threshold_j": args.risk,
+        "real_time_factor": first["real_time_factor"],
+        "breakdown_s": first["breakdown_s"],
+        "target_real_time_factor": 5.0,
+        "backends": per_backend,
+    }

@@ -1,0 +1,143 @@
+"""``testbed run [SCENARIO] [--risk J] [--out FILE] [--seed N] [--duration S] [--gui] [--json]``.
+
+The main job: a headless closed-loop run (lidar -> Lambda-Field -> NMPC -> PyBullet car) that
+writes an MCAP log and prints a summary (``--json``: one JSON object on the last line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+from testbed.errors import ConfigError
+from testbed.world.scenario import WORLDS_DIR
+
+DEFAULT_SCENARIO = WORLDS_DIR / "speed_bump.toml"
+DEFAULT_LOG_DIR = Path("logs")
+
+
+def _number(flag: str, text: str | None, *, minimum: float, integer: bool = False):
+    if text is None:
+        return None
+    try:
+        value = int(text) if integer else float(text)
+    except ValueError:
+        kind = "an integer" if integer else "a number"
+        raise ConfigError("command line", flag, f"must be {kind}", text) from None
+    if not math.isfinite(value):
+        raise ConfigError("command line", flag, "must be finite", text)
+    if value < minimum:
+        raise ConfigError("command line", flag, f"must be >= {minimum:g}", text)
+    return value
+
+
+def default_log_path(scenario: Path, risk_j: float | None) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    risk = "default" if risk_j is None else f"{risk_j:g}"
+    return DEFAULT_LOG_DIR / f"{scenario.stem}-{risk}J-{stamp}.mcap"
+
+
+def _summary_lines(result) -> list[str]:
+    lines = [
+        f"outcome: {result.outcome}"
+        + (f" ({result.collision})" if result.collision else "")
+        + (f" ({result.error})" if result.error else ""),
+        f"scenario: {result.scenario}  threshold {result.risk_threshold_j:g} J  seed {result.seed}",
+        f"time: {result.sim_time_s:.2f} s simulated in {result.wall_time_s:.2f} s wall "
+        f"({result.sim_time_s / max(result.wall_time_s, 1e-9):.1f}x real time)",
+        f"max predicted risk of an executed plan: {result.max_predicted_risk_j:.3f} J",
+        f"max measured wheel energy: {result.max_wheel_energy_j:.3f} J",
+    ]
+    for name, speed in sorted(result.obstacle_speeds_mps.items()):
+        lines.append(f"speed over {name}: {speed:.3f} m/s (max while a wheel touches it)")
+    if result.fallbacks:
+        lines.append("fallbacks: " + ", ".join(f"{k} x{v}" for k, v in result.fallbacks.items()))
+    lines.append(f"impacts: {len(result.impacts)}")
+    for i in result.impacts:
+        lines.append(
+            f"  t={i['time_s']:6.2f}s {i['wheel']:<12} {i['obstacle']:<14} v={i['speed_mps']:.3f} "
+            f"H={i['height_m']:.3f} predicted {i['predicted_j']:.3f} J measured "
+            f"{i['measured_j']:.3f} J"
+        )
+    lines.append(f"log: {result.log_path}")
+    return lines
+
+
+def _handle(args: argparse.Namespace) -> int:
+    scenario = Path(args.scenario) if args.scenario else DEFAULT_SCENARIO
+    risk = _number("--risk", args.risk, minimum=0.0)
+    seed = _number("--seed", args.seed, minimum=0, integer=True)
+    duration = _number("--duration", args.duration, minimum=1e-9)
+    out = Path(args.out) if args.out else default_log_path(scenario, risk)
+    if args.out is None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    # Imported after the flags are checked: the simulator stack takes a second to import.
+    from testbed.loop.config import RunOptions
+    from testbed.loop.runner import ClosedLoop
+
+    options = RunOptions(
+        scenario_path=scenario,
+        out_path=out,
+        risk_threshold_j=risk,
+        seed=seed,
+        duration_s=duration,
+        lidar_backend=args.lidar_backend,
+        gui=args.gui,
+    )
+    if args.json:
+        loop = ClosedLoop(options)
+        result = loop.run()
+    else:
+        result = _run_with_progress(ClosedLoop, options)
+    if args.json:
+        print(json.dumps(result.to_json()))
+    else:
+        print("\n".join(_summary_lines(result)))
+    if result.outcome == "interrupted":
+        return 130
+    return 0 if result.outcome in ("goal", "stopped", "timeout", "collision") else 1
+
+
+def _run_with_progress(loop_cls, options):
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed:.1f}/{task.total:.0f} s sim"),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[status]}"),
+        console=None,
+        transient=True,
+        redirect_stdout=False,
+    ) as bar:
+        task = bar.add_task("run", total=1.0, status="")
+
+        def progress(sim_t: float, total: float, status: str) -> None:
+            bar.update(task, completed=sim_t, total=total, status=status)
+
+        loop = loop_cls(options, progress=progress)
+        bar.update(task, total=loop.duration_s, description=loop.scenario.name)
+        return loop.run()
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "run",
+        help="run a closed-loop scenario headless and write an MCAP log",
+        description=__doc__,
+    )
+    p.add_argument("scenario", nargs="?", help="scenario TOML (default worlds/speed_bump.toml)")
+    p.add_argument("--risk", metavar="J", help="risk threshold in Joule (default: scenario's)")
+    p.add_argument(
+        "--out", metavar="FILE", help="MCAP log (default logs/<scenario>-<risk>J-<time>.mcap)"
+    )
+    p.add_argument("--seed", metavar="N", help="seed of the run's random generator")
+    p.add_argument("--duration", metavar="S", help="simulated-time limit in seconds")
+    p.add_argument("--lidar-backend", choices=("embree", "pybullet"), default="embree")
+    p.add_argument("--gui", action="store_true", help="open the PyBullet GUI (needs a display)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+    p.set_defaults(handler=_handle)

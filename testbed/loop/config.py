@@ -1,0 +1,64 @@
+"""Settings of one closed-loop run (what ``testbed run`` resolves from flags and the scenario)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Literal
+
+from testbed.config import param, validate_fields
+from testbed.errors import ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class LogRates:
+    """Logging periods; each must be an integer multiple of the physics step. (The NMPC and
+    lidar periods are the scenario's ``run.control_period_s`` and ``run.lidar_period_s``.)
+
+    Attributes:
+        state_log_period_s: ``/vehicle/state`` and ``/tf`` period (>= 50 Hz).
+        wheel_log_period_s: ``/wheels/contact`` period (>= 200 Hz; each message carries the peak
+            of its interval).
+        grid_log_period_s: ``/map/lambda`` and ``/map/elevation`` period (>= 2 Hz).
+    """
+
+    state_log_period_s: float = param(0.02, gt=0.0, le=0.02)
+    wheel_log_period_s: float = param(0.005, gt=0.0, le=0.005)
+    grid_log_period_s: float = param(0.5, gt=0.0, le=0.5)
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """One run. ``None`` means "the scenario's default".
+
+    Attributes:
+        scenario_path: scenario TOML file.
+        risk_threshold_j: NMPC risk threshold r_threshold (Joule, >= 0).
+        seed: seed of the run's only random generator (lidar noise); recorded in the log.
+        duration_s: simulated-time limit (outcome "timeout" when reached).
+        out_path: MCAP log file to write.
+        lidar_backend: ``"embree"`` (static world, fast) or ``"pybullet"`` (sees every body).
+        stop_patience_s: the car is "stopped for good" after this long at rest with a zero
+            speed command short of the goal.
+        gui: open the PyBullet GUI (needs a display).
+        log_point_clouds: write every scan to ``/lidar/points``.
+    """
+
+    scenario_path: Path
+    out_path: Path
+    risk_threshold_j: float | None = param(None, ge=0.0)
+    seed: int | None = None
+    duration_s: float | None = param(None, gt=0.0)
+    lidar_backend: Literal["embree", "pybullet"] = "embree"
+    stop_patience_s: float = param(3.0, gt=0.0)
+    gui: bool = False
+    log_point_clouds: bool = True
+    rates: LogRates = dataclasses.field(default_factory=LogRates)
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+        if self.seed is not None and self.seed < 0:
+            raise ConfigError("", "seed", "must be >= 0", self.seed)

@@ -1,0 +1,445 @@
+"""The closed loop: lidar -> Lambda-Field mapper -> NMPC -> car in PyBullet, logged to MCAP.
+
+This module is the only place where the simulator, the sensor, the mapper, the planner and the
+logger meet. Per physics step the wheel contacts are measured (and their interval peaks kept for
+``/wheels/contact``) and the impact detector runs; the lidar and mapper run every
+``lidar_period_s``, the NMPC every ``control_period_s`` (its command is held in between, applied
+through the car's joints with true Ackermann steering).
+
+The run ends with one of these outcomes:
+
+- ``"goal"``: the rear axle is within the scenario's goal tolerance;
+- ``"stopped"``: the car rests with a zero speed command for ``stop_patience_s`` short of the goal
+  (the planner may not cross what is in front of it);
+- ``"collision"``: any part of the car touches a non-traversable object (wall, pole, cone,
+  building), the chassis touches anything, or a wheel hits a curb higher than the wheel radius;
+- ``"timeout"``: the simulated-time limit is reached;
+- ``"interrupted"`` (SIGINT/SIGTERM) or ``"error"`` (an exception inside the loop; re-raised
+  after the log is finished).
+
+Whatever happens, the MCAP file is finished (summary + index) with the run's result as the
+``result`` metadata record.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from testbed import __version__
+from testbed.config import to_mapping
+from testbed.control.nmpc import NMPCConfig, RiskNMPC
+from testbed.logs.writer import BASE_FRAME, LIDAR_FRAME, WORLD_FRAME, McapLogger, SceneMesh
+from testbed.loop.config import RunOptions
+from testbed.mapping import LambdaFieldMapper, MapperConfig
+from testbed.robot.config import load_robot
+from testbed.robot.urdf import BASE_LINK
+from testbed.sensors import EmbreeRayBackend, LidarSensor, PyBulletRayBackend, load_pattern
+from testbed.sim.simulation import Simulation
+from testbed.world import build_static_objects, load_scenario
+
+#: Radius of the start-area prior (m): the VLP-16's blind disk at 1 m height is 3.7 m.
+START_CLEAR_RADIUS_M = 4.0
+
+OUTCOMES = ("goal", "stopped", "timeout", "collision", "interrupted", "error")
+
+
+class _InterruptedError(Exception):
+    """Raised from the SIGTERM handler so that the loop unwinds through ``finally``."""
+
+
+@dataclass
+class RunResult:
+    """What ``testbed run --json`` prints (see :meth:`to_json`)."""
+
+    outcome: str
+    reached_goal: bool
+    sim_time_s: float
+    wall_time_s: float
+    max_predicted_risk_j: float
+    max_wheel_energy_j: float
+    impacts: list[dict[str, Any]]
+    log_path: str
+    risk_threshold_j: float
+    seed: int
+    scenario: str
+    obstacle_speeds_mps: dict[str, float] = field(default_factory=dict)
+    collision: str | None = None
+    error: str | None = None
+    fallbacks: dict[str, int] = field(default_factory=dict)
+    breakdown_s: dict[str, float] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass
+class _Timers:
+    totals: dict[str, float] = field(default_factory=dict)
+
+    def add(self, name: str, since: float) -> float:
+        now = time.perf_counter()
+        self.totals[name] = self.totals.get(name, 0.0) + (now - since)
+        return now
+
+
+class ClosedLoop:
+    """One closed-loop run; build it, then call :meth:`run` once.
+
+    Args:
+        options: the resolved run options (flags + scenario defaults).
+        progress: optional callback ``progress(sim_time_s, duration_s, status_text)`` called a few
+            times per simulated second (the CLI draws a progress bar with it).
+    """
+
+    def __init__(
+        self,
+        options: RunOptions,
+        progress: Callable[[float, float, str], None] | None = None,
+    ) -> None:
+        self.options = options
+        self.progress = progress
+        self.start_clear_radius_m = START_CLEAR_RADIUS_M
+        self.scenario = load_scenario(options.scenario_path)
+        self.robot = load_robot(self.scenario.robot_path)
+        run_defaults = self.scenario.run
+        self.threshold_j = (
+            options.risk_threshold_j
+            if options.risk_threshold_j is not None
+            else run_defaults.risk_threshold_j
+        )
+        self.seed = options.seed if options.seed is not None else run_defaults.seed
+        self.duration_s = (
+            options.duration_s if options.duration_s is not None else run_defaults.duration_s
+        )
+
+    # -- set-up -------------------------------------------------------------------------------
+    def _metadata(self) -> dict[str, Any]:
+        sc = self.scenario
+        return {
+            "scenario": sc.name,
+            "scenario_path": str(sc.source_path),
+            "risk_threshold_j": self.threshold_j,
+            "seed": self.seed,
+            "duration_s": self.duration_s,
+            "testbed_version": __version__,
+            "reference_path_xy": np.asarray(sc.reference_path_xy).tolist(),
+            "goal_xy": list(sc.goal_xy),
+            "options": to_mapping(self.options),
+            "robot": to_mapping(self.robot),
+            "world": to_mapping(sc.world),
+        }
+
+    def run(self) -> RunResult:
+        """Run to an outcome; the log is finished whatever happens (see module docstring)."""
+        opts = self.options
+        rates = opts.rates
+        wall_start = time.perf_counter()
+        timers = _Timers()
+        rng = np.random.default_rng(self.seed)
+        static_objects = build_static_objects(self.scenario.world)
+
+        logger = McapLogger(opts.out_path)
+        sim = None
+        state = _RunState()
+        # SIGINT/SIGTERM only set a flag, checked between physics steps: raising from the
+        # handler could land inside a C extension (CasADi, PyBullet) and corrupt its state.
+        stop_signal: list[str] = []
+        previous_handlers: dict[int, Any] = {}
+
+        def _on_signal(signum: int, frame: Any) -> None:
+            stop_signal.append(signal.Signals(signum).name)
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                previous_handlers[sig] = signal.signal(sig, _on_signal)
+            except ValueError:  # not in the main thread: signals stay the caller's business
+                break
+        try:
+            logger.add_metadata("run", self._metadata())
+            sim = Simulation(self.scenario, self.robot, gui=opts.gui)
+            car = sim.car
+            dt = sim.dt_s
+            run_cfg = self.scenario.run
+            steps_control = sim.steps_per_period(run_cfg.control_period_s)
+            steps_lidar = sim.steps_per_period(run_cfg.lidar_period_s)
+            steps_state = sim.steps_per_period(rates.state_log_period_s)
+            steps_wheels = sim.steps_per_period(rates.wheel_log_period_s)
+            steps_grid = sim.steps_per_period(rates.grid_log_period_s)
+            max_steps = math.ceil(self.duration_s / dt - 1e-9)
+
+            if opts.lidar_backend == "embree":
+                backend = EmbreeRayBackend(static_objects)
+            else:
+                backend = PyBulletRayBackend(sim.client, ignore_body_ids=[car.body_id])
+            pattern = load_pattern(self.scenario.lidar_pattern_path or run_cfg.lidar_pattern)
+            sensor = LidarSensor(
+                pattern, backend, range_noise_std_m=run_cfg.range_noise_std_m,
+                dropout_prob=run_cfg.dropout_prob, rng=rng,
+            )
+            start = self.scenario.start
+            mapper = LambdaFieldMapper(MapperConfig.for_robot(self.robot), (start.x_m, start.y_m))
+            planner = RiskNMPC(NMPCConfig(), self.robot)
+            detector = sim.impact_detector()
+            # The lidar never sees the disk around itself (VLP-16 at 1 m: 3.7 m radius), and the
+            # planner refuses unknown cells: state the prior that the car was placed on free flat
+            # ground at the height its own pose gives (observed cells are never overwritten).
+            vs0 = car.state()
+            lidar_xy = car.lidar_pose()[0][:2]
+            mapper.seed_flat_ground(
+                (float(lidar_xy[0]), float(lidar_xy[1])), self.start_clear_radius_m,
+                elevation_m=vs0.z_m - self.robot.wheel_radius_m,
+            )
+            reference = np.asarray(self.scenario.reference_path_xy, dtype=float)
+            goal = np.asarray(self.scenario.goal_xy, dtype=float)
+
+            logger.log_scene(
+                0.0,
+                [SceneMesh(o.name, o.kind, o.mesh.vertices, o.mesh.faces) for o in static_objects],
+            )
+            ground_names = {o.name for o in static_objects if o.kind == "ground"}
+            last_contacts = None
+            wheel_peaks: dict[str, dict[str, Any]] = {}
+            lidar_offset = None
+            last_speed_cmd = 0.0
+            for step in range(max_steps + 1):
+                if stop_signal:
+                    raise _InterruptedError(stop_signal[0])
+                t = step * dt
+                if step % steps_lidar == 0:
+                    t0 = time.perf_counter()
+                    pos, quat = car.lidar_pose()
+                    cloud = sensor.scan(pos, quat, t)
+                    t0 = timers.add("lidar", t0)
+                    vs = car.state()
+                    mapper.update(cloud.points_world, cloud.origin, robot_xy=(vs.x_m, vs.y_m))
+                    t0 = timers.add("mapping", t0)
+                    if opts.log_point_clouds:
+                        logger.log_point_cloud(t, cloud.points_world)
+                    timers.add("logging", t0)
+                if step % steps_control == 0:
+                    t0 = time.perf_counter()
+                    vs = car.state()
+                    snapshot = mapper.snapshot()
+                    forbidden = _forbidden_grid(self.scenario.world, snapshot)
+                    result = planner.step(
+                        (vs.x_m, vs.y_m, vs.yaw_rad), snapshot, reference, self.threshold_j,
+                        forbidden=forbidden,
+                    )
+                    t0 = timers.add("nmpc", t0)
+                    car.command(result.speed_mps, result.steer_rad)
+                    last_speed_cmd = result.speed_mps
+                    state.record_control(result)
+                    logger.log_json("/control", t, {
+                        "time_s": t,
+                        "speed_cmd_mps": result.speed_mps,
+                        "steer_cmd_rad": result.steer_rad,
+                        "solve_ms": result.solve_ms,
+                        "status": result.status,
+                        "fallback": result.fallback,
+                        "predicted_risk_j": result.exact_risk_j,
+                        "risk_threshold_j": self.threshold_j,
+                    })
+                    logger.log_plan(t, result.plan_xy_yaw)
+                    timers.add("logging", t0)
+                if step % steps_grid == 0:
+                    t0 = time.perf_counter()
+                    snap = mapper.snapshot()
+                    origin = tuple(float(v) for v in snap.origin_xy)
+                    logger.log_grid("/map/lambda", t, origin, snap.resolution_m, snap.lambda_,
+                                    "lambda")
+                    elevation = np.where(snap.known, snap.elevation_m, np.nan)
+                    logger.log_grid("/map/elevation", t, origin, snap.resolution_m, elevation,
+                                    "elevation")
+                    timers.add("logging", t0)
+                if step % steps_state == 0:
+                    t0 = time.perf_counter()
+                    vs = car.state()
+                    logger.log_json("/vehicle/state", t, {
+                        "time_s": t, "x_m": vs.x_m, "y_m": vs.y_m, "z_m": vs.z_m,
+                        "yaw_rad": vs.yaw_rad, "roll_rad": vs.roll_rad, "pitch_rad": vs.pitch_rad,
+                        "speed_mps": vs.speed_mps, "steer_rad": vs.steer_rad,
+                    })
+                    base_pos, base_quat = car.link_pose(BASE_LINK)
+                    logger.log_transform(t, WORLD_FRAME, BASE_FRAME, base_pos, base_quat)
+                    if lidar_offset is None:
+                        lidar_offset = _relative_pose(base_pos, base_quat, *car.lidar_pose())
+                        logger.log_transform(t, BASE_FRAME, LIDAR_FRAME, *lidar_offset)
+                    timers.add("logging", t0)
+                    for w in last_contacts.wheels if last_contacts is not None else ():
+                        for obj in w.objects:
+                            if obj.name not in ground_names:
+                                state.obstacle_speed(obj.name, abs(vs.speed_mps))
+                    outcome = self._check_end(vs, goal, t, last_speed_cmd, state)
+                    if outcome is not None:
+                        state.outcome = outcome
+                        break
+                if step == max_steps:
+                    state.outcome = "timeout"
+                    break
+
+                t0 = time.perf_counter()
+                sim.step()
+                t0 = timers.add("physics", t0)
+                contacts = car.wheel_contacts()
+                for impact in detector.update(sim.time_s, contacts):
+                    state.record_impact(impact)
+                    logger.log_json("/impacts", sim.time_s, state.impacts[-1])
+                for w in contacts.wheels:
+                    peak = wheel_peaks.get(w.name)
+                    if peak is None or w.energy_j > peak["energy_j"]:
+                        wheel_peaks[w.name] = {
+                            "normal_force_n": w.normal_force_n,
+                            "compression_m": w.compression_m,
+                            "energy_j": w.energy_j,
+                            "touching": w.touching or "",
+                        }
+                    elif w.touching and not peak["touching"]:
+                        peak["touching"] = w.touching
+                    state.max_wheel_energy_j = max(state.max_wheel_energy_j, w.energy_j)
+                last_contacts = contacts
+                timers.add("impacts", t0)
+                if (step + 1) % steps_wheels == 0:
+                    t0 = time.perf_counter()
+                    logger.log_json("/wheels/contact", sim.time_s, {
+                        "time_s": sim.time_s, "interval_s": steps_wheels * dt,
+                        "wheels": wheel_peaks,
+                    })
+                    wheel_peaks = {}
+                    timers.add("logging", t0)
+                collision = sim.collision() if (step + 1) % steps_wheels == 0 else None
+                if collision is not None:
+                    state.outcome = "collision"
+                    state.collision = collision
+                    logger.log_json("/run/events", sim.time_s, {
+                        "time_s": sim.time_s, "kind": "collision", "message": collision})
+                    break
+                if self.progress is not None and step % (steps_control * 5) == 0:
+                    self.progress(sim.time_s, self.duration_s, state.status_text())
+            state.sim_time_s = sim.time_s
+        except (KeyboardInterrupt, _InterruptedError) as exc:
+            state.outcome = "interrupted"
+            state.error = f"interrupted ({exc or 'SIGINT'})"
+            _safe_event(logger, state.sim_time_s, "interrupted", state.error)
+        except Exception as exc:
+            state.outcome = "error"
+            state.error = f"{type(exc).__name__}: {exc}"
+            _safe_event(logger, state.sim_time_s, "error", state.error)
+            raise
+        finally:
+            if sim is not None:
+                state.sim_time_s = sim.time_s
+                sim.close()
+            for sig, handler in previous_handlers.items():
+                signal.signal(sig, handler)
+            result = RunResult(
+                outcome=state.outcome or "error",
+                reached_goal=state.outcome == "goal",
+                sim_time_s=state.sim_time_s,
+                wall_time_s=time.perf_counter() - wall_start,
+                max_predicted_risk_j=state.max_predicted_risk_j,
+                max_wheel_energy_j=state.max_wheel_energy_j,
+                impacts=state.impacts,
+                log_path=str(opts.out_path),
+                risk_threshold_j=self.threshold_j,
+                seed=self.seed,
+                scenario=self.scenario.name,
+                obstacle_speeds_mps=state.obstacle_speeds,
+                collision=state.collision,
+                error=state.error,
+                fallbacks=state.fallbacks,
+                breakdown_s=dict(timers.totals),
+            )
+            try:
+                logger.add_metadata("result", result.to_json())
+            finally:
+                logger.close()
+        return result
+
+    def _check_end(
+        self, vs: Any, goal: np.ndarray, t: float, speed_cmd: float, state: _RunState
+    ) -> str | None:
+        if math.hypot(vs.x_m - goal[0], vs.y_m - goal[1]) <= self.scenario.goal_tolerance_m:
+            return "goal"
+        at_rest = abs(vs.speed_mps) < 0.02 and speed_cmd < 0.05
+        if at_rest and t > 1.0:
+            if state.rest_since is None:
+                state.rest_since = t
+            elif t - state.rest_since >= self.options.stop_patience_s:
+                return "stopped"
+        else:
+            state.rest_since = None
+        return None
+
+
+@dataclass
+class _RunState:
+    outcome: str | None = None
+    sim_time_s: float = 0.0
+    max_predicted_risk_j: float = 0.0
+    max_wheel_energy_j: float = 0.0
+    impacts: list[dict[str, Any]] = field(default_factory=list)
+    obstacle_speeds: dict[str, float] = field(default_factory=dict)
+    fallbacks: dict[str, int] = field(default_factory=dict)
+    collision: str | None = None
+    error: str | None = None
+    rest_since: float | None = None
+    last_status: str = ""
+
+    def record_control(self, result: Any) -> None:
+        if result.exact_risk_j is not None and math.isfinite(result.exact_risk_j):
+            self.max_predicted_risk_j = max(self.max_predicted_risk_j, result.exact_risk_j)
+        if result.fallback:
+            self.fallbacks[result.fallback] = self.fallbacks.get(result.fallback, 0) + 1
+        self.last_status = result.status
+
+    def record_impact(self, impact: Any) -> None:
+        self.impacts.append({
+            "time_s": impact.time_s,
+            "wheel": impact.wheel,
+            "obstacle": impact.obstacle,
+            "speed_mps": impact.speed_mps,
+            "height_m": impact.height_m,
+            "psi_rad": impact.psi_rad,
+            "peak_compression_m": impact.peak_compression_m,
+            "predicted_j": impact.predicted_j,
+            "measured_j": impact.peak_energy_j,
+        })
+
+    def obstacle_speed(self, name: str, speed: float) -> None:
+        self.obstacle_speeds[name] = max(self.obstacle_speeds.get(name, 0.0), speed)
+
+    def status_text(self) -> str:
+        return f"max risk {self.max_predicted_risk_j:.2f} J  impacts {len(self.impacts)}"
+
+
+def _safe_event(logger: McapLogger, t: float, kind: str, message: str) -> None:
+    # The log must still be finished; the original error matters more than this event.
+    with contextlib.suppress(Exception):
+        logger.log_json("/run/events", t, {"time_s": t, "kind": kind, "message": message})
+
+
+def _forbidden_grid(world: Any, snapshot: Any) -> np.ndarray:
+    """Forbidden mask (closed lane, off the road) sampled at the snapshot's cell centres."""
+    ny, nx = snapshot.shape
+    x = snapshot.origin_xy[0] + (np.arange(nx) + 0.5) * snapshot.resolution_m
+    y = snapshot.origin_xy[1] + (np.arange(ny) + 0.5) * snapshot.resolution_m
+    xx, yy = np.meshgrid(x, y)
+    return np.asarray(world.forbidden_mask(xx, yy), dtype=bool)
+
+
+def _relative_pose(p0, q0, p1, q1):
+    """Pose of frame 1 in frame 0 (positions (3,), quaternions xyzw)."""
+    from scipy.spatial.transform import Rotation
+
+    r0 = Rotation.from_quat(q0)
+    rel_p = r0.inv().apply(np.asarray(p1) - np.asarray(p0))
+    rel_q = (r0.inv() * Rotation.from_quat(q1)).as_quat()
+    return tuple(rel_p), tuple(rel_q)
