@@ -277,7 +277,13 @@ class FastOCP:
         max_iter: iteration limit of one inner solve.
     """
 
-    def __init__(self, spec: OcpSpec, solver: str = "fatrop", max_iter: int = 100) -> None:
+    def __init__(
+        self,
+        spec: OcpSpec,
+        solver: str = "fatrop",
+        max_iter: int = 100,
+        warm_rounds: bool = True,
+    ) -> None:
         self.spec = spec
         self.solver_name = solver
         n = spec.crop_cells
@@ -359,7 +365,7 @@ class FastOCP:
         self.nlp = nlpsol_cached(nlp, solver, opts)
         # later gather rounds start at the previous round's primal-dual solution
         self.nlp_warm = self.nlp
-        if solver == "ipopt":
+        if solver == "ipopt" and warm_rounds:
             warm = dict(opts)
             warm["ipopt"] = dict(
                 opts["ipopt"],
@@ -396,6 +402,25 @@ class FastOCP:
         idx = flat[self._pt_of][:, None] + self._corner_off[None, :] + self._field_off[:, None]
         return base, coeffs[idx.reshape(-1)]
 
+    def _values(self, w: np.ndarray, base: np.ndarray, vals: np.ndarray) -> np.ndarray:
+        """The solver's field values at ``w`` for given cell bases and control points."""
+        px, py = self.points_fn(w)
+        res = self.spec.resolution_m
+        tu = np.clip(np.asarray(px, float).reshape(-1) / res - 0.5 - base[0::2], -0.5, 1.5)
+        tv = np.clip(np.asarray(py, float).reshape(-1) / res - 0.5 - base[1::2], -0.5, 1.5)
+        bu = np.stack(cubic_basis(tu))  # (4, n_pts)
+        bv = np.stack(cubic_basis(tv))
+        wts = (bu[:, None, :] * bv[None, :, :]).reshape(16, -1)  # a-major, as gathered
+        v = vals.reshape(-1, 16)
+        return np.maximum(np.einsum("sk,ks->s", v, wts[:, self._pt_of]), 0.0)
+
+    def _same_fields(self, w, base, vals, base_new, vals_new, tol: float = 1e-6) -> bool:
+        """Whether re-gathering would not change any field value at ``w`` (e.g. the points that
+        changed cell are in free space): then ``w`` solves the true problem too."""
+        old = self._values(w, base, vals)
+        new = self._values(w, base_new, vals_new)
+        return bool(np.max(np.abs(old - new), initial=0.0) <= tol * (1.0 + np.max(np.abs(new))))
+
     def solve(
         self,
         w0: np.ndarray,
@@ -413,6 +438,8 @@ class FastOCP:
         w = np.asarray(w0, float).copy()
         lam = lam_g0
         lam_x = lam_x0
+        rounds: list[tuple[int, str, float]] = []
+        self.last_rounds = rounds  # (iterations, status, largest position change) per round
         iters = 0
         status = "not started"
         out_ok = False
@@ -461,11 +488,15 @@ class FastOCP:
             out_ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w_new)))
             step = float(np.max(np.abs(w_new[pos] - w[pos]))) if w_new.size else 0.0
             w = w_new
+            rounds.append((int(stats.get("iter_count", 0) or 0), status, round(step, 4)))
             if not out_ok:
                 break
             base_new, vals_new = self.gather(w, coeffs)
             at_trust = step >= trust_m - 1e-6
-            if np.array_equal(base_new, base) and not at_trust:
+            if not at_trust and (
+                np.array_equal(base_new, base)
+                or self._same_fields(w, base, vals, base_new, vals_new)
+            ):
                 break
             base, vals = base_new, vals_new
             if step < 1e-4:
@@ -475,7 +506,8 @@ class FastOCP:
                 out_ok = False
                 break
         else:
-            if not np.array_equal(self.gather(w, coeffs)[0], base):
+            b_end, v_end = self.gather(w, coeffs)
+            if not (np.array_equal(b_end, base) or self._same_fields(w, base, vals, b_end, v_end)):
                 status = f"outer iterations did not settle in {max_outer}"
                 out_ok = False
         ms = (time.perf_counter() - t0) * 1e3
