@@ -45,6 +45,14 @@ class RunOptions:
             speed command short of the goal.
         gui: open the PyBullet GUI (needs a display).
         log_point_clouds: write every scan to ``/lidar/points``.
+        nmpc_time_budget_ms: wall-clock budget of one NMPC step; a plan from a later solve is
+            not executed (fallback). The simulation waits for the controller, so by default the
+            budget is generous and runs are reproducible whatever the machine's load; the solve
+            times are logged in ``/control`` either way. Pass 80 (ms) to emulate the real-time
+            deadline of the 100 ms control period.
+        controller: ``"corridor"`` (default: :class:`~testbed.control.corridor.CorridorNMPC`,
+            the map as 1-D corridor profiles) or ``"patch"`` (:class:`~testbed.control.RiskNMPC`,
+            2-D spline patches of the map; slower).
     """
 
     scenario_path: Path
@@ -56,6 +64,8 @@ class RunOptions:
     stop_patience_s: float = param(3.0, gt=0.0)
     gui: bool = False
     log_point_clouds: bool = True
+    nmpc_time_budget_ms: float = param(5000.0, gt=0.0)
+    controller: Literal["corridor", "patch"] = "corridor"
     rates: LogRates = dataclasses.field(default_factory=LogRates)
 
     def __post_init__(self) -> None:

@@ -35,6 +35,7 @@ import numpy as np
 
 from testbed import __version__
 from testbed.config import to_mapping
+from testbed.control.corridor import CorridorNMPC
 from testbed.control.nmpc import NMPCConfig, RiskNMPC
 from testbed.logs.writer import BASE_FRAME, LIDAR_FRAME, WORLD_FRAME, McapLogger, SceneMesh
 from testbed.loop.config import RunOptions
@@ -186,7 +187,12 @@ class ClosedLoop:
             )
             start = self.scenario.start
             mapper = LambdaFieldMapper(MapperConfig.for_robot(self.robot), (start.x_m, start.y_m))
-            planner = RiskNMPC(NMPCConfig(), self.robot)
+            nmpc_config = NMPCConfig(time_budget_ms=opts.nmpc_time_budget_ms)
+            planner = (
+                CorridorNMPC(nmpc_config, self.robot)
+                if opts.controller == "corridor"
+                else RiskNMPC(nmpc_config, self.robot)
+            )
             detector = sim.impact_detector()
             # The lidar never sees the disk around itself (VLP-16 at 1 m: 3.7 m radius), and the
             # planner refuses unknown cells: state the prior that the car was placed on free flat

@@ -85,6 +85,7 @@ def _handle(args: argparse.Namespace) -> int:
         seed=seed,
         duration_s=duration,
         lidar_backend=args.lidar_backend,
+        controller=args.controller,
         gui=args.gui,
     )
     if args.json:
@@ -138,6 +139,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", metavar="N", help="seed of the run's random generator")
     p.add_argument("--duration", metavar="S", help="simulated-time limit in seconds")
     p.add_argument("--lidar-backend", choices=("embree", "pybullet"), default="embree")
+    p.add_argument(
+        "--controller", choices=("corridor", "patch"), default="corridor",
+        help="NMPC formulation: 1-D corridor profiles (fast) or 2-D spline patches",
+    )
     p.add_argument("--gui", action="store_true", help="open the PyBullet GUI (needs a display)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(handler=_handle)

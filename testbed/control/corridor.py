@@ -1,0 +1,678 @@
+"""The fast risk-constrained NMPC: the map enters the solver as 1-D corridor profiles.
+
+The paper's NMPC (Ackermann kinematics at the rear axle, cost Z1 + Z2 + Z3, bounds on v and
+delta, hard constraint E[r] <= r_threshold) with the map reduced, before each solve, to four
+smooth functions of the arc length s along a straight frame laid on the reference path at the
+robot (s ahead, d to the left; the frame's origin is the rear axle's projection):
+
+- ``lo(s)``, ``hi(s)``: the lateral band the axle centres may occupy at station s, so that the
+  footprint (track + wheel width, plus a margin) stays out of blocked cells: unknown, forbidden
+  (closed lane, off the road), off-map, not climbable (H >= R: walls, poles, cones) and, at a
+  zero threshold, every cell with lambda > 0. Which band when a station has several (go left
+  or right of an obstacle, or keep to the reference) is a discrete choice made outside the NLP:
+  the band is propagated from the robot's own position forward, preferring the one nearest the
+  reference path, so the car leaves the reference only where it is blocked. Where no band
+  continues, the corridor ends and the plan must stop before it.
+- ``Lam(s)``: the cumulative ``da * lambda`` swept by the leading footprint row up to s, taken at
+  the worst lateral placement inside the band (conservative), and ``Hd(s)`` the largest H there.
+  The surrogate risk along the plan is then the paper's sum
+  ``E = sum_k exp(-(Lam(f_k) - Lam(f_0))) (1 - exp(-(Lam(f_k+1) - Lam(f_k)))) r(v_k, Hd(f_k+1))``
+  over the leading-row stations ``f_k``, plus the cells under the car now.
+
+Each profile is a uniform cubic B-spline whose control points are solver parameters; the
+control points are dilated by two knots (max for lo, Lam, Hd; min for hi) so that the spline,
+which never leaves the hull of its local control points, is conservative. Every stage sums only
+the basis functions its station can reach (the rear axle moves at most ``v_max dt`` per step),
+so the NLP is small, pure SX, and built once. The exact discrete model then verifies every plan
+(:func:`testbed.control.verify.verify_plan`), with the footprint rows placed at the tyres'
+contact points (``contact_lead_m`` ahead of each axle), where the wheels meet a border.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
+from testbed.control.reference import reference_states
+from testbed.control.verify import sanitize, start_cells, verify_plan
+from testbed.mapping.snapshot import MapSnapshot
+from testbed.risk.energy import WheelModel
+from testbed.risk.path import Footprint
+
+_S_BEHIND_M = 1.0  # stations kept behind the rear axle (m)
+_KNOT_M = 0.2  # B-spline knot spacing of the profiles (m)
+_STATION_M = 0.1  # sampling of the map along s (m)
+_LATERAL_M = 0.1  # sampling of the map across d (m)
+_HALF_WIDTH_M = 6.0  # lateral extent of the sampled corridor (m)
+_LOOKAHEAD_M = 9.5  # stations sampled ahead of the rear axle (the map reaches 10 m)
+
+
+def _bspline_kernel(t: Any) -> Any:
+    """Uniform cubic B-spline basis centred on 0 (support [-2, 2]); C2 in t."""
+    a = ca.fabs(t)
+    return (ca.fmax(2.0 - a, 0.0) ** 3 - 4.0 * ca.fmax(1.0 - a, 0.0) ** 3) / 6.0
+
+
+@dataclasses.dataclass
+class _Corridor:
+    stations: np.ndarray  # (S,) s of each station
+    lo: np.ndarray  # (S,) lowest allowed d of the axle centres (hard)
+    hi: np.ndarray  # (S,) highest allowed d (hard)
+    lo_soon: np.ndarray  # (S,) lo tightened by what is needed further on (soft)
+    hi_soon: np.ndarray  # (S,) hi tightened likewise (soft)
+    lam_cum: np.ndarray  # (S,) cumulative da*lambda of the leading row
+    h_max: np.ndarray  # (S,) largest H reachable by the row at the station
+    s_end: float  # stations >= s_end are not reachable (corridor ends)
+    name: str
+
+
+class CorridorNMPC:
+    """Risk-constrained NMPC with corridor profiles (see the module docstring).
+
+    Args:
+        config: the paper's settings (:class:`~testbed.control.nmpc.NMPCConfig`); ``solver`` is
+            ignored (IPOPT), the map-field options of the 2-D formulation are unused.
+        robot: ``RobotConfig`` (or an object with the same attributes).
+        lateral_margin_m: clearance kept between the footprint and blocked cells.
+        contact_lead_m: how far ahead of an axle the tyre meets a border (m); the footprint rows
+            of the surrogate and of the exact check sit there. For R = 0.25 m a 9 cm border is
+            met 0.19 m ahead of the axle.
+        guidance_weight: weight of the soft band (per m^2 of lateral shortfall and stage) that
+            makes the car start a lane change while it can still complete it; an addition to
+            the paper's cost, zero whenever no blocked band lies ahead.
+    """
+
+    def __init__(
+        self,
+        config: NMPCConfig,
+        robot: Any,
+        *,
+        lateral_margin_m: float = 0.1,
+        contact_lead_m: float = 0.2,
+        guidance_weight: float = 20.0,
+    ) -> None:
+        self.config = config
+        self.robot = robot
+        self.wheel = WheelModel.from_robot(robot)
+        self.v_max = float(config.v_max_mps or robot.max_speed_mps)
+        self.steer_max = float(config.steer_max_rad or robot.max_steer_rad)
+        self.wheelbase = float(robot.wheelbase_m)
+        width = float(robot.track_m) + float(
+            config.wheel_width_m or getattr(robot, "wheel_width_m", 0.8 * robot.wheel_radius_m)
+        )
+        self.half_width_m = 0.5 * width + lateral_margin_m
+        self.lead_m = contact_lead_m
+        self.guidance_weight = guidance_weight
+        self.footprint = Footprint(
+            width_m=width, row_offsets_m=(self.wheelbase + contact_lead_m, contact_lead_m)
+        )
+        n = config.horizon_steps
+        reach = self.v_max * n * config.dt_s
+        self._s_min = -_S_BEHIND_M
+        self._s_max = reach + self.wheelbase + contact_lead_m + 1.0
+        self._knots = np.arange(self._s_min - 2 * _KNOT_M, self._s_max + 3 * _KNOT_M, _KNOT_M)
+        self._stations = np.arange(
+            self._s_min, max(self._s_max + 4 * _KNOT_M, _LOOKAHEAD_M), _STATION_M
+        )
+        # smallest turning radius of the kinematic model: the lateral shift it can still make
+        # over a distance D ahead (an S-bend back to the same heading) is D^2 / (4 R_min)
+        self._r_min_m = self.wheelbase / math.tan(self.steer_max)
+        self._lat = np.arange(-_HALF_WIDTH_M, _HALF_WIDTH_M + 1e-9, _LATERAL_M)
+        self._solver: Any = None
+        self._last_plan: tuple[np.ndarray, np.ndarray] | None = None  # (poses, controls)
+        self._last_w: np.ndarray | None = None
+        self.build_s = 0.0
+
+    # -- the NLP (built once) ---------------------------------------------------------------
+    def _build(self) -> None:
+        t0 = time.perf_counter()
+        c = self.config
+        n, dt, L = c.horizon_steps, c.dt_s, self.wheelbase
+        nk = self._knots.size
+        X = ca.SX.sym("X", 3, n + 1)
+        U = ca.SX.sym("U", 2, n)
+        x0 = ca.SX.sym("x0", 3)
+        xr = ca.SX.sym("xr", 3, n + 1)
+        frame = ca.SX.sym("frame", 4)  # origin (2), tangent (2)
+        c_lo, c_hi, c_los, c_his, c_lam, c_h = (
+            ca.SX.sym(nm, nk) for nm in ("c_lo", "c_hi", "c_los", "c_his", "c_lam", "c_h")
+        )
+        s_end = ca.SX.sym("s_end")
+        thr = ca.SX.sym("thr")
+        now_lam = ca.SX.sym("now_lam")  # da*lambda of the cells under the car now
+        now_h = ca.SX.sym("now_h")  # their largest H
+        risk_on = ca.SX.sym("risk_on")  # 0 at a zero threshold: the risk row is 0 <= thr
+        p = ca.vertcat(x0, ca.vec(xr), frame, c_lo, c_hi, c_los, c_his, c_lam, c_h, s_end, thr,
+                       now_lam, now_h, risk_on)
+        o, tng = frame[0:2], frame[2:4]
+        nrm = ca.vertcat(-tng[1], tng[0])
+
+        def field(coef: Any, s: Any, s_lo: float, s_hi: float) -> Any:
+            lo_j = max(0, math.floor((s_lo - self._knots[0]) / _KNOT_M) - 2)
+            hi_j = min(nk - 1, math.ceil((s_hi - self._knots[0]) / _KNOT_M) + 2)
+            acc = 0
+            for j in range(lo_j, hi_j + 1):
+                acc += coef[j] * _bspline_kernel((s - self._knots[j]) / _KNOT_M)
+            return acc
+
+        m, R = self.wheel.mass_kg, self.wheel.wheel_radius_m
+
+        def energy(v: Any, h: Any) -> Any:
+            hc = ca.fmin(ca.fmax(h, 0.0), R)
+            return 0.5 * m * v * v * (2.0 * R * hc - hc * hc) / (R * R)
+
+        g, lbg, ubg = [X[:, 0] - x0], [0.0] * 3, [0.0] * 3
+        J = 0
+        Q, QN = np.diag(c.q_diag), np.diag(c.qn_diag)
+        risk = (1.0 - ca.exp(-now_lam)) * energy(U[0, 0], now_h)
+        lead = self.lead_m
+        lam_prev: Any = None
+        lam_front0: Any = None
+        for k in range(n + 1):
+            xk = X[:, k]
+            s_reach = self.v_max * dt * k
+            pos = xk[0:2]
+            head = ca.vertcat(ca.cos(xk[2]), ca.sin(xk[2]))
+            s_r = ca.dot(pos - o, tng)
+            d_r = ca.dot(pos - o, nrm)
+            s_f = ca.dot(pos + L * head - o, tng)
+            d_f = ca.dot(pos + L * head - o, nrm)
+            s_lead = s_f + lead
+            lo_r = field(c_lo, s_r, -0.5, s_reach + 0.1)
+            hi_r = field(c_hi, s_r, -0.5, s_reach + 0.1)
+            lo_f = field(c_lo, s_f, L - 0.5, L + s_reach + 0.1)
+            hi_f = field(c_hi, s_f, L - 0.5, L + s_reach + 0.1)
+            lam_f = field(c_lam, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
+            if k > 0:
+                # guidance, not the paper's cost: start a lane change early enough to make it
+                for dd, ss, off in ((d_r, s_r, 0.0), (d_f, s_f, L)):
+                    los = field(c_los, ss, off - 0.5, off + s_reach + 0.1)
+                    his = field(c_his, ss, off - 0.5, off + s_reach + 0.1)
+                    J += self.guidance_weight * (
+                        ca.fmax(los - dd, 0.0) ** 2 + ca.fmax(dd - his, 0.0) ** 2
+                    )
+                g += [d_r - lo_r, hi_r - d_r, d_f - lo_f, hi_f - d_f, s_end - s_lead, s_r]
+                lbg += [0.0, 0.0, 0.0, 0.0, 0.0, -0.5]
+                ubg += [ca.inf] * 5 + [ca.inf]
+                g.append(X[:, k] - _step(X[:, k - 1], U[:, k - 1], dt, L))
+                lbg += [0.0] * 3
+                ubg += [0.0] * 3
+                h_f = field(c_h, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
+                survive = ca.exp(-(lam_prev - lam_front0))
+                risk += survive * (1.0 - ca.exp(-(lam_f - lam_prev))) * energy(U[0, k - 1], h_f)
+            else:
+                lam_front0 = lam_f
+            lam_prev = lam_f
+            e = xk - xr[:, k]
+            if k < n:
+                J += ca.mtimes([e.T, Q, e]) + c.w_v * (U[0, k] - self.v_max) ** 2
+                if c.w_dv > 0 and k > 0:
+                    J += c.w_dv * (U[0, k] - U[0, k - 1]) ** 2
+                if c.w_ddelta > 0 and k > 0:
+                    J += c.w_ddelta * (U[1, k] - U[1, k - 1]) ** 2
+            else:
+                J += ca.mtimes([e.T, QN, e])
+        # at a zero threshold hazards are blocked instead; keep a constant, satisfied row
+        g.append(risk_on * risk - thr - (1.0 - risk_on))
+        lbg.append(-ca.inf)
+        ubg.append(0.0)
+        w = ca.vertcat(ca.vec(X), ca.vec(U))
+        nlp = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
+        opts = {
+            "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+            "ipopt.max_iter": c.max_iter * 2, "ipopt.tol": 1e-6,
+            "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 5,
+            "ipopt.mu_init": 1e-2,
+        }
+        self._solver = ca.nlpsol("corridor_nmpc", "ipopt", nlp, opts)
+        self._lbg, self._ubg = np.array(lbg, float), np.array(ubg, float)
+        self._risk_fn = ca.Function("risk", [w, p], [risk])
+        lbx = np.full(w.shape[0], -np.inf)
+        ubx = np.full(w.shape[0], np.inf)
+        nu0 = 3 * (n + 1)
+        lbx[nu0::2], ubx[nu0::2] = 0.0, self.v_max
+        lbx[nu0 + 1 :: 2], ubx[nu0 + 1 :: 2] = -self.steer_max, self.steer_max
+        self._lbx, self._ubx = lbx, ubx
+        self._n = n
+        self.build_s = time.perf_counter() - t0
+
+    def ensure_built(self) -> None:
+        if self._solver is None:
+            self._build()
+
+    def reset(self) -> None:
+        """Forget the warm start (a new run)."""
+        self._last_plan = None
+        self._last_w = None
+
+    # -- the map as corridor profiles -------------------------------------------------------
+    def _sample(
+        self, snapshot: MapSnapshot, forbidden: np.ndarray | None, origin: np.ndarray,
+        tangent: np.ndarray, exempt: np.ndarray, threshold_j: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(blocked, da*lambda, H) on the station x lateral grid (S, D)."""
+        nrm = np.array([-tangent[1], tangent[0]])
+        ss, dd = np.meshgrid(self._stations, self._lat, indexing="ij")
+        x = origin[0] + ss * tangent[0] + dd * nrm[0]
+        y = origin[1] + ss * tangent[1] + dd * nrm[1]
+        iy, ix = snapshot.world_to_cell(x, y)
+        inside = snapshot.inside(iy, ix)
+        iyc = np.clip(iy, 0, snapshot.shape[0] - 1)
+        ixc = np.clip(ix, 0, snapshot.shape[1] - 1)
+        lam = np.where(inside, snapshot.lambda_[iyc, ixc], 0.0)
+        hgt = np.where(inside, snapshot.height_diff_m[iyc, ixc], 0.0)
+        known = inside & snapshot.known[iyc, ixc]
+        blocked = ~known
+        if forbidden is not None:
+            blocked |= inside & np.asarray(forbidden, bool)[iyc, ixc]
+        blocked |= hgt >= self.wheel.wheel_radius_m  # walls, poles, cones: not climbable
+        if threshold_j <= self.config.zero_threshold_j:
+            blocked |= lam > 0.0
+        # the robot stands on the cells under it now: a roof lidar cannot see them
+        keys = (iy.astype(np.int64) + (1 << 20)) * (1 << 21) + ix + (1 << 20)
+        blocked &= ~np.isin(keys, exempt)
+        return blocked, lam * snapshot.cell_area_m2, hgt
+
+    def _corridor(
+        self, blocked: np.ndarray, lam_da: np.ndarray, hgt: np.ndarray, d0: float, policy: str
+    ) -> _Corridor:
+        stations, lat = self._stations, self._lat
+        k_lat = math.ceil(self.half_width_m / _LATERAL_M)
+        k_s = math.ceil(self.wheel.wheel_radius_m / _STATION_M)
+        # a footprint centred on lateral cell j at station i is free if a window is free
+        free = ~blocked
+        S, D = free.shape
+        pad = np.pad(free, ((k_s, k_s), (k_lat, k_lat)), constant_values=False)
+        ok = np.ones((S, D), bool)
+        for di in range(-k_s, k_s + 1):
+            for dj in range(-k_lat, k_lat + 1):
+                ok &= pad[k_s + di : k_s + di + S, k_lat + dj : k_lat + dj + D]
+        lo = np.zeros(S)
+        hi = np.zeros(S)
+        i0 = int(np.argmin(np.abs(stations)))
+        cur: tuple[int, int] | None = None
+        s_end = float(stations[-1])
+        for i in range(S):
+            runs = _runs(ok[i])
+            if i <= i0:
+                # behind and at the rear axle: the band around the robot itself
+                j0 = int(np.argmin(np.abs(lat - d0)))
+                pick = [r for r in runs if r[0] <= j0 <= r[1]]
+                cur = pick[0] if pick else (j0, j0)
+            else:
+                prev = cur
+                assert prev is not None
+                cand = [r for r in runs if r[0] <= prev[1] and r[1] >= prev[0]]
+                if not cand:
+                    s_end = float(stations[i]) - _STATION_M
+                    lo[i:], hi[i:] = lo[i - 1], hi[i - 1]
+                    break
+                if policy == "left":
+                    cur = max(cand, key=lambda r: r[1])
+                elif policy == "right":
+                    cur = min(cand, key=lambda r: r[0])
+                else:
+                    j_ref = int(np.argmin(np.abs(lat)))
+                    cur = min(cand, key=lambda r: 0 if r[0] <= j_ref <= r[1]
+                              else min(abs(r[0] - j_ref), abs(r[1] - j_ref)))
+            lo[i], hi[i] = lat[cur[0]], lat[cur[1]]
+        # Tighten the band by what the car can still reach: at station s it must be within
+        # D^2 / (4 R_min) of the band required D further on, or it cannot get there in time.
+        # A band the car cannot reach from where it is now ends the corridor: stop before it.
+        fwd = np.clip(stations, 0.0, None)
+        reach_now = fwd**2 / (4.0 * self._r_min_m)
+        unreachable = (stations > 0.0) & ((lo > d0 + reach_now) | (hi < d0 - reach_now))
+        if unreachable.any():
+            s_end = min(s_end, float(stations[int(np.argmax(unreachable))]) - _STATION_M)
+        reach = (stations[None, :] - stations[:, None]) ** 2 / (4.0 * self._r_min_m)
+        ahead = (stations[None, :] >= stations[:, None]) & (stations[None, :] < s_end)
+        lo_need = np.where(ahead, lo[None, :] - reach, -np.inf).max(axis=1)
+        hi_need = np.where(ahead, hi[None, :] + reach, np.inf).min(axis=1)
+        # never demand more than the car can reach from its pose now (the S-bend bound is
+        # sufficient, not necessary, so it can exceed that next to the car)
+        lo_need = np.minimum(lo_need, d0 + reach_now)
+        hi_need = np.maximum(hi_need, d0 - reach_now)
+        lo_soon = np.minimum(np.maximum(lo, lo_need), hi)
+        hi_soon = np.maximum(np.minimum(hi, hi_need), lo_soon)
+        # hazard the leading row can meet inside the band (worst lateral placement)
+        row_mass = np.zeros(S)
+        row_h = np.zeros(S)
+        csum = np.concatenate([np.zeros((S, 1)), np.cumsum(lam_da, axis=1)], axis=1)
+        for i in range(S):
+            a = max(int(np.searchsorted(lat, lo[i] - self.half_width_m)), 0)
+            b = min(int(np.searchsorted(lat, hi[i] + self.half_width_m, side="right")), D)
+            if b <= a:
+                continue
+            w = 2 * k_lat + 1
+            if b - a <= w:
+                row_mass[i] = csum[i, b] - csum[i, a]
+            else:
+                sums = csum[i, a + w : b + 1] - csum[i, a : b + 1 - w]
+                row_mass[i] = sums.max()
+            row_h[i] = hgt[i, a:b].max()
+        return _Corridor(stations, lo, hi, lo_soon, hi_soon, np.cumsum(row_mass), row_h, s_end,
+                         policy)
+
+    def _coefficients(self, cor: _Corridor) -> tuple[np.ndarray, ...]:
+        """Knot control points, dilated two knots so the spline is conservative."""
+        kn = self._knots
+        st = cor.stations
+
+        def window(values: np.ndarray, reduce: Any) -> np.ndarray:
+            out = np.empty(kn.size)
+            for j, s in enumerate(kn):
+                sel = (st >= s - 2 * _KNOT_M) & (st <= s + 2 * _KNOT_M)
+                if not sel.any():
+                    sel = np.array([np.argmin(np.abs(st - s))])
+                out[j] = reduce(values[sel])
+            return out
+
+        lo = window(cor.lo, np.max)
+        hi = window(cor.hi, np.min)
+        lam = np.interp(kn + 2 * _KNOT_M, st, cor.lam_cum)
+        h = window(cor.h_max, np.max)
+        return lo, hi, window(cor.lo_soon, np.max), window(cor.hi_soon, np.min), lam, h
+
+    # -- guesses ----------------------------------------------------------------------------
+    def _guess(
+        self, state: np.ndarray, cor: _Corridor, origin: np.ndarray, tangent: np.ndarray
+    ) -> np.ndarray:
+        """Pure pursuit on the corridor's centre nearest the reference, stopping before its
+        end: a nearly feasible initial guess."""
+        c = self.config
+        n, dt, L = c.horizon_steps, c.dt_s, self.wheelbase
+        nrm = np.array([-tangent[1], tangent[0]])
+        target_d = np.clip(0.0, cor.lo_soon, cor.hi_soon)
+        xs = state.copy()
+        poses = [xs.copy()]
+        controls = []
+        for _ in range(n):
+            s_r = float((xs[:2] - origin) @ tangent)
+            s_look = s_r + max(2.0, 1.5 * L)
+            d_look = float(np.interp(s_look, cor.stations, target_d))
+            goal = origin + s_look * tangent + d_look * nrm
+            alpha = math.atan2(goal[1] - xs[1], goal[0] - xs[0]) - xs[2]
+            alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
+            ld = math.hypot(goal[0] - xs[0], goal[1] - xs[1])
+            delta = float(np.clip(math.atan2(2 * L * math.sin(alpha), ld), -self.steer_max,
+                                  self.steer_max))
+            room = cor.s_end - (s_r + L + self.lead_m) - 0.05
+            v = float(np.clip(math.sqrt(max(room, 0.0) * 2.0), 0.0, self.v_max))
+            controls.append((v, delta))
+            xs = _step_np(xs, v, delta, dt, L)
+            poses.append(xs.copy())
+        return np.concatenate([np.asarray(poses).reshape(-1), np.asarray(controls).reshape(-1)])
+
+    # -- the control step -------------------------------------------------------------------
+    def step(
+        self,
+        state: Any,
+        snapshot: MapSnapshot,
+        reference_xy: Any,
+        threshold_j: float,
+        forbidden: np.ndarray | None = None,
+    ) -> ControlResult:
+        """One control period; same contract as :meth:`RiskNMPC.step`."""
+        self.ensure_built()  # once per run; not part of a step's time budget
+        t_start = time.perf_counter()
+        c = self.config
+        st = np.asarray(state, float).reshape(-1)[:3]
+        if st.size != 3 or not np.all(np.isfinite(st)):
+            raise ValueError(f"state must be finite (x, y, yaw), got {state!r}")
+        thr = float(threshold_j)
+        if not (math.isfinite(thr) and thr >= 0.0):
+            raise ValueError(f"threshold_j must be finite and >= 0, got {threshold_j!r}")
+        if forbidden is not None:
+            forbidden = np.asarray(forbidden, bool)
+            if forbidden.shape != snapshot.shape:
+                raise ValueError(f"forbidden has shape {forbidden.shape}, map {snapshot.shape}")
+        self.ensure_built()
+        snapshot, n_bad = sanitize(snapshot)
+        snapshot = fill_small_holes(snapshot)
+        notes = f"{n_bad} non-finite map cells treated as unknown; " if n_bad else ""
+        n, dt = c.horizon_steps, c.dt_s
+        exempt = start_cells(snapshot, st, self.wheel, self.footprint)
+        ref = np.asarray(reference_xy, float)
+
+        def is_known(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+            iy, ix = snapshot.world_to_cell(x, y)
+            inside = snapshot.inside(iy, ix)
+            out = np.zeros(np.shape(x), bool)
+            out[inside] = snapshot.known[iy[inside], ix[inside]]
+            return out
+
+        xr, _ = reference_states(ref, tuple(st), n, self.v_max * dt, is_known)
+        origin, tangent = _frame(ref, st)
+        d0 = float((st[:2] - origin) @ np.array([-tangent[1], tangent[0]]))
+        blocked, lam_da, hgt = self._sample(snapshot, forbidden, origin, tangent, exempt, thr)
+        # cells under the car now: counted at the current speed, as in the exact model
+        now_lam, now_h = _risk_now(snapshot, st, self.wheel, self.footprint)
+        thr_solver = max(thr * (1.0 - c.risk_margin), 0.0)
+        deadline = t_start + c.time_budget_ms * 1e-3
+
+        candidates = []
+        tried = set()
+        results = []
+        solver_ms = 0.0
+        iters = 0
+        for policy in ("reference", "left", "right"):
+            cor = self._corridor(blocked, lam_da, hgt, d0, policy)
+            key = (round(cor.s_end, 2), tuple(np.round(cor.lo, 2)), tuple(np.round(cor.hi, 2)))
+            if key in tried:
+                continue
+            tried.add(key)
+            if policy != "reference":
+                best = min((r for r in results if r[0]), key=lambda r: r[2], default=None)
+                # alternatives only when keeping to the reference means stopping or failing
+                if best is not None and results[0][5] >= self._s_needed(n, dt):
+                    break
+            if time.perf_counter() > deadline:
+                candidates.append(f"{policy}: skipped (time budget)")
+                continue
+            lo, hi, los, his, lam, h = self._coefficients(cor)
+            pvec = np.concatenate([
+                st, xr.reshape(-1),
+                origin, tangent, lo, hi, los, his, lam, h,
+                [cor.s_end, thr_solver, now_lam, now_h, 1.0 if thr > c.zero_threshold_j else 0.0],
+            ])
+            guesses = []
+            if self._last_w is not None and policy == "reference":
+                guesses.append(("warm", self._shifted_warm(st)))
+            guesses.append(("pursuit", self._guess(st, cor, origin, tangent)))
+            for gname, w0 in guesses:
+                t0 = time.perf_counter()
+                try:
+                    sol = self._solver(x0=w0, p=pvec, lbx=self._lbx, ubx=self._ubx,
+                                       lbg=self._lbg, ubg=self._ubg)
+                    stats = self._solver.stats()
+                    status = stats.get("return_status", "?")
+                    success = bool(stats.get("success", False)) or status in (
+                        "Solve_Succeeded", "Solved_To_Acceptable_Level")
+                    iters += int(stats.get("iter_count", 0))
+                    w = np.asarray(sol["x"]).reshape(-1)
+                    cost = float(sol["f"])
+                except RuntimeError as exc:  # solver crash: a failed attempt, never fatal
+                    status, success, w, cost = f"error: {exc}", False, None, math.inf
+                solver_ms += (time.perf_counter() - t0) * 1e3
+                if w is None:
+                    candidates.append(f"{policy}/{gname}: {status}")
+                    continue
+                poses, controls = self._unpack(w)
+                # re-roll the exact discrete model so what is verified is what the model does
+                poses = simulate(st, controls, dt, self.wheelbase)
+                verdict = verify_plan(snapshot, poses, controls[:, 0], thr, self.wheel,
+                                      self.footprint, forbidden, exempt)
+                late = time.perf_counter() > deadline
+                ok = success and verdict.ok and not late
+                why = "" if ok else ("solve failed" if not success else
+                                     verdict.reason or "over the time budget")
+                if late and success and verdict.ok:
+                    why = f"over the time budget ({c.time_budget_ms:g} ms)"
+                candidates.append(f"{policy}/{gname}: {status}; " + (why or "verified"))
+                results.append((ok, w, cost if ok else math.inf, verdict.exact_risk_j, status,
+                                cor.s_end, policy + "/" + gname, poses, controls, why))
+                if ok:
+                    break
+        good = [r for r in results if r[0]]
+        if good:
+            best = min(good, key=lambda r: r[2])
+            _, w, cost, exact, status, _, guess, poses, controls, _ = best
+            self._last_w = w
+            self._last_plan = (poses, controls)
+            risk_sur = float("nan")
+            return ControlResult(
+                speed_mps=float(controls[0, 0]), steer_rad=float(controls[0, 1]),
+                plan_xy_yaw=poses, plan_speeds=controls[:, 0].copy(), exact_risk_j=exact,
+                solve_ms=(time.perf_counter() - t_start) * 1e3, status=notes + status,
+                fallback=None, guess=guess, surrogate_risk_j=risk_sur, cost=cost,
+                candidates=tuple(candidates), solver_ms=solver_ms, iterations=iters,
+                reference_xy_yaw=xr,
+            )
+        reason = "; ".join(r[9] for r in results) or "no candidate solved"
+        return self._fallback(st, snapshot, thr, forbidden, exempt, reason, t_start, notes,
+                              tuple(candidates), solver_ms, iters, xr)
+
+    def _s_needed(self, n: int, dt: float) -> float:
+        return self.v_max * n * dt + self.wheelbase + self.lead_m
+
+    def _shifted_warm(self, st: np.ndarray) -> np.ndarray:
+        assert self._last_plan is not None
+        _, controls = self._last_plan
+        shifted = np.vstack([controls[1:], controls[-1:]])
+        poses = simulate(st, shifted, self.config.dt_s, self.wheelbase)
+        return np.concatenate([poses.reshape(-1), shifted.reshape(-1)])
+
+    def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = self._n
+        poses = w[: 3 * (n + 1)].reshape(n + 1, 3)
+        controls = w[3 * (n + 1) :].reshape(n, 2)
+        return poses, controls
+
+    def _fallback(
+        self, st: np.ndarray, snapshot: MapSnapshot, thr: float, forbidden: np.ndarray | None,
+        exempt: np.ndarray, reason: str, t_start: float, notes: str,
+        candidates: tuple[str, ...], solver_ms: float, iters: int, xr: np.ndarray,
+    ) -> ControlResult:
+        """The safest verified plan when no optimal one passes: the last good plan shifted,
+        else its longest verified prefix followed by a stop, else stopping here."""
+        c = self.config
+        n, dt = c.horizon_steps, c.dt_s
+        options = []
+        if self._last_plan is not None:
+            _, controls = self._last_plan
+            shifted = np.vstack([controls[1:], [[0.0, controls[-1, 1]]]])
+            options.append(("last good plan shifted", shifted))
+            for keep in range(n - 1, 0, -1):
+                trunc = shifted.copy()
+                trunc[keep:, 0] = 0.0
+                options.append((f"last plan, stopping after {keep} steps", trunc))
+        options.append(("stop here", np.zeros((n, 2))))
+        for name, controls in options:
+            poses = simulate(st, controls, dt, self.wheelbase)
+            verdict = verify_plan(snapshot, poses, controls[:, 0], thr, self.wheel,
+                                  self.footprint, forbidden, exempt)
+            if verdict.ok or name == "stop here":
+                if name != "last good plan shifted":
+                    self._last_plan = (poses, controls)
+                    self._last_w = np.concatenate([poses.reshape(-1), controls.reshape(-1)])
+                return ControlResult(
+                    speed_mps=float(controls[0, 0]), steer_rad=float(controls[0, 1]),
+                    plan_xy_yaw=poses, plan_speeds=controls[:, 0].copy(),
+                    exact_risk_j=verdict.exact_risk_j,
+                    solve_ms=(time.perf_counter() - t_start) * 1e3,
+                    status=notes + "fallback", fallback=f"{name}: {reason}", guess="fallback",
+                    candidates=candidates, solver_ms=solver_ms, iterations=iters,
+                    reference_xy_yaw=xr,
+                )
+        raise AssertionError("unreachable: stopping is always returned")
+
+
+def fill_small_holes(snapshot: MapSnapshot, min_known_neighbours: int = 5, passes: int = 2
+                     ) -> MapSnapshot:
+    """The planner's view of the map: never-observed cells with at least
+    ``min_known_neighbours`` known 8-neighbours become known, with the largest lambda and H of
+    those neighbours (conservative).
+
+    A 16-channel lidar leaves isolated unobserved cells between its rings and where a cell got
+    fewer than ``min_points_per_cell`` returns; an obstacle there would be hit by the
+    neighbouring beams too. Larger unknown areas (occlusions, the far field) stay unknown, so
+    the planner and the exact check still refuse them.
+    """
+    known = np.asarray(snapshot.known, bool)
+    if known.all():
+        return snapshot
+    lam = np.asarray(snapshot.lambda_, float).copy()
+    hgt = np.asarray(snapshot.height_diff_m, float).copy()
+    known = known.copy()
+    for _ in range(passes):
+        kp = np.pad(known, 1)
+        lp = np.pad(np.where(known, lam, 0.0), 1)
+        hp = np.pad(np.where(known, hgt, 0.0), 1)
+        count = np.zeros(known.shape, int)
+        lmax = np.zeros(known.shape)
+        hmax = np.zeros(known.shape)
+        ny, nx = known.shape
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dy == 0 and dx == 0:
+                    continue
+                sl = (slice(1 + dy, 1 + dy + ny), slice(1 + dx, 1 + dx + nx))
+                count += kp[sl]
+                lmax = np.maximum(lmax, lp[sl])
+                hmax = np.maximum(hmax, hp[sl])
+        fill = ~known & (count >= min_known_neighbours)
+        if not fill.any():
+            break
+        lam[fill], hgt[fill] = lmax[fill], hmax[fill]
+        known |= fill
+    return dataclasses.replace(snapshot, lambda_=lam, height_diff_m=hgt, known=known)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Inclusive index ranges of the True runs of a 1-D bool array."""
+    if not mask.any():
+        return []
+    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(m))
+    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def _frame(ref: np.ndarray, st: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Origin (rear axle's projection on the reference) and unit tangent of its segment."""
+    a, seg = ref[:-1], np.diff(ref, axis=0)
+    len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-18)
+    t = np.clip(np.einsum("ij,ij->i", st[:2] - a, seg) / len2, 0.0, 1.0)
+    proj = a + t[:, None] * seg
+    i = int(np.argmin(np.sum((proj - st[:2]) ** 2, axis=1)))
+    return proj[i], seg[i] / math.sqrt(len2[i])
+
+
+def _risk_now(snapshot: MapSnapshot, st: np.ndarray, wheel: Any, fp: Footprint
+              ) -> tuple[float, float]:
+    """da*lambda summed over the cells under the footprint now, and their largest H."""
+    from testbed.risk.path import path_risk
+
+    pr = path_risk(snapshot, st.reshape(1, 3), [0.0], wheel, fp)
+    return float(np.sum(pr.lambdas) * snapshot.cell_area_m2), float(pr.max_height_m)
+
+
+def _step(x: Any, u: Any, dt: float, L: float) -> Any:
+    return ca.vertcat(
+        x[0] + dt * u[0] * ca.cos(x[2]),
+        x[1] + dt * u[0] * ca.sin(x[2]),
+        x[2] + dt * u[0] * ca.tan(u[1]) / L,
+    )
+
+
+def _step_np(x: np.ndarray, v: float, delta: float, dt: float, L: float) -> np.ndarray:
+    return np.array([
+        x[0] + dt * v * math.cos(x[2]),
+        x[1] + dt * v * math.sin(x[2]),
+        x[2] + dt * v * math.tan(delta) / L,
+    ])
