@@ -38,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--baseline-every", type=int, default=5, help="replay every n-th step")
     parser.add_argument("--baseline-max", type=int, default=12, help="at most this many")
     parser.add_argument("--synthetic", action="store_true", help="force the synthetic map")
+    parser.add_argument(
+        "--no-corridor", dest="corridor", action="store_false",
+        help="skip the replay with the corridor NMPC (the closed loop's default controller)",
+    )
     parser.add_argument("--point-spacing", type=float, default=0.04, help="terrain sampling [m]")
     parser.add_argument(
         "--time-budget-ms",
@@ -171,7 +175,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         w_prev = None  # each replayed problem is a different step: start from its own guess
     fast = _stats(solve_ms)
     base = _stats(base_ms)
+    corridor = _corridor_replay(args, robot, type(scene)) if args.corridor else None
     return {
+        "corridor": corridor,
         "solve_ms": fast,
         "solver_only_ms": _stats(solver_ms),
         "baseline_solve_ms": base,
@@ -190,4 +196,34 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "horizon_steps": cfg.horizon_steps,
         "time_budget_ms": cfg.time_budget_ms,
         "over_80ms_steps": int(np.sum(np.asarray(solve_ms) > 80.0)),
+    }
+
+
+def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> dict[str, Any]:
+    """The same kind of replay driven by :class:`~testbed.control.corridor.CorridorNMPC`."""
+    from testbed.control.corridor import CorridorNMPC
+
+    scene = scene_cls(args.point_spacing) if scene_cls.__name__ == "_MappedWorld" else scene_cls()
+    cfg = NMPCConfig(time_budget_ms=args.time_budget_ms)
+    ctl = CorridorNMPC(cfg, robot)
+    t0 = time.perf_counter()
+    ctl.ensure_built()
+    build_s = time.perf_counter() - t0
+    st = scene.start.copy()
+    solve_ms: list[float] = []
+    fallbacks = 0
+    max_exact = 0.0
+    for _ in range(args.steps):
+        snap, forbidden = scene.update(st)
+        r = ctl.step(st, snap, scene.reference, args.threshold, forbidden)
+        solve_ms.append(r.solve_ms)
+        fallbacks += r.fallback is not None
+        max_exact = max(max_exact, r.exact_risk_j)
+        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), cfg.dt_s, robot.wheelbase_m)[1]
+    return {
+        "solve_ms": _stats(solve_ms),
+        "fallbacks": fallbacks,
+        "max_exact_risk_j": max_exact,
+        "final_x_m": float(st[0]),
+        "build_s": build_s,
     }

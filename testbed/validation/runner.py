@@ -173,6 +173,7 @@ def run_case(case: ValidationCase, robot_path: str | Path = DEFAULT_ROBOT_PATH, 
         t_limit = (APPROACH_GAP_M + robot.wheelbase_m + 1.5) / v + 4.0
         first_impact_s: float | None = None
         rest_since: float | None = None
+        rest_xy = (math.nan, math.nan)
         rear_times: dict[str, float] = {}
         collision: str | None = None
         collision_s = math.inf
@@ -207,10 +208,11 @@ def run_case(case: ValidationCase, robot_path: str | Path = DEFAULT_ROBOT_PATH, 
                     if collision is not None:
                         collision_s = t
                 vs = car.state()
-                if first_impact_s is not None and abs(vs.speed_mps) < 0.02:
-                    rest_since = t if rest_since is None else rest_since
-                else:
-                    rest_since = None
+                # "at rest" = no progress: a car pushing against a face it cannot climb jitters
+                # (its driven wheels slip), so its speed alone never settles to zero
+                moved = math.hypot(vs.x_m - rest_xy[0], vs.y_m - rest_xy[1])
+                if first_impact_s is not None and (rest_since is None or not moved <= 0.02):
+                    rest_since, rest_xy = t, (vs.x_m, vs.y_m)
             if t >= collision_s + 0.25:
                 outcome = "collision"
                 break
