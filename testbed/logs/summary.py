@@ -23,7 +23,8 @@ def summarize(log: LogContents | str | Path) -> dict[str, Any]:
     fallbacks: dict[str, int] = {}
     for m in controls:
         if m.data["fallback"]:
-            fallbacks[m.data["fallback"]] = fallbacks.get(m.data["fallback"], 0) + 1
+            kind = m.data["fallback"].split(":")[0]  # by kind; /control has the full reasons
+            fallbacks[kind] = fallbacks.get(kind, 0) + 1
     return {
         "path": str(log.path),
         "finished": log.finished,

@@ -403,7 +403,8 @@ class _RunState:
         if result.exact_risk_j is not None and math.isfinite(result.exact_risk_j):
             self.max_predicted_risk_j = max(self.max_predicted_risk_j, result.exact_risk_j)
         if result.fallback:
-            self.fallbacks[result.fallback] = self.fallbacks.get(result.fallback, 0) + 1
+            kind = result.fallback.split(":")[0]  # counted by kind; the full reason is logged
+            self.fallbacks[kind] = self.fallbacks.get(kind, 0) + 1
         self.last_status = result.status
 
     def record_impact(self, impact: Any) -> None:
