@@ -40,7 +40,7 @@ import numpy as np
 
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
 from testbed.control.reference import reference_states
-from testbed.control.verify import sanitize, start_cells, verify_plan
+from testbed.control.verify import check_step_inputs, sanitize, start_cells, verify_plan
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk.energy import WheelModel
 from testbed.risk.path import Footprint
@@ -422,17 +422,7 @@ class CorridorNMPC:
         self.ensure_built()  # once per run; not part of a step's time budget
         t_start = time.perf_counter()
         c = self.config
-        st = np.asarray(state, float).reshape(-1)[:3]
-        if st.size != 3 or not np.all(np.isfinite(st)):
-            raise ValueError(f"state must be finite (x, y, yaw), got {state!r}")
-        thr = float(threshold_j)
-        if not (math.isfinite(thr) and thr >= 0.0):
-            raise ValueError(f"threshold_j must be finite and >= 0, got {threshold_j!r}")
-        if forbidden is not None:
-            forbidden = np.asarray(forbidden, bool)
-            if forbidden.shape != snapshot.shape:
-                raise ValueError(f"forbidden has shape {forbidden.shape}, map {snapshot.shape}")
-        self.ensure_built()
+        st, thr, forbidden = check_step_inputs(state, threshold_j, snapshot, forbidden)
         snapshot, n_bad = sanitize(snapshot)
         snapshot = fill_small_holes(snapshot)
         notes = f"{n_bad} non-finite map cells treated as unknown; " if n_bad else ""

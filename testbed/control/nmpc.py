@@ -33,7 +33,7 @@ from testbed.config import param, validate_fields
 from testbed.control.fields import BLOCKED, FieldCrop, evaluate_numpy, prepare_crop
 from testbed.control.ocp import NU, NX, FastOCP, OcpSpec, OptiBaseline
 from testbed.control.reference import reference_states
-from testbed.control.verify import sanitize, start_cells, verify_plan
+from testbed.control.verify import check_step_inputs, sanitize, start_cells, verify_plan
 from testbed.errors import ConfigError
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk.energy import WheelModel
@@ -327,16 +327,7 @@ class RiskNMPC:
         """
         t_start = time.perf_counter()
         c = self.config
-        st = np.asarray(state, float).reshape(-1)[:3]
-        if st.size != 3 or not np.all(np.isfinite(st)):
-            raise ValueError(f"state must be finite (x, y, yaw), got {state!r}")
-        thr = float(threshold_j)
-        if not (math.isfinite(thr) and thr >= 0.0):
-            raise ValueError(f"threshold_j must be finite and >= 0, got {threshold_j!r}")
-        if forbidden is not None:
-            forbidden = np.asarray(forbidden, bool)
-            if forbidden.shape != snapshot.shape:
-                raise ValueError(f"forbidden has shape {forbidden.shape}, map {snapshot.shape}")
+        st, thr, forbidden = check_step_inputs(state, threshold_j, snapshot, forbidden)
         ocp = self.ensure_built(snapshot.resolution_m)
         deadline = t_start + c.time_budget_ms * 1e-3
         snap, n_bad = sanitize(snapshot)

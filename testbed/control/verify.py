@@ -8,12 +8,34 @@ unknown, off-window or forbidden cell, except the cells under the footprint at t
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import numpy as np
 
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk.path import Footprint, PathRisk, path_risk
+
+
+def check_step_inputs(
+    state: Any, threshold_j: float, snapshot: MapSnapshot, forbidden: Any
+) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """The validated inputs of a control step: ``(x, y, yaw)``, the threshold, the mask.
+
+    Raises:
+        ValueError: non-finite state, negative or non-finite threshold, mask not map-shaped.
+    """
+    st = np.asarray(state, float).reshape(-1)[:3]
+    if st.size != 3 or not np.all(np.isfinite(st)):
+        raise ValueError(f"state must be finite (x, y, yaw), got {state!r}")
+    thr = float(threshold_j)
+    if not (math.isfinite(thr) and thr >= 0.0):
+        raise ValueError(f"threshold_j must be finite and >= 0, got {threshold_j!r}")
+    if forbidden is not None:
+        forbidden = np.asarray(forbidden, bool)
+        if forbidden.shape != snapshot.shape:
+            raise ValueError(f"forbidden has shape {forbidden.shape}, map {snapshot.shape}")
+    return st, thr, forbidden
 
 
 def sanitize(snapshot: MapSnapshot) -> tuple[MapSnapshot, int]:
