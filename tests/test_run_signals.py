@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import sys
@@ -10,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from testbed.errors import LogError
 from testbed.logs.reader import read_log
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
@@ -24,10 +26,14 @@ def test_signal_finishes_the_log(tmp_path, sig) -> None:
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     deadline = time.monotonic() + 120
-    # wait until the loop is running: the log has grown past its header and scene
-    while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 200_000):
+    # wait until the loop is running: vehicle states are in the flushed part of the log
+    while time.monotonic() < deadline:
         assert proc.poll() is None, proc.communicate()
-        time.sleep(0.2)
+        if out.exists() and out.stat().st_size > 0:
+            with contextlib.suppress(LogError):
+                if len(read_log(out, topics=["/vehicle/state"]).topic("/vehicle/state")) >= 3:
+                    break
+        time.sleep(0.3)
     proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr
