@@ -40,7 +40,13 @@ import numpy as np
 
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
 from testbed.control.reference import reference_states
-from testbed.control.verify import check_step_inputs, sanitize, start_cells, verify_plan
+from testbed.control.verify import (
+    cell_keys,
+    check_step_inputs,
+    sanitize,
+    start_risk,
+    verify_plan,
+)
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk.energy import WheelModel
 from testbed.risk.path import Footprint
@@ -232,7 +238,6 @@ class CorridorNMPC:
         }
         self._solver = ca.nlpsol("corridor_nmpc", "ipopt", nlp, opts)
         self._lbg, self._ubg = np.array(lbg, float), np.array(ubg, float)
-        self._risk_fn = ca.Function("risk", [w, p], [risk])
         lbx = np.full(w.shape[0], -np.inf)
         ubx = np.full(w.shape[0], np.inf)
         nu0 = 3 * (n + 1)
@@ -275,8 +280,7 @@ class CorridorNMPC:
         if threshold_j <= self.config.zero_threshold_j:
             blocked |= lam > 0.0
         # the robot stands on the cells under it now: a roof lidar cannot see them
-        keys = (iy.astype(np.int64) + (1 << 20)) * (1 << 21) + ix + (1 << 20)
-        blocked &= ~np.isin(keys, exempt)
+        blocked &= ~np.isin(cell_keys(iy, ix), exempt)
         return blocked, lam * snapshot.cell_area_m2, hgt
 
     def _corridor(
@@ -427,7 +431,11 @@ class CorridorNMPC:
         snapshot = fill_small_holes(snapshot)
         notes = f"{n_bad} non-finite map cells treated as unknown; " if n_bad else ""
         n, dt = c.horizon_steps, c.dt_s
-        exempt = start_cells(snapshot, st, self.wheel, self.footprint)
+        # the cells under the car now: exempt from the unknown check, and counted at the
+        # current speed, as in the exact model
+        exempt, standing = start_risk(snapshot, st, self.wheel, self.footprint)
+        now_lam = float(np.sum(standing.lambdas) * snapshot.cell_area_m2)
+        now_h = float(standing.max_height_m)
         ref = np.asarray(reference_xy, float)
 
         def is_known(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -441,8 +449,6 @@ class CorridorNMPC:
         origin, tangent = _frame(ref, st)
         d0 = float((st[:2] - origin) @ np.array([-tangent[1], tangent[0]]))
         blocked, lam_da, hgt = self._sample(snapshot, forbidden, origin, tangent, exempt, thr)
-        # cells under the car now: counted at the current speed, as in the exact model
-        now_lam, now_h = _risk_now(snapshot, st, self.wheel, self.footprint)
         thr_solver = max(thr * (1.0 - c.risk_margin), 0.0)
         deadline = t_start + c.time_budget_ms * 1e-3
 
@@ -515,12 +521,11 @@ class CorridorNMPC:
             _, w, cost, exact, status, _, guess, poses, controls, _ = best
             self._last_w = w
             self._last_plan = (poses, controls)
-            risk_sur = float("nan")
             return ControlResult(
                 speed_mps=float(controls[0, 0]), steer_rad=float(controls[0, 1]),
                 plan_xy_yaw=poses, plan_speeds=controls[:, 0].copy(), exact_risk_j=exact,
                 solve_ms=(time.perf_counter() - t_start) * 1e3, status=notes + status,
-                fallback=None, guess=guess, surrogate_risk_j=risk_sur, cost=cost,
+                fallback=None, guess=guess, cost=cost,
                 candidates=tuple(candidates), solver_ms=solver_ms, iterations=iters,
                 reference_xy_yaw=xr,
             )
@@ -641,15 +646,6 @@ def _frame(ref: np.ndarray, st: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     proj = a + t[:, None] * seg
     i = int(np.argmin(np.sum((proj - st[:2]) ** 2, axis=1)))
     return proj[i], seg[i] / math.sqrt(len2[i])
-
-
-def _risk_now(snapshot: MapSnapshot, st: np.ndarray, wheel: Any, fp: Footprint
-              ) -> tuple[float, float]:
-    """da*lambda summed over the cells under the footprint now, and their largest H."""
-    from testbed.risk.path import path_risk
-
-    pr = path_risk(snapshot, st.reshape(1, 3), [0.0], wheel, fp)
-    return float(np.sum(pr.lambdas) * snapshot.cell_area_m2), float(pr.max_height_m)
 
 
 def _step(x: Any, u: Any, dt: float, L: float) -> Any:

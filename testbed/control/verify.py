@@ -68,14 +68,27 @@ class Verdict:
     risk: PathRisk | None
 
 
+def cell_keys(iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
+    """One int64 key per cell index pair (indices may lie off the window, down to -2^20)."""
+    return (np.asarray(iy).astype(np.int64) + (1 << 20)) * (1 << 21) + ix + (1 << 20)
+
+
 def _cell_keys(cells: np.ndarray, nx: int) -> np.ndarray:
-    return (cells[:, 0].astype(np.int64) + (1 << 20)) * (1 << 21) + cells[:, 1] + (1 << 20)
+    return cell_keys(cells[:, 0], cells[:, 1])
+
+
+def start_risk(
+    snapshot: MapSnapshot, pose: np.ndarray, wheel: Any, fp: Footprint
+) -> tuple[np.ndarray, PathRisk]:
+    """The footprint at ``pose``: keys of its cells (exempt from the unknown check) and the
+    exact path risk of standing there (its cells, lambdas and largest H)."""
+    pr = path_risk(snapshot, np.asarray(pose, float).reshape(1, 3), [0.0], wheel, fp)
+    return _cell_keys(pr.cells, snapshot.shape[1]), pr
 
 
 def start_cells(snapshot: MapSnapshot, pose: np.ndarray, wheel: Any, fp: Footprint) -> np.ndarray:
     """Keys of the cells under the footprint at ``pose`` (exempt from the unknown check)."""
-    pr = path_risk(snapshot, np.asarray(pose, float).reshape(1, 3), [0.0], wheel, fp)
-    return _cell_keys(pr.cells, snapshot.shape[1])
+    return start_risk(snapshot, pose, wheel, fp)[0]
 
 
 def verify_plan(
