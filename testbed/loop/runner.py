@@ -49,8 +49,6 @@ from testbed.world import build_static_objects, load_scenario
 #: Radius of the start-area prior (m): the VLP-16's blind disk at 1 m height is 3.7 m.
 START_CLEAR_RADIUS_M = 4.0
 
-OUTCOMES = ("goal", "stopped", "timeout", "collision", "interrupted", "error")
-
 
 class _InterruptedError(Exception):
     """Raised from the SIGTERM handler so that the loop unwinds through ``finally``."""
@@ -215,6 +213,8 @@ class ClosedLoop:
             wheel_peaks: dict[str, dict[str, Any]] = {}
             lidar_offset = None
             last_speed_cmd = 0.0
+            snapshot, snapshot_step = None, -1
+            forbidden, forbidden_origin = None, None
             for step in range(max_steps + 1):
                 if stop_signal:
                     raise _InterruptedError(stop_signal[0])
@@ -233,8 +233,12 @@ class ClosedLoop:
                 if step % steps_control == 0:
                     t0 = time.perf_counter()
                     vs = car.state()
-                    snapshot = mapper.snapshot()
-                    forbidden = _forbidden_grid(self.scenario.world, snapshot)
+                    snapshot, snapshot_step = mapper.snapshot(), step
+                    if snapshot.origin_xy != forbidden_origin:  # static world: same window,
+                        forbidden_origin = snapshot.origin_xy  # same mask
+                        forbidden = np.asarray(
+                            self.scenario.world.forbidden_mask(*snapshot.cell_centers()), bool
+                        )
                     result = planner.step(
                         (vs.x_m, vs.y_m, vs.yaw_rad), snapshot, reference, self.threshold_j,
                         forbidden=forbidden,
@@ -257,7 +261,8 @@ class ClosedLoop:
                     timers.add("logging", t0)
                 if step % steps_grid == 0:
                     t0 = time.perf_counter()
-                    snap = mapper.snapshot()
+                    # the control step's snapshot when it was taken at this very step
+                    snap = snapshot if snapshot_step == step else mapper.snapshot()
                     origin = tuple(float(v) for v in snap.origin_xy)
                     logger.log_grid("/map/lambda", t, origin, snap.resolution_m, snap.lambda_,
                                     "lambda")
@@ -431,15 +436,6 @@ def _safe_event(logger: McapLogger, t: float, kind: str, message: str) -> None:
     # The log must still be finished; the original error matters more than this event.
     with contextlib.suppress(Exception):
         logger.log_json("/run/events", t, {"time_s": t, "kind": kind, "message": message})
-
-
-def _forbidden_grid(world: Any, snapshot: Any) -> np.ndarray:
-    """Forbidden mask (closed lane, off the road) sampled at the snapshot's cell centres."""
-    ny, nx = snapshot.shape
-    x = snapshot.origin_xy[0] + (np.arange(nx) + 0.5) * snapshot.resolution_m
-    y = snapshot.origin_xy[1] + (np.arange(ny) + 0.5) * snapshot.resolution_m
-    xx, yy = np.meshgrid(x, y)
-    return np.asarray(world.forbidden_mask(xx, yy), dtype=bool)
 
 
 def _relative_pose(p0, q0, p1, q1):
