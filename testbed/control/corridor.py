@@ -38,6 +38,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
 from testbed.control.reference import reference_states
 from testbed.control.verify import (
@@ -47,6 +48,7 @@ from testbed.control.verify import (
     start_risk,
     verify_plan,
 )
+from testbed.mapping.config import MapperConfig
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk.energy import WheelModel
 from testbed.risk.path import Footprint
@@ -70,11 +72,11 @@ class _Corridor:
     stations: np.ndarray  # (S,) s of each station
     lo: np.ndarray  # (S,) lowest allowed d of the axle centres (hard)
     hi: np.ndarray  # (S,) highest allowed d (hard)
-    lo_soon: np.ndarray  # (S,) lo tightened by what is needed further on (soft)
-    hi_soon: np.ndarray  # (S,) hi tightened likewise (soft)
+    route: np.ndarray  # (S,) d of the route the rear axle follows (kinematically feasible)
     lam_cum: np.ndarray  # (S,) cumulative da*lambda of the leading row
     h_max: np.ndarray  # (S,) largest H reachable by the row at the station
     s_end: float  # stations >= s_end are not reachable (corridor ends)
+    hard_end: bool  # it ends at something known (a hazard at 0 J, forbidden, unclimbable)
     name: str
 
 
@@ -89,9 +91,11 @@ class CorridorNMPC:
         contact_lead_m: how far ahead of an axle the tyre meets a border (m); the footprint rows
             of the surrogate and of the exact check sit there. For R = 0.25 m a 9 cm border is
             met 0.19 m ahead of the axle.
-        guidance_weight: weight of the soft band (per m^2 of lateral shortfall and stage) that
-            makes the car start a lane change while it can still complete it; an addition to
-            the paper's cost, zero whenever no blocked band lies ahead.
+        route_tolerance_m: half-width of the band around the route that the rear axle must
+            keep to (hard). The route is the discrete choice (which side of an obstacle, when
+            to change lanes); the NLP optimises speed and steering inside it.
+        occlusion_gap_m: unobserved runs up to this long between observed cells are filled
+            conservatively for the planner (:func:`~testbed.control.map_view.fill_occlusion_gaps`).
     """
 
     def __init__(
@@ -101,7 +105,8 @@ class CorridorNMPC:
         *,
         lateral_margin_m: float = 0.1,
         contact_lead_m: float = 0.2,
-        guidance_weight: float = 20.0,
+        route_tolerance_m: float = 0.3,
+        occlusion_gap_m: float = 0.6,
     ) -> None:
         self.config = config
         self.robot = robot
@@ -114,7 +119,12 @@ class CorridorNMPC:
         )
         self.half_width_m = 0.5 * width + lateral_margin_m
         self.lead_m = contact_lead_m
-        self.guidance_weight = guidance_weight
+        self.route_tolerance_m = route_tolerance_m
+        self.occlusion_gap_m = occlusion_gap_m
+        self.committed: str | None = None  # the route policy of the last executed plan
+        mapping = MapperConfig.for_robot(robot)  # what the mapper calls a measured hazard
+        self._h_safe_m = mapping.h_safe_m
+        self._lambda_max_per_m2 = mapping.lambda_max_per_m2
         self.footprint = Footprint(
             width_m=width, row_offsets_m=(self.wheelbase + contact_lead_m, contact_lead_m)
         )
@@ -196,16 +206,13 @@ class CorridorNMPC:
             hi_f = field(c_hi, s_f, L - 0.5, L + s_reach + 0.1)
             lam_f = field(c_lam, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
             if k > 0:
-                # guidance, not the paper's cost: start a lane change early enough to make it
-                for dd, ss, off in ((d_r, s_r, 0.0), (d_f, s_f, L)):
-                    los = field(c_los, ss, off - 0.5, off + s_reach + 0.1)
-                    his = field(c_his, ss, off - 0.5, off + s_reach + 0.1)
-                    J += self.guidance_weight * (
-                        ca.fmax(los - dd, 0.0) ** 2 + ca.fmax(dd - his, 0.0) ** 2
-                    )
-                g += [d_r - lo_r, hi_r - d_r, d_f - lo_f, hi_f - d_f, s_end - s_lead, s_r]
-                lbg += [0.0, 0.0, 0.0, 0.0, 0.0, -0.5]
-                ubg += [ca.inf] * 5 + [ca.inf]
+                # the rear axle keeps to the band around the chosen route
+                los = field(c_los, s_r, -0.5, s_reach + 0.1)
+                his = field(c_his, s_r, -0.5, s_reach + 0.1)
+                g += [d_r - lo_r, hi_r - d_r, d_f - lo_f, hi_f - d_f, s_end - s_lead, s_r,
+                      d_r - los, his - d_r]
+                lbg += [0.0, 0.0, 0.0, 0.0, 0.0, -0.5, 0.0, 0.0]
+                ubg += [ca.inf] * 8
                 g.append(X[:, k] - _step(X[:, k - 1], U[:, k - 1], dt, L))
                 lbg += [0.0] * 3
                 ubg += [0.0] * 3
@@ -255,13 +262,16 @@ class CorridorNMPC:
         """Forget the warm start (a new run)."""
         self._last_plan = None
         self._last_w = None
+        self.committed = None
 
     # -- the map as corridor profiles -------------------------------------------------------
     def _sample(
         self, snapshot: MapSnapshot, forbidden: np.ndarray | None, origin: np.ndarray,
         tangent: np.ndarray, exempt: np.ndarray, threshold_j: float,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(blocked, da*lambda, H) on the station x lateral grid (S, D)."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(blocked, hard, da*lambda, H) on the station x lateral grid (S, D); ``hard`` marks
+        the blocked cells that are blocked by what is known (forbidden, not climbable, a hazard
+        at a zero threshold, off the map), not merely by being unobserved."""
         nrm = np.array([-tangent[1], tangent[0]])
         ss, dd = np.meshgrid(self._stations, self._lat, indexing="ij")
         x = origin[0] + ss * tangent[0] + dd * nrm[0]
@@ -273,19 +283,28 @@ class CorridorNMPC:
         lam = np.where(inside, snapshot.lambda_[iyc, ixc], 0.0)
         hgt = np.where(inside, snapshot.height_diff_m[iyc, ixc], 0.0)
         known = inside & snapshot.known[iyc, ixc]
-        blocked = ~known
+        hard = known & (hgt >= self.wheel.wheel_radius_m)  # walls, poles, cones
         if forbidden is not None:
-            blocked |= inside & np.asarray(forbidden, bool)[iyc, ixc]
-        blocked |= hgt >= self.wheel.wheel_radius_m  # walls, poles, cones: not climbable
+            hard |= inside & np.asarray(forbidden, bool)[iyc, ixc]
         if threshold_j <= self.config.zero_threshold_j:
-            blocked |= lam > 0.0
+            hard |= known & (lam > 0.0)
+        blocked = hard | ~known
         # the robot stands on the cells under it now: a roof lidar cannot see them
-        blocked &= ~np.isin(cell_keys(iy, ix), exempt)
-        return blocked, lam * snapshot.cell_area_m2, hgt
+        free_now = np.isin(cell_keys(iy, ix), exempt)
+        blocked &= ~free_now
+        hard &= ~free_now
+        return blocked, hard, lam * snapshot.cell_area_m2, hgt
 
     def _corridor(
-        self, blocked: np.ndarray, lam_da: np.ndarray, hgt: np.ndarray, d0: float, policy: str
+        self, blocked: np.ndarray, hard: np.ndarray, lam_da: np.ndarray, hgt: np.ndarray,
+        d0: float, psi0: float, policy: str,
     ) -> _Corridor:
+        """The free band of one route policy, the route inside it and its hazard profiles.
+
+        ``policy`` decides at forks: "reference" keeps the run nearest the reference, "left" /
+        "right" the leftmost / rightmost run. ``d0``, ``psi0``: the rear axle's lateral offset
+        and heading in the frame.
+        """
         stations, lat = self._stations, self._lat
         k_lat = math.ceil(self.half_width_m / _LATERAL_M)
         k_s = math.ceil(self.wheel.wheel_radius_m / _STATION_M)
@@ -302,6 +321,7 @@ class CorridorNMPC:
         i0 = int(np.argmin(np.abs(stations)))
         cur: tuple[int, int] | None = None
         s_end = float(stations[-1])
+        hard_end = False
         for i in range(S):
             runs = _runs(ok[i])
             if i <= i0:
@@ -316,6 +336,10 @@ class CorridorNMPC:
                 if not cand:
                     s_end = float(stations[i]) - _STATION_M
                     lo[i:], hi[i:] = lo[i - 1], hi[i - 1]
+                    # what closes the band: known obstacles, or only unobserved cells?
+                    rows = slice(i, min(i + 2 * k_s + 1, S))
+                    cols = slice(max(prev[0] - k_lat, 0), min(prev[1] + k_lat + 1, D))
+                    hard_end = bool(hard[rows, cols].any())
                     break
                 if policy == "left":
                     cur = max(cand, key=lambda r: r[1])
@@ -326,45 +350,89 @@ class CorridorNMPC:
                     cur = min(cand, key=lambda r: 0 if r[0] <= j_ref <= r[1]
                               else min(abs(r[0] - j_ref), abs(r[1] - j_ref)))
             lo[i], hi[i] = lat[cur[0]], lat[cur[1]]
-        # Tighten the band by what the car can still reach: at station s it must be within
-        # D^2 / (4 R_min) of the band required D further on, or it cannot get there in time.
-        # A band the car cannot reach from where it is now ends the corridor: stop before it.
-        fwd = np.clip(stations, 0.0, None)
-        reach_now = fwd**2 / (4.0 * self._r_min_m)
-        unreachable = (stations > 0.0) & ((lo > d0 + reach_now) | (hi < d0 - reach_now))
-        if unreachable.any():
-            s_end = min(s_end, float(stations[int(np.argmax(unreachable))]) - _STATION_M)
-        reach = (stations[None, :] - stations[:, None]) ** 2 / (4.0 * self._r_min_m)
-        ahead = (stations[None, :] >= stations[:, None]) & (stations[None, :] < s_end)
-        lo_need = np.where(ahead, lo[None, :] - reach, -np.inf).max(axis=1)
-        hi_need = np.where(ahead, hi[None, :] + reach, np.inf).min(axis=1)
-        # never demand more than the car can reach from its pose now (the S-bend bound is
-        # sufficient, not necessary, so it can exceed that next to the car)
-        lo_need = np.minimum(lo_need, d0 + reach_now)
-        hi_need = np.maximum(hi_need, d0 - reach_now)
-        lo_soon = np.minimum(np.maximum(lo, lo_need), hi)
-        hi_soon = np.maximum(np.minimum(hi, hi_need), lo_soon)
-        # hazard the leading row can meet inside the band (worst lateral placement)
+        route = self._route(stations, lo, hi, s_end, d0, psi0)
+        # the route must stay in the band; where it cannot, the corridor ends (stop before)
+        tol = 0.5 * _LATERAL_M
+        out = (stations > 0.0) & (stations < s_end) & (
+            (route < lo - tol) | (route > hi + tol))
+        if out.any():  # (what closes the band there decided hard_end above)
+            s_end = min(s_end, float(stations[int(np.argmax(out))]) - _STATION_M)
+        # hazard the leading row can meet: worst lateral placement near the route, in the band
         row_mass = np.zeros(S)
         row_h = np.zeros(S)
         csum = np.concatenate([np.zeros((S, 1)), np.cumsum(lam_da, axis=1)], axis=1)
+        spread = self.route_tolerance_m + 0.15  # the front axle runs slightly off the route
+        w = 2 * k_lat + 1
         for i in range(S):
-            a = max(int(np.searchsorted(lat, lo[i] - self.half_width_m)), 0)
-            b = min(int(np.searchsorted(lat, hi[i] + self.half_width_m, side="right")), D)
+            c_lo = max(lo[i], route[i] - spread)
+            c_hi = min(hi[i], route[i] + spread)
+            if c_hi < c_lo:
+                c_lo, c_hi = lo[i], hi[i]
+            a = max(int(np.searchsorted(lat, c_lo - self.half_width_m)), 0)
+            b = min(int(np.searchsorted(lat, c_hi + self.half_width_m, side="right")), D)
             if b <= a:
                 continue
-            w = 2 * k_lat + 1
             if b - a <= w:
                 row_mass[i] = csum[i, b] - csum[i, a]
             else:
                 sums = csum[i, a + w : b + 1] - csum[i, a : b + 1 - w]
                 row_mass[i] = sums.max()
             row_h[i] = hgt[i, a:b].max()
-        return _Corridor(stations, lo, hi, lo_soon, hi_soon, np.cumsum(row_mass), row_h, s_end,
+        return _Corridor(stations, lo, hi, route, np.cumsum(row_mass), row_h, s_end, hard_end,
                          policy)
 
+    def _route(
+        self, stations: np.ndarray, lo: np.ndarray, hi: np.ndarray, s_end: float, d0: float,
+        psi0: float,
+    ) -> np.ndarray:
+        """Lateral offset of a kinematically feasible route from the rear axle's pose.
+
+        The target at station s is the point nearest the reference inside the band, moved
+        early toward what the band requires further on (within ``(s' - s)^2 / (4 R)`` of it,
+        with R three times the smallest turning radius, so a lane change starts as soon as it
+        is seen to be needed, not at the last moment). The route is pure pursuit of that
+        target with the model's steering limit (90 %), integrated along the path.
+        """
+        r_ant = 3.0 * self._r_min_m
+        ahead = (stations[None, :] >= stations[:, None]) & (stations[None, :] < s_end)
+        reach = (stations[None, :] - stations[:, None]) ** 2 / (4.0 * r_ant)
+        lo_need = np.where(ahead, lo[None, :] - reach, -np.inf).max(axis=1)
+        hi_need = np.where(ahead, hi[None, :] + reach, np.inf).min(axis=1)
+        L = self.wheelbase
+        look = max(1.5, 1.5 * L)
+        # pursuit aims ``look`` ahead and so cuts corners: hold each requirement that long
+        # (plus half a metre) after the band stops making it, or the route leaves too early
+        hold = look + 0.5
+        behind = (stations[None, :] <= stations[:, None]) & (
+            stations[None, :] >= stations[:, None] - hold) & (stations[None, :] < s_end)
+        lo_back = np.where(behind, lo[None, :], -np.inf).max(axis=1)
+        hi_back = np.where(behind, hi[None, :], np.inf).min(axis=1)
+        lo_t = np.maximum(np.maximum(lo, lo_need), lo_back)
+        hi_t = np.maximum(np.minimum(np.minimum(hi, hi_need), hi_back), lo_t)
+        target = np.clip(0.0, lo_t, hi_t)
+        steer = 0.9 * self.steer_max
+        ds = 0.05
+        s, d, psi = 0.0, d0, psi0
+        s_path, d_path = [s], [d]
+        s_stop = float(stations[-1]) + look
+        while s < s_stop:
+            s_look = s + look
+            d_look = float(np.interp(s_look, stations, target))
+            alpha = math.atan2(d_look - d, look) - psi
+            delta = max(-steer, min(steer, math.atan2(2.0 * L * math.sin(alpha), look)))
+            s += ds * math.cos(psi)
+            d += ds * math.sin(psi)
+            psi += ds * math.tan(delta) / L
+            s_path.append(s)
+            d_path.append(d)
+        route = np.interp(stations, np.asarray(s_path), np.asarray(d_path))
+        route[stations < 0.0] = d0 + stations[stations < 0.0] * math.tan(psi0)
+        return route
+
     def _coefficients(self, cor: _Corridor) -> tuple[np.ndarray, ...]:
-        """Knot control points, dilated two knots so the spline is conservative."""
+        """Knot control points: the obstacle band, the hazard and the height are dilated two
+        knots so the spline, which never leaves the hull of its local control points, is
+        conservative; the route band is a plain sampling (a guide, not a safety bound)."""
         kn = self._knots
         st = cor.stations
 
@@ -381,33 +449,52 @@ class CorridorNMPC:
         hi = window(cor.hi, np.min)
         lam = np.interp(kn + 2 * _KNOT_M, st, cor.lam_cum)
         h = window(cor.h_max, np.max)
-        return lo, hi, window(cor.lo_soon, np.max), window(cor.hi_soon, np.min), lam, h
+        route = np.interp(kn, st, cor.route)
+        tol = self.route_tolerance_m
+        return lo, hi, route - tol, route + tol, lam, h
 
     # -- guesses ----------------------------------------------------------------------------
     def _guess(
-        self, state: np.ndarray, cor: _Corridor, origin: np.ndarray, tangent: np.ndarray
+        self, state: np.ndarray, cor: _Corridor, origin: np.ndarray, tangent: np.ndarray,
+        threshold_j: float,
     ) -> np.ndarray:
-        """Pure pursuit on the corridor's centre nearest the reference, stopping before its
-        end: a nearly feasible initial guess."""
+        """Pure pursuit of the route, slowing for the hazards on it (the analytic speed for the
+        threshold at each hazard station) and stopping before the corridor's end: a nearly
+        feasible initial guess."""
         c = self.config
         n, dt, L = c.horizon_steps, c.dt_s, self.wheelbase
         nrm = np.array([-tangent[1], tangent[0]])
-        target_d = np.clip(0.0, cor.lo_soon, cor.hi_soon)
+        # speed cap along the leading-row station: hazards within the threshold, then braking
+        decel = 1.0  # m/s^2, gentle
+        hazard = np.diff(cor.lam_cum, prepend=0.0) > 0.0
+        caps = np.full(cor.stations.size, self.v_max)
+        if hazard.any():
+            if threshold_j > c.zero_threshold_j:
+                caps[hazard] = np.minimum(
+                    self.wheel.max_speed_mps(threshold_j, cor.h_max[hazard]), self.v_max)
+            else:
+                caps[hazard] = 0.0
+        ds = np.clip(cor.stations[None, :] - cor.stations[:, None], 0.0, None)
+        caps = np.min(np.sqrt(caps[None, :] ** 2 + 2.0 * decel * ds) + np.where(
+            cor.stations[None, :] >= cor.stations[:, None], 0.0, np.inf), axis=1)
+        caps = np.minimum(caps, 0.9 * self.v_max)
         xs = state.copy()
         poses = [xs.copy()]
         controls = []
         for _ in range(n):
             s_r = float((xs[:2] - origin) @ tangent)
-            s_look = s_r + max(2.0, 1.5 * L)
-            d_look = float(np.interp(s_look, cor.stations, target_d))
+            s_look = s_r + max(1.5, 1.5 * L)
+            d_look = float(np.interp(s_look, cor.stations, cor.route))
             goal = origin + s_look * tangent + d_look * nrm
             alpha = math.atan2(goal[1] - xs[1], goal[0] - xs[0]) - xs[2]
             alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
             ld = math.hypot(goal[0] - xs[0], goal[1] - xs[1])
             delta = float(np.clip(math.atan2(2 * L * math.sin(alpha), ld), -self.steer_max,
                                   self.steer_max))
-            room = cor.s_end - (s_r + L + self.lead_m) - 0.05
-            v = float(np.clip(math.sqrt(max(room, 0.0) * 2.0), 0.0, self.v_max))
+            s_lead = s_r + L + self.lead_m
+            room = cor.s_end - s_lead - 0.05
+            v = float(np.clip(math.sqrt(max(room, 0.0) * 2.0 * decel), 0.0, self.v_max))
+            v = min(v, float(np.interp(s_lead + 0.3, cor.stations, caps)))
             controls.append((v, delta))
             xs = _step_np(xs, v, delta, dt, L)
             poses.append(xs.copy())
@@ -428,7 +515,11 @@ class CorridorNMPC:
         c = self.config
         st, thr, forbidden = check_step_inputs(state, threshold_j, snapshot, forbidden)
         snapshot, n_bad = sanitize(snapshot)
-        snapshot = fill_small_holes(snapshot)
+        snapshot = fill_occlusion_gaps(
+            fill_small_holes(snapshot), max_gap_m=self.occlusion_gap_m,
+            h_safe_m=self._h_safe_m, wheel_radius_m=self.wheel.wheel_radius_m,
+            lambda_max_per_m2=self._lambda_max_per_m2,
+        )
         notes = f"{n_bad} non-finite map cells treated as unknown; " if n_bad else ""
         n, dt = c.horizon_steps, c.dt_s
         # the cells under the car now: exempt from the unknown check, and counted at the
@@ -448,39 +539,49 @@ class CorridorNMPC:
         xr, _ = reference_states(ref, tuple(st), n, self.v_max * dt, is_known)
         origin, tangent = _frame(ref, st)
         d0 = float((st[:2] - origin) @ np.array([-tangent[1], tangent[0]]))
-        blocked, lam_da, hgt = self._sample(snapshot, forbidden, origin, tangent, exempt, thr)
+        # heading relative to the frame's tangent
+        psi0 = math.atan2(math.sin(st[2]) * tangent[0] - math.cos(st[2]) * tangent[1],
+                          math.cos(st[2]) * tangent[0] + math.sin(st[2]) * tangent[1])
+        blocked, hard, lam_da, hgt = self._sample(snapshot, forbidden, origin, tangent, exempt,
+                                                  thr)
         thr_solver = max(thr * (1.0 - c.risk_margin), 0.0)
         deadline = t_start + c.time_budget_ms * 1e-3
 
+        # the discrete choice: one corridor per route policy, best first (module docstring)
+        corridors: list[_Corridor] = []
+        seen = set()
+        for policy in ("reference", "left", "right"):
+            cor = self._corridor(blocked, hard, lam_da, hgt, d0, psi0, policy)
+            key = (round(cor.s_end, 2), tuple(np.round(cor.lo, 2)), tuple(np.round(cor.hi, 2)))
+            if key not in seen:
+                seen.add(key)
+                corridors.append(cor)
+        s_needed = self._s_needed(n, dt)
+        corridors.sort(key=lambda cr: (cr.hard_end, -min(cr.s_end, s_needed),
+                                       cr.name != self.committed, cr.name != "reference"))
+
         candidates = []
-        tried = set()
         results = []
         solver_ms = 0.0
         iters = 0
-        for policy in ("reference", "left", "right"):
-            cor = self._corridor(blocked, lam_da, hgt, d0, policy)
-            key = (round(cor.s_end, 2), tuple(np.round(cor.lo, 2)), tuple(np.round(cor.hi, 2)))
-            if key in tried:
-                continue
-            tried.add(key)
-            if policy != "reference":
-                best = min((r for r in results if r[0]), key=lambda r: r[2], default=None)
-                # alternatives only when keeping to the reference means stopping or failing
-                if best is not None and results[0][5] >= self._s_needed(n, dt):
-                    break
+        for cor in corridors:
+            policy = cor.name
+            if any(r[0] for r in results):
+                break
             if time.perf_counter() > deadline:
                 candidates.append(f"{policy}: skipped (time budget)")
                 continue
             lo, hi, los, his, lam, h = self._coefficients(cor)
+            xr_route = _onto_route(xr, cor, origin, tangent)
             pvec = np.concatenate([
-                st, xr.reshape(-1),
+                st, xr_route.reshape(-1),
                 origin, tangent, lo, hi, los, his, lam, h,
                 [cor.s_end, thr_solver, now_lam, now_h, 1.0 if thr > c.zero_threshold_j else 0.0],
             ])
             guesses = []
-            if self._last_w is not None and policy == "reference":
+            if self._last_w is not None and policy == self.committed:
                 guesses.append(("warm", self._shifted_warm(st)))
-            guesses.append(("pursuit", self._guess(st, cor, origin, tangent)))
+            guesses.append(("pursuit", self._guess(st, cor, origin, tangent, thr)))
             for gname, w0 in guesses:
                 t0 = time.perf_counter()
                 try:
@@ -521,6 +622,7 @@ class CorridorNMPC:
             _, w, cost, exact, status, _, guess, poses, controls, _ = best
             self._last_w = w
             self._last_plan = (poses, controls)
+            self.committed = guess.split("/")[0]
             return ControlResult(
                 speed_mps=float(controls[0, 0]), steer_rad=float(controls[0, 1]),
                 plan_xy_yaw=poses, plan_speeds=controls[:, 0].copy(), exact_risk_j=exact,
@@ -573,9 +675,10 @@ class CorridorNMPC:
             verdict = verify_plan(snapshot, poses, controls[:, 0], thr, self.wheel,
                                   self.footprint, forbidden, exempt)
             if verdict.ok or name == "stop here":
-                if name != "last good plan shifted":
-                    self._last_plan = (poses, controls)
-                    self._last_w = np.concatenate([poses.reshape(-1), controls.reshape(-1)])
+                # what is executed is the plan now: the next fallback shifts it again, so a
+                # run of failures walks along it to its stop instead of repeating its 2nd step
+                self._last_plan = (poses, controls)
+                self._last_w = np.concatenate([poses.reshape(-1), controls.reshape(-1)])
                 return ControlResult(
                     speed_mps=float(controls[0, 0]), steer_rad=float(controls[0, 1]),
                     plan_xy_yaw=poses, plan_speeds=controls[:, 0].copy(),
@@ -588,45 +691,22 @@ class CorridorNMPC:
         raise AssertionError("unreachable: stopping is always returned")
 
 
-def fill_small_holes(snapshot: MapSnapshot, min_known_neighbours: int = 5, passes: int = 2
-                     ) -> MapSnapshot:
-    """The planner's view of the map: never-observed cells with at least
-    ``min_known_neighbours`` known 8-neighbours become known, with the largest lambda and H of
-    those neighbours (conservative).
-
-    A 16-channel lidar leaves isolated unobserved cells between its rings and where a cell got
-    fewer than ``min_points_per_cell`` returns; an obstacle there would be hit by the
-    neighbouring beams too. Larger unknown areas (occlusions, the far field) stay unknown, so
-    the planner and the exact check still refuse them.
-    """
-    known = np.asarray(snapshot.known, bool)
-    if known.all():
-        return snapshot
-    lam = np.asarray(snapshot.lambda_, float).copy()
-    hgt = np.asarray(snapshot.height_diff_m, float).copy()
-    known = known.copy()
-    for _ in range(passes):
-        kp = np.pad(known, 1)
-        lp = np.pad(np.where(known, lam, 0.0), 1)
-        hp = np.pad(np.where(known, hgt, 0.0), 1)
-        count = np.zeros(known.shape, int)
-        lmax = np.zeros(known.shape)
-        hmax = np.zeros(known.shape)
-        ny, nx = known.shape
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
-                if dy == 0 and dx == 0:
-                    continue
-                sl = (slice(1 + dy, 1 + dy + ny), slice(1 + dx, 1 + dx + nx))
-                count += kp[sl]
-                lmax = np.maximum(lmax, lp[sl])
-                hmax = np.maximum(hmax, hp[sl])
-        fill = ~known & (count >= min_known_neighbours)
-        if not fill.any():
-            break
-        lam[fill], hgt[fill] = lmax[fill], hmax[fill]
-        known |= fill
-    return dataclasses.replace(snapshot, lambda_=lam, height_diff_m=hgt, known=known)
+def _onto_route(
+    xr: np.ndarray, cor: _Corridor, origin: np.ndarray, tangent: np.ndarray
+) -> np.ndarray:
+    """The reference states ``(n + 1, 3)`` moved sideways onto the corridor's route, at the
+    same stations, heading along the route. Where the route is the reference, unchanged."""
+    nrm = np.array([-tangent[1], tangent[0]])
+    s_ref = (xr[:, :2] - origin) @ tangent
+    d_route = np.interp(s_ref, cor.stations, cor.route)
+    slope = np.interp(s_ref, cor.stations, np.gradient(cor.route, cor.stations))
+    out = xr.copy()
+    out[:, :2] = origin + s_ref[:, None] * tangent + d_route[:, None] * nrm
+    frame_yaw = math.atan2(tangent[1], tangent[0])
+    yaw = frame_yaw + np.arctan(slope)
+    # keep the reference's yaw branch (continuous with the robot's)
+    out[:, 2] = xr[:, 2] + (yaw - xr[:, 2] + math.pi) % (2.0 * math.pi) - math.pi
+    return out
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:

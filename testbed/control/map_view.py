@@ -1,0 +1,138 @@
+"""The planner's view of the map: what a planner may assume about cells the lidar never saw.
+
+Both functions are conservative completions of a :class:`~testbed.mapping.MapSnapshot` for the
+NMPC and its exact check; the mapper's own arrays are never changed. Pure numpy.
+
+- :func:`fill_small_holes`: isolated unobserved cells between lidar rings.
+- :func:`fill_occlusion_gaps`: short unobserved runs between two observed cells on a grid line,
+  such as the shadow a speed bump casts on the road right behind it. A roof lidar at 1 m never
+  sees the 0.3-0.4 m of road behind a 9 cm bump (the lowest ring grazes the bump's top there),
+  and the car has to cross those cells to get over the bump at all.
+
+Assumption, stated because it is what makes the fill conservative: there is no unobserved
+negative obstacle (a hole) shorter than the gap limit. A gap is filled with the worst of what
+bounds it: the higher intensity and H of the two observed cells at its ends, and, when those two
+differ in elevation by at least ``h_safe_m``, a hazard of that height measured with certainty.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from testbed.mapping.snapshot import MapSnapshot
+
+
+def fill_small_holes(
+    snapshot: MapSnapshot, min_known_neighbours: int = 5, passes: int = 2
+) -> MapSnapshot:
+    """Never-observed cells with at least ``min_known_neighbours`` known 8-neighbours become
+    known, with the largest lambda and H of those neighbours (conservative).
+
+    A 16-channel lidar leaves isolated unobserved cells between its rings and where a cell got
+    fewer than ``min_points_per_cell`` returns; an obstacle there would be hit by the
+    neighbouring beams too. Larger unknown areas (occlusions, the far field) stay unknown.
+    """
+    known = np.asarray(snapshot.known, bool)
+    if known.all():
+        return snapshot
+    lam = np.asarray(snapshot.lambda_, float).copy()
+    hgt = np.asarray(snapshot.height_diff_m, float).copy()
+    known = known.copy()
+    ny, nx = known.shape
+    for _ in range(passes):
+        kp = np.pad(known, 1)
+        lp = np.pad(np.where(known, lam, 0.0), 1)
+        hp = np.pad(np.where(known, hgt, 0.0), 1)
+        count = np.zeros(known.shape, int)
+        lmax = np.zeros(known.shape)
+        hmax = np.zeros(known.shape)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dy == 0 and dx == 0:
+                    continue
+                sl = (slice(1 + dy, 1 + dy + ny), slice(1 + dx, 1 + dx + nx))
+                count += kp[sl]
+                lmax = np.maximum(lmax, lp[sl])
+                hmax = np.maximum(hmax, hp[sl])
+        fill = ~known & (count >= min_known_neighbours)
+        if not fill.any():
+            break
+        lam[fill], hgt[fill] = lmax[fill], hmax[fill]
+        known |= fill
+    return dataclasses.replace(snapshot, lambda_=lam, height_diff_m=hgt, known=known)
+
+
+def _gap_brackets(known: np.ndarray, max_gap_cells: int) -> tuple[np.ndarray, ...]:
+    """Along axis 1: for every unknown cell in a run of at most ``max_gap_cells`` unknown cells
+    with known cells at both ends, the column indices of those two ends.
+
+    Returns ``(fill, left, right)``: a bool mask and two int arrays (valid where ``fill``).
+    """
+    nx = known.shape[1]
+    cols = np.broadcast_to(np.arange(nx), known.shape)
+    left = np.maximum.accumulate(np.where(known, cols, -1), axis=1)
+    right = np.minimum.accumulate(np.where(known, cols, nx)[:, ::-1], axis=1)[:, ::-1]
+    fill = ~known & (left >= 0) & (right < nx) & (right - left - 1 <= max_gap_cells)
+    return fill, np.clip(left, 0, nx - 1), np.clip(right, 0, nx - 1)
+
+
+def fill_occlusion_gaps(
+    snapshot: MapSnapshot,
+    *,
+    max_gap_m: float,
+    h_safe_m: float,
+    wheel_radius_m: float,
+    lambda_max_per_m2: float,
+) -> MapSnapshot:
+    """Unknown runs of at most ``max_gap_m`` along a grid row or column, with observed cells at
+    both ends, become known with the worst of their two ends (see the module docstring).
+
+    For each filled cell: ``lambda`` = the larger end intensity, ``H`` = the larger of the end
+    H values and of the elevation step ``|z_a - z_b|`` between the ends; if that step is at least
+    ``h_safe_m`` the intensity is at least ``lambda_max_per_m2 * min(step / R, 1)`` (the mapper's
+    value for a cell measured hazardous and never safe). A cell filled along both axes takes the
+    worse of the two. Cells already known are unchanged.
+    """
+    known = np.asarray(snapshot.known, bool)
+    if known.all() or not known.any():
+        return snapshot
+    max_gap_cells = int(np.floor(max_gap_m / snapshot.resolution_m + 1e-9))
+    if max_gap_cells <= 0:
+        return snapshot
+    lam = np.asarray(snapshot.lambda_, float)
+    hgt = np.asarray(snapshot.height_diff_m, float)
+    elev = np.where(known, np.asarray(snapshot.elevation_m, float), 0.0)
+    out_lam = lam.copy()
+    out_h = hgt.copy()
+    filled = np.zeros(known.shape, bool)
+    for transpose in (False, True):
+        k = known.T if transpose else known
+        fill, a, b = _gap_brackets(k, max_gap_cells)
+        if not fill.any():
+            continue
+        rows = np.broadcast_to(np.arange(k.shape[0])[:, None], k.shape)
+        la = lam.T if transpose else lam
+        ha = hgt.T if transpose else hgt
+        ea = elev.T if transpose else elev
+        lb = np.maximum(la[rows, a], la[rows, b])
+        hb = np.maximum(ha[rows, a], ha[rows, b])
+        step = np.abs(ea[rows, a] - ea[rows, b])
+        hb = np.maximum(hb, step)
+        certain = lambda_max_per_m2 * np.minimum(step / wheel_radius_m, 1.0)
+        lb = np.where(step >= h_safe_m, np.maximum(lb, certain), lb)
+        if transpose:
+            fill, lb, hb = fill.T, lb.T, hb.T
+        # a cell filled along both axes keeps the worse value of the two
+        first = fill & ~filled
+        again = fill & filled
+        out_lam[first], out_h[first] = lb[first], hb[first]
+        out_lam[again] = np.maximum(out_lam[again], lb[again])
+        out_h[again] = np.maximum(out_h[again], hb[again])
+        filled |= fill
+    if not filled.any():
+        return snapshot
+    return dataclasses.replace(
+        snapshot, lambda_=out_lam, height_diff_m=out_h, known=known | filled
+    )
