@@ -321,3 +321,67 @@ def test_paper_scene_bump_is_seen_only_after_a_while(paper_scene) -> None:
 def test_scenario_lidar_pattern_setting_loads(tmp_path: Path) -> None:
     sc = load_scenario(WORLDS_DIR / "speed_bump.toml")
     assert load_pattern(sc.run.lidar_pattern) is VLP16
+
+
+def test_box_muller_noise_is_standard_normal_and_draws_a_fixed_count() -> None:
+    """add_gaussian_f32 on 200,001 zeros (odd n): Kolmogorov-Smirnov distance to N(0, sigma)
+    below 0.005 (the 1 % critical value at this n is 0.0036; seeded, so deterministic), mean
+    within 4 standard errors, std within 1 %, the 3-sigma tail fraction within 5 binomial
+    standard deviations of 0.27 %; it draws exactly 2 * ceil(n / 2) float32 uniforms."""
+    from scipy import stats
+
+    from testbed.sensors.lidar import add_gaussian_f32
+
+    n, sigma = 200_001, 0.02
+    rng = np.random.default_rng(11)
+    values = np.zeros(n, dtype=np.float32)
+    add_gaussian_f32(rng, values, sigma)
+    assert values.dtype == np.float32 and np.all(np.isfinite(values))
+    assert stats.kstest(values / sigma, "norm").statistic < 0.005
+    assert abs(values.mean()) < 4 * sigma / math.sqrt(n)
+    assert values.std() == pytest.approx(sigma, rel=0.01)
+    p3 = 2 * stats.norm.sf(3.0)
+    assert abs(np.mean(np.abs(values) > 3 * sigma) - p3) < 5 * math.sqrt(p3 * (1 - p3) / n)
+    twin = np.random.default_rng(11)
+    twin.random(2 * ((n + 1) // 2), dtype=np.float32)
+    assert rng.random() == twin.random()  # same generator state afterwards
+    # adds in place to what is there; n = 0 and n = 1 work
+    base = np.arange(5, dtype=np.float32)
+    add_gaussian_f32(np.random.default_rng(3), base, 1e-3)
+    assert np.allclose(base, np.arange(5), atol=6e-3) and not np.array_equal(base, np.arange(5))
+    for size in (0, 1):
+        add_gaussian_f32(np.random.default_rng(3), np.zeros(size, dtype=np.float32), 1.0)
+
+
+def test_point_cloud_layout_ring_and_ray_index(flat_ground) -> None:
+    """float32 points, contiguous columns; ring and ray_index agree with the pattern; each point
+    lies on its own ray (start + (range - min_range) * direction, 0.1 mm)."""
+    sensor = LidarSensor(VLP16, EmbreeRayBackend([flat_ground]), range_noise_std_m=0.01,
+                         rng=np.random.default_rng(4))
+    pos, q = np.array([1.0, 2.0, 1.1]), _quat_yaw_pitch(0.7, 0.05)
+    cloud = sensor.scan(pos, q, 0.0)
+    p = cloud.points_world
+    assert p.dtype == np.float32 and p.shape == (len(cloud), 3) and p[:, 0].flags.c_contiguous
+    assert cloud.ranges_m.dtype == np.float32 and np.all(np.diff(cloud.ray_index) > 0)
+    assert np.array_equal(cloud.ring, VLP16.channel_of_ray()[cloud.ray_index])
+    assert cloud.ring.dtype == np.int16
+    starts, dirs = sensor.rays(pos, q)
+    k = cloud.ray_index
+    along = (cloud.ranges_m - VLP16.min_range_m)[:, None]
+    assert np.allclose(p, starts[k] + along * dirs[k], atol=1e-4)
+
+
+def test_backends_do_not_depend_on_the_memory_layout_of_the_rays(paper_scene, client) -> None:
+    """The sensor hands the backends transposed (Fortran-order) starts: both backends return
+    exactly the same answer for C-ordered copies."""
+    sc, objects = paper_scene
+    add_static_objects(client, objects)
+    sensor = LidarSensor(VLP16, EmbreeRayBackend(objects), rng=np.random.default_rng(0))
+    starts, dirs = sensor.rays(np.array([sc.start.x_m, sc.start.y_m, 1.0]), IDENTITY)
+    assert not starts.flags.c_contiguous and dirs.flags.c_contiguous
+    reach = VLP16.max_range_m - VLP16.min_range_m
+    for backend in (sensor.backend, PyBulletRayBackend(client)):
+        h_f, d_f = backend.cast(starts, dirs, reach)
+        h_c, d_c = backend.cast(np.ascontiguousarray(starts), dirs, reach)
+        assert h_f.sum() > 20_000
+        assert np.array_equal(h_f, h_c) and np.array_equal(d_f, d_c)

@@ -4,8 +4,11 @@ For each backend the same rays (a full scan of the pattern from the scenario's s
 lidar ``--height`` above the road) are cast alternately through :meth:`LidarSensor.scan` (pose ->
 rays, cast, dropouts, noise, points) and through the bare ``backend.cast`` call; the medians of the
 per-call wall times give ``rays_per_s`` and ``raw_rays_per_s``, and ``overhead`` is the sensor's
-extra time relative to the bare call. The PyBullet world is the scenario's static meshes in a
-private DIRECT client (no car), so both backends see the same scene.
+extra time relative to the bare call. ``parts_ms`` are the medians of the sensor's steps timed
+one by one in a second series of scans: ``rays`` (pose -> world rays), ``cast`` (the backend),
+``returns`` (hits -> ranges, dropouts, noise) and ``points`` (ranges -> world points). The
+PyBullet world is the scenario's static meshes in a private DIRECT client (no car), so both
+backends see the same scene.
 """
 
 from __future__ import annotations
@@ -34,25 +37,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _measure(sensor: Any, backend: Any, pos: np.ndarray, quat: np.ndarray, n: int) -> dict:
+    from testbed.sensors import quat_to_matrix
+
     starts, dirs = sensor.rays(pos, quat)
     reach = sensor.pattern.max_range_m - sensor.pattern.min_range_m
     sensor.scan(pos, quat, 0.0)  # warm-up (caches, lazy imports)
     backend.cast(starts, dirs, reach)
     t_scan, t_raw = [], []
+    parts: dict[str, list[float]] = {"rays": [], "cast": [], "returns": [], "points": []}
     points = 0
+    clock = time.perf_counter
     for _ in range(n):  # interleaved, so a load change on the machine hits both alike
-        t0 = time.perf_counter()
+        t0 = clock()
         cloud = sensor.scan(pos, quat, 0.0)
-        t1 = time.perf_counter()
+        t1 = clock()
         backend.cast(starts, dirs, reach)
-        t2 = time.perf_counter()
+        t2 = clock()
         t_scan.append(t1 - t0)
         t_raw.append(t2 - t1)
         points = len(cloud)
+        del cloud  # freeing the cloud is the consumer's business, outside both timings
+    for _ in range(n):  # the sensor's steps one by one (each after a cast, as in a scan)
+        c0 = clock()
+        origin = np.array(pos, dtype=float)
+        ray_starts, ray_dirs = sensor._fill_rays(origin, quat_to_matrix(quat))
+        c1 = clock()
+        hit, dist = backend.cast(ray_starts, ray_dirs, reach)
+        c2 = clock()
+        idx, ranges = sensor.returns(hit, dist)
+        c3 = clock()
+        sensor.points(idx, ranges, origin)
+        c4 = clock()
+        for name, dt in zip(parts, (c1 - c0, c2 - c1, c3 - c2, c4 - c3), strict=True):
+            parts[name].append(dt)
     rays = len(starts)
     scan_s, raw_s = float(np.median(t_scan)), float(np.median(t_raw))
     return {"rays_per_s": rays / scan_s, "raw_rays_per_s": rays / raw_s,
             "overhead": scan_s / raw_s - 1.0, "scan_ms": scan_s * 1e3, "raw_ms": raw_s * 1e3,
+            "parts_ms": {k: float(np.median(v)) * 1e3 for k, v in parts.items()},
             "points_per_scan": points, "scans": n}
 
 

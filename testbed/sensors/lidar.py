@@ -2,10 +2,16 @@
 
 A scan is instantaneous (all rays of one revolution cast from one pose at ``time_s``); at the
 speeds of this testbed (<= 1.5 m/s, 10 Hz) the motion during a real revolution is <= 15 cm.
+
+Around the backend's ``cast`` the sensor does a few vectorised float32 passes: rays from the pose
+(:meth:`LidarSensor.rays`), then hits -> ranges with dropouts and noise, then ranges -> world
+points. ``testbed bench lidar`` measures each part and the whole against the bare ``cast``.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,37 +19,81 @@ import numpy as np
 from testbed.sensors.backends import RayBackend
 from testbed.sensors.pattern import LidarPattern
 
+_TWO_PI_F32 = np.float32(2.0 * math.pi)
+
 
 @dataclass(frozen=True, eq=False)
 class PointCloud:
     """One scan's returns.
 
     Attributes:
-        points_world: (N, 3) float64, world frame (m); only rays that returned.
-        origin: (3,) sensor origin in the world frame (m).
+        points_world: (N, 3) float32, world frame (m); only rays that returned. float32 is what
+            the Embree backend computes in anyway (4 um resolution 50 m from the world origin,
+            far below the range noise). It is the transposed view of a (3, N) array, so column
+            access ``points_world[:, k]`` is contiguous; ``np.ascontiguousarray`` gives rows.
+        origin: (3,) float64 sensor origin in the world frame (m).
         time_s: time of the scan (s).
-        ring: (N,) int16 channel of each point (0 = lowest elevation).
-        ranges_m: (N,) measured range of each point from the origin (noise included).
+        ranges_m: (N,) float32 measured range of each point from the origin (noise included).
+        ray_index: (N,) int64 index of each point's ray in the pattern's ray order (ray ``k`` is
+            channel ``k % channels`` of column ``k // channels``), increasing.
+        channels: the pattern's channel count.
     """
 
     points_world: np.ndarray
     origin: np.ndarray
     time_s: float
-    ring: np.ndarray
     ranges_m: np.ndarray
+    ray_index: np.ndarray
+    channels: int
 
     def __len__(self) -> int:
         return len(self.points_world)
 
+    @functools.cached_property
+    def ring(self) -> np.ndarray:
+        """(N,) int16 channel of each point (0 = lowest elevation), computed on first access."""
+        return (self.ray_index % self.channels).astype(np.int16)
+
 
 def quat_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of a unit quaternion (x, y, z, w) (normalised first)."""
-    x, y, z, w = np.asarray(quat_xyzw, dtype=float) / np.linalg.norm(quat_xyzw)
+    """Rotation matrix (3, 3) float64 of a quaternion (x, y, z, w) (normalised first)."""
+    x, y, z, w = (float(v) for v in quat_xyzw)  # Python floats: ~5x faster than numpy scalars
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
     ])
+
+
+def add_gaussian_f32(rng: np.random.Generator, values: np.ndarray, sigma: float) -> None:
+    """Add independent zero-mean Gaussian noise of std ``sigma`` to ``values`` (n,) float32 in
+    place, by the Box-Muller transform.
+
+    Draws exactly ``2 * ceil(n / 2)`` float32 uniforms from ``rng`` in one call: the first half
+    gives the radii, the second the angles; value ``i < ceil(n/2)`` gets the cosine part of pair
+    ``i``, value ``ceil(n/2) + i`` the sine part. Exact Gaussian up to float32 rounding; the
+    24-bit uniforms bound |noise| by sqrt(2 ln 2^24) sigma = 5.77 sigma (a probability of 8e-9
+    is cut from each tail). About three times faster here than numpy's ziggurat
+    (``rng.standard_normal(n, dtype=np.float32)``), which was the largest part of the sensor's
+    cost.
+    """
+    n = len(values)
+    m = (n + 1) // 2
+    u = rng.random(2 * m, dtype=np.float32)
+    radius, angle = u[:m], u[m:]
+    np.subtract(np.float32(1.0), radius, out=radius)  # (0, 1]: the log is finite
+    np.log(radius, out=radius)
+    radius *= np.float32(-2.0 * sigma * sigma)
+    np.sqrt(radius, out=radius)  # sigma * sqrt(-2 ln u1)
+    angle *= _TWO_PI_F32
+    part = np.cos(angle)
+    part *= radius
+    values[:m] += part
+    np.sin(angle, out=angle)
+    angle *= radius
+    values[m:] += angle[: n - m]
 
 
 class LidarSensor:
@@ -74,33 +124,66 @@ class LidarSensor:
         self.range_noise_std_m = float(range_noise_std_m)
         self.dropout_prob = float(dropout_prob)
         self.rng = rng
-        # float32 rays: what Embree consumes; 1e-7 relative error (10 um at 100 m) is far below
-        # the lidar's noise
-        self._rings = pattern.channel_of_ray()
-        # float32 rays: what Embree consumes; 1e-7 relative error (10 um at 100 m) is far below
-        # the lidar's noise. Homogeneous directions [d, 1] turn "rotate" and "rotate, scale by
-        # min_range, add the origin" into one small matrix product each.
+        # float32 throughout: what Embree consumes; 1e-7 relative error (10 um at 100 m) is far
+        # below the lidar's noise. Per scan the sensor reads and writes as little memory as it
+        # can: after the backend's cast the caches are cold, and memory traffic is its cost.
         dirs = pattern.directions()
-        self._dirs_h = np.hstack([dirs, np.ones((len(dirs), 1))]).astype(np.float32)
+        n = len(dirs)
+        self._dirs = np.ascontiguousarray(dirs, dtype=np.float32)  # (N, 3), sensor frame
         # scratch buffers reused by every scan (fresh large arrays cost page faults each time)
-        self._dw = np.empty((len(dirs), 3), dtype=np.float32)
-        self._starts = np.empty((len(dirs), 3), dtype=np.float32)
-        self._m_dir = np.zeros((4, 3), dtype=np.float32)
-        self._m_start = np.zeros((4, 3), dtype=np.float32)
+        self._dw = np.empty((n, 3), dtype=np.float32)  # world-frame directions
+        self._starts_t = np.empty((3, n), dtype=np.float32)  # ray starts, transposed
+        self._rot_t = np.empty((3, 3), dtype=np.float32)
+        self._dist_buf = np.empty(n, dtype=np.float64)
 
-    def _fill_rays(self, origin: np.ndarray, quat_xyzw: np.ndarray) -> None:
-        rot_t = quat_to_matrix(quat_xyzw).T
-        self._m_dir[:3] = rot_t
-        self._m_start[:3] = rot_t * self.pattern.min_range_m
-        self._m_start[3] = origin
-        np.dot(self._dirs_h, self._m_dir, out=self._dw)
-        np.dot(self._dirs_h, self._m_start, out=self._starts)
+    def _fill_rays(self, origin: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # directions: C-contiguous (N, 3) float32, the Embree backend's input as is (no copy);
+        # starts: any layout does (every backend copies them into its own form), so they are
+        # written row by row from the directions while those are still in the cache
+        self._rot_t[:] = rot.T
+        np.dot(self._dirs, self._rot_t, out=self._dw)
+        np.multiply(self._dw.T, np.float32(self.pattern.min_range_m), out=self._starts_t)
+        self._starts_t += origin.astype(np.float32)[:, None]
+        return self._starts_t.T, self._dw
 
     def rays(self, position: np.ndarray, quat_xyzw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World-frame ray starts (N, 3) (``min_range_m`` out from the origin) and unit
-        directions (N, 3), float32, in the pattern's ray order (copies)."""
-        self._fill_rays(np.asarray(position, dtype=float).reshape(3), quat_xyzw)
-        return self._starts.copy(), self._dw.copy()
+        directions (N, 3) C-contiguous, float32, in the pattern's ray order: copies of exactly
+        what :meth:`scan` passes to the backend (same values, same memory layouts)."""
+        starts, dirs = self._fill_rays(np.asarray(position, dtype=float).reshape(3),
+                                       quat_to_matrix(quat_xyzw))
+        return starts.copy(order="K"), dirs.copy()
+
+    def returns(self, hit: np.ndarray, distance_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A backend's answer -> (ray indices (n,) int64, measured ranges (n,) float32) of the
+        rays that return: hits, minus dropouts, with range noise (draws as in :meth:`scan`)."""
+        p = self.pattern
+        idx = np.flatnonzero(hit)
+        if self.dropout_prob > 0:
+            idx = idx[self.rng.random(len(idx), dtype=np.float32) >= self.dropout_prob]
+        n = len(idx)
+        # mode="clip" skips the bounds check (the indices come from flatnonzero); out= reuses a
+        # buffer instead of a fresh 200 kB array every scan
+        np.take(distance_m, idx, out=self._dist_buf[:n], mode="clip")
+        ranges = np.empty(n, dtype=np.float32)
+        np.add(self._dist_buf[:n], p.min_range_m, out=ranges, casting="same_kind")
+        if self.range_noise_std_m > 0:
+            add_gaussian_f32(self.rng, ranges, self.range_noise_std_m)
+            np.maximum(ranges, np.float32(p.min_range_m), out=ranges)
+        return idx, ranges
+
+    def points(self, ray_index: np.ndarray, ranges_m: np.ndarray, origin: np.ndarray) -> np.ndarray:
+        """World points (n, 3) float32 (a transposed (3, n) array) at ``ranges_m`` along the
+        rays ``ray_index`` of the last pose passed to :meth:`rays` or :meth:`scan` (origin (3,))."""
+        # origin + range * direction, coordinate by coordinate: the world directions were just
+        # read by the backend (warm), and every pass writes contiguously
+        world = np.empty((3, len(ray_index)), dtype=np.float32)
+        for k in range(3):
+            row = world[k]
+            np.take(self._dw[:, k], ray_index, out=row, mode="clip")
+            row *= ranges_m
+            row += np.float32(origin[k])
+        return world.T
 
     def scan(self, position: np.ndarray, quat_xyzw: np.ndarray, time_s: float) -> PointCloud:
         """Cast one revolution from the sensor pose (world frame) and return the returns.
@@ -110,24 +193,17 @@ class LidarSensor:
             quat_xyzw: (4,) sensor orientation (sensor frame x forward, z up), world frame.
             time_s: the scan's time stamp (s).
 
-        The random draws per scan are: ``ray_count`` uniforms for dropouts (only when
-        ``dropout_prob > 0``), then one normal per returned ray (only when the noise is > 0).
+        The random draws per scan, in this order: one float32 uniform per ray that hit
+        something, for dropouts (only when ``dropout_prob > 0``); then the uniforms of
+        :func:`add_gaussian_f32` for one normal per returned ray (only when the noise is > 0).
+        Same generator state and pose: the same cloud.
         """
         origin = np.array(position, dtype=float).reshape(3)
-        self._fill_rays(origin, quat_xyzw)
+        rot = quat_to_matrix(quat_xyzw)
+        starts, dirs = self._fill_rays(origin, rot)
         p = self.pattern
-        hit, dist = self.backend.cast(self._starts, self._dw, p.max_range_m - p.min_range_m)
-        if self.dropout_prob > 0:
-            hit = hit & (self.rng.random(len(hit), dtype=np.float32) >= self.dropout_prob)
-        idx = np.flatnonzero(hit)
-        ranges = dist[idx]
-        ranges += p.min_range_m
-        if self.range_noise_std_m > 0:
-            ranges += self.range_noise_std_m * self.rng.standard_normal(len(idx))
-            np.maximum(ranges, p.min_range_m, out=ranges)
-        points = np.empty((len(idx), 3))
-        for k in range(3):  # column-wise: numpy's (N, 3) * (N, 1) broadcast is slower
-            np.multiply(self._dw[:, k].take(idx), ranges, out=points[:, k])
-            points[:, k] += origin[k]
-        return PointCloud(points_world=points, origin=origin, time_s=float(time_s),
-                          ring=self._rings[idx], ranges_m=ranges)
+        hit, dist = self.backend.cast(starts, dirs, p.max_range_m - p.min_range_m)
+        idx, ranges = self.returns(hit, dist)
+        return PointCloud(points_world=self.points(idx, ranges, origin), origin=origin,
+                          time_s=float(time_s), ranges_m=ranges, ray_index=idx,
+                          channels=p.channels)
