@@ -1,44 +1,50 @@
-"""The mapper on the paper's scene (worlds/speed_bump.toml) with real lidar scans.
+"""The mapper on the paper's scene (worlds/speed_bump.toml) after the car has driven it.
 
-The car is placed along the reference path every 0.15 m (1.5 m/s at the 10 Hz lidar rate), the
-VLP-16 lidar at the robot file's mounting point (``lidar_x_m`` ahead of the rear axle,
-``lidar_height_m`` above the terrain), scanning the static world through the Embree backend with
-the scenario's seed and range noise (1 cm), and again with 2 cm; the default 200 x 200 rolling
-window follows the rear axle.
-Snapshots are taken every ~2 m; the evaluated map holds every cell as in the last snapshot whose
-window contained it (the map "after the car has driven the path"), against ground truth:
+The car drives the reference path (lane 0, y = -1.5 m, over the speed bump) in the PyBullet
+simulation at its 2 kHz step: 1.5 m/s commanded, steered by a pure-pursuit tracker on the
+reference line (2 m look-ahead, 10 Hz) until the rear axle reaches the goal. The VLP-16 lidar
+scans at the scenario's lidar period from the URDF lidar link's pose, through the Embree backend
+(static world), with the scenario's seed and range noise (1 cm) and, along the same drive, a
+second lidar with 2 cm; each feeds its own default 200 x 200 mapper wired as in the closed loop
+(start-area prior ``seed_flat_ground``, ``update`` with the rear axle as window centre).
+Snapshots are taken every 2 m travelled and at the end; the evaluated map holds every cell as in
+the last snapshot whose window contained it (the map "after the car has driven the path"),
+against ground truth:
 
 - truth elevation of each cell = the highest surface in it (downward rays on the world meshes,
   3 x 3 samples over the cell, 1 mm inside its border), truth H with the mapper's definition;
-- road-surface cells: on the road (|y| <= 3 m) with no object within 1 mm of the cell;
+- road-surface cells: on the road (between the curb faces) with no object within 1 mm of the cell;
 - hazard cells of an object: cells whose centre lies on the object's footprint and whose truth
-  H >= H_safe, restricted to observed (``known``) cells.
+  H >= H_safe, restricted to observed (``known``) cells. Strict rates (lambda > 0 in the hazard
+  cell itself) and rates within one cell are printed.
 
 Curb faces (y = +-3.0 m) and building faces (y = +-5.5 m, x = 14 m, x = 16 m) lie exactly on cell
-borders, so with range noise their points land on both sides and the mapper may flag the cell
-across the border instead; for those a hazard cell counts as detected when lambda > 0 within
-one cell of it (reported strict rates are printed). Bump borders, cones and poles are strict.
+borders of the map lattice, so with range noise their points land on both sides and the mapper
+may flag the cell across the border instead; for those a hazard cell counts as detected when
+lambda > 0 within one cell of it. Bump borders, cones and poles are strict.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
 
 pytest.importorskip("embreex")
 
+from testbed.loop.runner import START_CLEAR_RADIUS_M
 from testbed.mapping import LambdaFieldMapper, MapperConfig
 from testbed.robot import load_robot
-from testbed.sensors import PRESETS, EmbreeRayBackend, LidarSensor
-from testbed.world import (
-    WORLDS_DIR,
-    build_static_objects,
-    load_scenario,
-    obstacle_at,
-    terrain_height_m,
-)
+from testbed.sensors import EmbreeRayBackend, LidarSensor, load_pattern
+from testbed.sim import Simulation
+from testbed.world import WORLDS_DIR, build_static_objects, load_scenario, obstacle_at
 
 RES = 0.1
+SPEED_MPS = 1.5
+LOOKAHEAD_M = 2.0
+SNAPSHOT_EVERY_M = 2.0
+NOISES = {"noise_scenario": None, "noise_2cm": 0.02}  # None: the scenario's
 
 
 def _dilate(mask: np.ndarray) -> np.ndarray:
@@ -62,32 +68,25 @@ def _upper_h(elev: np.ndarray) -> np.ndarray:
     return np.maximum(h, 0.0)
 
 
-@pytest.fixture(scope="module", params=["scenario", 0.02], ids=["noise_scenario", "noise_2cm"])
-def scene_run(request: pytest.FixtureRequest) -> dict:
+def pure_pursuit_steer(pose: tuple[float, float, float], line_y_m: float, wheelbase_m: float,
+                       lookahead_m: float) -> float:
+    """Bicycle steering angle (rad) towards the point ``lookahead_m`` ahead (in x) on the line
+    y = ``line_y_m``, for a rear-axle pose (x_m, y_m, yaw_rad) driving towards +x."""
+    _, y, yaw = pose
+    dy = line_y_m - y
+    alpha = math.atan2(dy, lookahead_m) - yaw
+    return math.atan2(2.0 * wheelbase_m * math.sin(alpha), math.hypot(lookahead_m, dy))
+
+
+@pytest.fixture(scope="module")
+def scene() -> dict:
+    """The scenario, its static meshes (Embree) and the global ground truth on the map lattice."""
     scenario = load_scenario(WORLDS_DIR / "speed_bump.toml")
-    noise = scenario.run.range_noise_std_m if request.param == "scenario" else request.param
-    robot = load_robot(scenario.robot_path)
     objects = build_static_objects(scenario.world)
     backend = EmbreeRayBackend(objects)
-    lidar = LidarSensor(
-        PRESETS[scenario.run.lidar_pattern],
-        backend,
-        range_noise_std_m=noise,
-        dropout_prob=scenario.run.dropout_prob,
-        rng=np.random.default_rng(scenario.run.seed),
-    )
-    config = MapperConfig.for_robot(robot)
-    mapper = LambdaFieldMapper(config, (scenario.start.x_m, scenario.start.y_m))
-    (x_start, y_ref), (x_end, _) = scenario.reference_path_xy[0], scenario.goal_xy
-    snaps = {}
-    for i, x in enumerate(np.arange(x_start, x_end + 1e-9, 0.15)):
-        z = float(terrain_height_m(scenario.world, x, y_ref))
-        pos = np.array([x + robot.lidar_x_m, y_ref, z + robot.lidar_height_m])
-        cloud = lidar.scan(pos, np.array([0.0, 0.0, 0.0, 1.0]), 0.1 * i)
-        mapper.update(cloud.points_world, cloud.origin, robot_xy=(x, y_ref))
-        if i % 13 == 12:  # every ~2 m
-            snaps[round(float(x), 2)] = mapper.snapshot()
-    # global truth on the lattice the mapper uses (anchored at world (0, 0))
+    road = scenario.world.road
+    assert road is not None
+    y_lo, y_hi = road.center_y_m - road.half_width_m, road.center_y_m + road.half_width_m
     gx = np.arange(-130, 480)
     gy = np.arange(-125, 125)
     cx, cy = np.meshgrid((gx + 0.5) * RES, (gy + 0.5) * RES)
@@ -105,16 +104,71 @@ def scene_run(request: pytest.FixtureRequest) -> dict:
     truth_elev = np.max(tops, axis=0)
     centre_name = obstacle_at(scenario.world, cx, cy)
     kinds = {o.name: o.kind for o in objects}
+    on_road = (cy >= y_lo) & (cy <= y_hi)  # cell centre between the curb faces
     return {
-        "snaps": snaps,
-        "config": config,
+        "scenario": scenario,
+        "backend": backend,
         "gx0": int(gx[0]),
         "gy0": int(gy[0]),
         "truth_elev": truth_elev,
         "truth_h": _upper_h(truth_elev),
-        "bare": np.all(np.stack(names) == "", axis=0) & (np.abs(cy) <= 3.0),
+        "bare": np.all(np.stack(names) == "", axis=0) & on_road,
         "kind": np.vectorize(lambda n: kinds.get(n, ""))(centre_name),
     }
+
+
+@pytest.fixture(scope="module")
+def drive(scene: dict) -> dict:
+    """Drive the reference path once with physics; one lidar + mapper per noise level."""
+    scenario = scene["scenario"]
+    robot = load_robot(scenario.robot_path)
+    run = scenario.run
+    pattern = load_pattern(scenario.lidar_pattern_path or run.lidar_pattern)
+    config = MapperConfig.for_robot(robot)
+    y_ref = float(scenario.reference_path_xy[0][1])
+    goal_x = float(scenario.goal_xy[0])
+    lidars, mappers = {}, {}
+    for name, noise in NOISES.items():
+        lidars[name] = LidarSensor(
+            pattern, scene["backend"],
+            range_noise_std_m=run.range_noise_std_m if noise is None else noise,
+            dropout_prob=run.dropout_prob, rng=np.random.default_rng(run.seed))
+        mappers[name] = LambdaFieldMapper(config, (scenario.start.x_m, scenario.start.y_m))
+    snaps: dict[str, list] = {name: [] for name in NOISES}
+    track = []
+    with Simulation(scenario, robot) as sim:
+        car = sim.car
+        steps = sim.steps_per_period(run.lidar_period_s)
+        vs = car.state()
+        lidar_xy = car.lidar_pose()[0][:2]
+        for m in mappers.values():  # as the closed loop does: the lidar's blind start disk
+            m.seed_flat_ground((float(lidar_xy[0]), float(lidar_xy[1])), START_CLEAR_RADIUS_M,
+                               elevation_m=vs.z_m - robot.wheel_radius_m)
+        x_snap = vs.x_m + SNAPSHOT_EVERY_M
+        while vs.x_m < goal_x and sim.time_s < run.duration_s:
+            pos, quat = car.lidar_pose()
+            for name, lidar in lidars.items():
+                cloud = lidar.scan(pos, quat, sim.time_s)
+                mappers[name].update(cloud.points_world, cloud.origin, robot_xy=(vs.x_m, vs.y_m))
+            if vs.x_m >= x_snap:
+                x_snap += SNAPSHOT_EVERY_M
+                for name, m in mappers.items():
+                    snaps[name].append(m.snapshot())
+            car.command(SPEED_MPS, pure_pursuit_steer((vs.x_m, vs.y_m, vs.yaw_rad), y_ref,
+                                                      robot.wheelbase_m, LOOKAHEAD_M))
+            sim.step(steps)
+            vs = car.state()
+            track.append((sim.time_s, vs.x_m, vs.y_m, vs.z_m, vs.pitch_rad, vs.speed_mps))
+        collision = sim.collision()
+    for name, m in mappers.items():
+        snaps[name].append(m.snapshot())
+    return {"snaps": snaps, "config": config, "track": np.array(track), "y_ref": y_ref,
+            "goal_x": goal_x, "collision": collision, "duration_s": run.duration_s}
+
+
+@pytest.fixture(scope="module", params=list(NOISES))
+def scene_run(request: pytest.FixtureRequest, scene: dict, drive: dict) -> dict:
+    return {**scene, "snaps": drive["snaps"][request.param], "config": drive["config"]}
 
 
 def _composite(run: dict) -> dict:
@@ -127,7 +181,7 @@ def _composite(run: dict) -> dict:
         "elevation_m": np.zeros(shape),
         "known": np.zeros(shape, bool),
     }
-    for snap in run["snaps"].values():  # in driving order
+    for snap in run["snaps"]:  # in driving order
         ox, oy = (round(v / RES) for v in snap.origin_xy)
         ny, nx = snap.shape
         sl = (
@@ -137,6 +191,20 @@ def _composite(run: dict) -> dict:
         for name, arr in out.items():
             arr[sl] = getattr(snap, name)
     return out
+
+
+def test_scene_drive_follows_the_reference_over_the_bump(drive: dict) -> None:
+    """The drive itself: goal reached in time without a collision, the rear axle within 0.15 m
+    of the reference line throughout, over the bump (rear axle lifted >= 3 cm near x = 10.5 m)
+    at >= 1.0 m/s, and ~1.5 m/s cruise (median speed within 0.1 m/s of the command)."""
+    t, x, y, z, _, v = drive["track"].T
+    assert x[-1] >= drive["goal_x"] and t[-1] < drive["duration_s"]
+    assert drive["collision"] is None
+    assert np.abs(y - drive["y_ref"]).max() < 0.15
+    on_bump = np.abs(x - 10.5) < 0.6
+    assert z[on_bump].max() - np.median(z) >= 0.03
+    assert v[on_bump].min() >= 1.0
+    assert np.median(v) == pytest.approx(SPEED_MPS, abs=0.1)
 
 
 def test_scene_road_is_safe_and_obstacles_are_hazardous(scene_run: dict) -> None:
@@ -150,15 +218,15 @@ def test_scene_road_is_safe_and_obstacles_are_hazardous(scene_run: dict) -> None
     for kind in ("speed_bump", "curb", "cone", "pole", "building"):
         cells = (scene_run["kind"] == kind) & hazard & known
         rates[f"{kind}_strict"] = (float(np.mean(pos[cells])), int(cells.sum()))
-        rates[f"{kind}_tolerant"] = (float(np.mean(near[cells])), int(cells.sum()))
+        rates[f"{kind}_within_1_cell"] = (float(np.mean(near[cells])), int(cells.sum()))
     print({k: (round(r, 4), n) for k, (r, n) in rates.items()})
     assert rates["road_zero"][1] > 20_000 and rates["road_zero"][0] >= 0.95
     for kind in ("speed_bump", "cone", "pole"):
         assert rates[f"{kind}_strict"][1] > 0
         assert rates[f"{kind}_strict"][0] >= 0.90, kind
-    for kind in ("curb", "building"):
-        assert rates[f"{kind}_tolerant"][1] > 100
-        assert rates[f"{kind}_tolerant"][0] >= 0.90, kind
+    for kind in ("curb", "building"):  # faces on cell borders: within one cell
+        assert rates[f"{kind}_within_1_cell"][1] > 100
+        assert rates[f"{kind}_within_1_cell"][0] >= 0.90, kind
 
 
 def test_scene_bump_top_is_lower_than_its_borders(scene_run: dict) -> None:
