@@ -15,13 +15,13 @@ against ground truth:
   3 x 3 samples over the cell, 1 mm inside its border), truth H with the mapper's definition;
 - road-surface cells: on the road (between the curb faces) with no object within 1 mm of the cell;
 - hazard cells of an object: cells whose centre lies on the object's footprint and whose truth
-  H >= H_safe, restricted to observed (``known``) cells. Strict rates (lambda > 0 in the hazard
-  cell itself) and rates within one cell are printed.
+  H >= H_safe, restricted to observed (``known``) cells. Every criterion is strict (lambda > 0
+  in the hazard cell itself); the rates within one cell are printed too.
 
-Curb faces (y = +-3.0 m) and building faces (y = +-5.5 m, x = 14 m, x = 16 m) lie exactly on cell
-borders of the map lattice, so with range noise their points land on both sides and the mapper
-may flag the cell across the border instead; for those a hazard cell counts as detected when
-lambda > 0 within one cell of it. Bump borders, cones and poles are strict.
+No curb or building face of the world lies on a cell border of the map lattice (anchored at the
+world origin, 0.1 m cells; see worlds/speed_bump.toml): a face exactly on a border puts its noisy
+points on both sides, and the mapper then flags the cell across the border as often as the true
+one (measured before the faces were moved: 80 % strict, 97-99 % within one cell).
 """
 
 from __future__ import annotations
@@ -193,6 +193,25 @@ def _composite(run: dict) -> dict:
     return out
 
 
+def test_scene_faces_lie_off_the_map_lattice(scene: dict) -> None:
+    """The curb faces (road edges), the buildings' road-side faces and their x faces more than 1 m
+    inside the world (the gap between the right-hand buildings) are >= 2 cm from every cell
+    border of the 0.1 m lattice anchored at the world origin (see the module docstring)."""
+    world = scene["scenario"].world
+    road = world.road
+    faces = {"curb_right": road.lane_y_range(0)[0],
+             "curb_left": road.lane_y_range(road.lane_count - 1)[1]}
+    for b in world.buildings:
+        faces[f"{b.name}.y"] = b.y_m - math.copysign(b.size_y_m / 2, b.y_m)  # faces the road
+        for end in (b.x_m - b.size_x_m / 2, b.x_m + b.size_x_m / 2):
+            if world.x_min_m + 1.0 < end < world.x_max_m - 1.0:
+                faces[f"{b.name}.x={end:.3f}"] = end
+    assert len(faces) == 7
+    for name, v in faces.items():
+        off = abs(v / RES - round(v / RES)) * RES
+        assert off >= 0.02, (name, v)
+
+
 def test_scene_drive_follows_the_reference_over_the_bump(drive: dict) -> None:
     """The drive itself: goal reached in time without a collision, the rear axle within 0.15 m
     of the reference line throughout, over the bump (rear axle lifted >= 3 cm near x = 10.5 m)
@@ -221,12 +240,9 @@ def test_scene_road_is_safe_and_obstacles_are_hazardous(scene_run: dict) -> None
         rates[f"{kind}_within_1_cell"] = (float(np.mean(near[cells])), int(cells.sum()))
     print({k: (round(r, 4), n) for k, (r, n) in rates.items()})
     assert rates["road_zero"][1] > 20_000 and rates["road_zero"][0] >= 0.95
-    for kind in ("speed_bump", "cone", "pole"):
-        assert rates[f"{kind}_strict"][1] > 0
+    for kind in ("speed_bump", "cone", "pole", "curb", "building"):
+        assert rates[f"{kind}_strict"][1] > (500 if kind in ("curb", "building") else 0)
         assert rates[f"{kind}_strict"][0] >= 0.90, kind
-    for kind in ("curb", "building"):  # faces on cell borders: within one cell
-        assert rates[f"{kind}_within_1_cell"][1] > 100
-        assert rates[f"{kind}_within_1_cell"][0] >= 0.90, kind
 
 
 def test_scene_bump_top_is_lower_than_its_borders(scene_run: dict) -> None:
