@@ -190,6 +190,7 @@ class CorridorNMPC:
         lead = self.lead_m
         lam_prev: Any = None
         lam_front0: Any = None
+        lam_rr_prev: Any = None
         for k in range(n + 1):
             xk = X[:, k]
             s_reach = self.v_max * dt * k
@@ -200,6 +201,8 @@ class CorridorNMPC:
             s_f = ca.dot(pos + L * head - o, tng)
             d_f = ca.dot(pos + L * head - o, nrm)
             s_lead = s_f + lead
+            s_rear = s_r + lead
+            lam_rr = field(c_lam, s_rear, lead - 0.5, lead + s_reach + 0.1)
             lo_r = field(c_lo, s_r, -0.5, s_reach + 0.1)
             hi_r = field(c_hi, s_r, -0.5, s_reach + 0.1)
             lo_f = field(c_lo, s_f, L - 0.5, L + s_reach + 0.1)
@@ -218,10 +221,30 @@ class CorridorNMPC:
                 ubg += [0.0] * 3
                 h_f = field(c_h, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
                 survive = ca.exp(-(lam_prev - lam_front0))
-                risk += survive * (1.0 - ca.exp(-(lam_f - lam_prev))) * energy(U[0, k - 1], h_f)
+                hit = (1.0 - ca.exp(-(lam_f - lam_prev))) * energy(U[0, k - 1], h_f)
+                risk += survive * hit
+                # The spline spreads a hazard over ~0.8 m of stations and starts it early, so in
+                # the sum above its first collision can fall on a slow stage before the real
+                # border, with survival ~0 afterwards: a plan could speed up over the border
+                # itself. Each stage's own collision term must therefore also stay within the
+                # threshold (E[r] <= max_i r_i, so this alone is a sufficient bound for a
+                # hazard met with certainty, as a bump border is).
+                g.append(risk_on * hit - thr)
+                lbg.append(-ca.inf)
+                ubg.append(0.0)
+                # The exact model counts a cell once, when the footprint's leading row first
+                # sweeps it, so the rear wheels that cross the same border afterwards add
+                # nothing to E[r] - but they do hit it. Their own collision term is bounded
+                # by the threshold too (an addition to the paper's constraint).
+                h_rr = field(c_h, s_rear, lead - 0.5, lead + s_reach + 0.1)
+                hit_rear = (1.0 - ca.exp(-(lam_rr - lam_rr_prev))) * energy(U[0, k - 1], h_rr)
+                g.append(risk_on * hit_rear - thr)
+                lbg.append(-ca.inf)
+                ubg.append(0.0)
             else:
                 lam_front0 = lam_f
             lam_prev = lam_f
+            lam_rr_prev = lam_rr
             e = xk - xr[:, k]
             if k < n:
                 J += ca.mtimes([e.T, Q, e]) + c.w_v * (U[0, k] - self.v_max) ** 2
@@ -308,25 +331,31 @@ class CorridorNMPC:
         stations, lat = self._stations, self._lat
         k_lat = math.ceil(self.half_width_m / _LATERAL_M)
         k_s = math.ceil(self.wheel.wheel_radius_m / _STATION_M)
-        # a footprint centred on lateral cell j at station i is free if a window is free
-        free = ~blocked
-        S, D = free.shape
-        pad = np.pad(free, ((k_s, k_s), (k_lat, k_lat)), constant_values=False)
-        ok = np.ones((S, D), bool)
-        for di in range(-k_s, k_s + 1):
-            for dj in range(-k_lat, k_lat + 1):
-                ok &= pad[k_s + di : k_s + di + S, k_lat + dj : k_lat + dj + D]
-        lo = np.zeros(S)
-        hi = np.zeros(S)
+        S, D = blocked.shape
+
+        def footprint_free(free: np.ndarray) -> np.ndarray:
+            # a footprint centred on lateral cell j at station i is free if a window is free
+            pad = np.pad(free, ((k_s, k_s), (k_lat, k_lat)), constant_values=False)
+            ok = np.ones((S, D), bool)
+            for di in range(-k_s, k_s + 1):
+                for dj in range(-k_lat, k_lat + 1):
+                    ok &= pad[k_s + di : k_s + di + S, k_lat + dj : k_lat + dj + D]
+            return ok
+
         i0 = int(np.argmin(np.abs(stations)))
+        j0 = int(np.argmin(np.abs(lat - d0)))
+        # 1. the route is chosen among what is known to be passable: unobserved cells may
+        #    still open up, so they end the corridor (below) but do not steer the route
+        ok_hard = footprint_free(~hard)
+        lo_o = np.zeros(S)
+        hi_o = np.zeros(S)
         cur: tuple[int, int] | None = None
         s_end = float(stations[-1])
         hard_end = False
         for i in range(S):
-            runs = _runs(ok[i])
+            runs = _runs(ok_hard[i])
             if i <= i0:
                 # behind and at the rear axle: the band around the robot itself
-                j0 = int(np.argmin(np.abs(lat - d0)))
                 pick = [r for r in runs if r[0] <= j0 <= r[1]]
                 cur = pick[0] if pick else (j0, j0)
             else:
@@ -335,11 +364,8 @@ class CorridorNMPC:
                 cand = [r for r in runs if r[0] <= prev[1] and r[1] >= prev[0]]
                 if not cand:
                     s_end = float(stations[i]) - _STATION_M
-                    lo[i:], hi[i:] = lo[i - 1], hi[i - 1]
-                    # what closes the band: known obstacles, or only unobserved cells?
-                    rows = slice(i, min(i + 2 * k_s + 1, S))
-                    cols = slice(max(prev[0] - k_lat, 0), min(prev[1] + k_lat + 1, D))
-                    hard_end = bool(hard[rows, cols].any())
+                    lo_o[i:], hi_o[i:] = lo_o[i - 1], hi_o[i - 1]
+                    hard_end = True
                     break
                 if policy == "left":
                     cur = max(cand, key=lambda r: r[1])
@@ -349,14 +375,27 @@ class CorridorNMPC:
                     j_ref = int(np.argmin(np.abs(lat)))
                     cur = min(cand, key=lambda r: 0 if r[0] <= j_ref <= r[1]
                               else min(abs(r[0] - j_ref), abs(r[1] - j_ref)))
-            lo[i], hi[i] = lat[cur[0]], lat[cur[1]]
-        route = self._route(stations, lo, hi, s_end, d0, psi0)
-        # the route must stay in the band; where it cannot, the corridor ends (stop before)
+            lo_o[i], hi_o[i] = lat[cur[0]], lat[cur[1]]
+        route = self._route(stations, lo_o, hi_o, s_end, d0, psi0)
+        # 2. the band the NLP may use: the free run (unobserved cells blocked) around the
+        #    route at each station; where there is none, or the route leaves the known-free
+        #    band, the corridor ends and the plan must stop before it
+        ok = footprint_free(~blocked)
+        lo = np.zeros(S)
+        hi = np.zeros(S)
         tol = 0.5 * _LATERAL_M
-        out = (stations > 0.0) & (stations < s_end) & (
-            (route < lo - tol) | (route > hi + tol))
-        if out.any():  # (what closes the band there decided hard_end above)
-            s_end = min(s_end, float(stations[int(np.argmax(out))]) - _STATION_M)
+        for i in range(S):
+            j = int(np.clip(np.rint((route[i] - lat[0]) / _LATERAL_M), 0, D - 1))
+            runs = _runs(ok[i])
+            pick = [r for r in runs if r[0] - 1 <= j <= r[1] + 1]
+            if i <= i0:
+                pick = pick or [r for r in runs if r[0] <= j0 <= r[1]] or [(j0, j0)]
+            off = route[i] < lo_o[i] - tol or route[i] > hi_o[i] + tol
+            if i > i0 and (not pick or off):
+                s_end = min(s_end, float(stations[i]) - _STATION_M)
+                lo[i:], hi[i:] = lo[i - 1], hi[i - 1]
+                break
+            lo[i], hi[i] = lat[pick[0][0]], lat[pick[0][1]]
         # hazard the leading row can meet: worst lateral placement near the route, in the band
         row_mass = np.zeros(S)
         row_h = np.zeros(S)
@@ -436,10 +475,10 @@ class CorridorNMPC:
         kn = self._knots
         st = cor.stations
 
-        def window(values: np.ndarray, reduce: Any) -> np.ndarray:
+        def window(values: np.ndarray, reduce: Any, ahead: float = 2 * _KNOT_M) -> np.ndarray:
             out = np.empty(kn.size)
             for j, s in enumerate(kn):
-                sel = (st >= s - 2 * _KNOT_M) & (st <= s + 2 * _KNOT_M)
+                sel = (st >= s - 2 * _KNOT_M) & (st <= s + ahead)
                 if not sel.any():
                     sel = np.array([np.argmin(np.abs(st - s))])
                 out[j] = reduce(values[sel])
@@ -448,7 +487,9 @@ class CorridorNMPC:
         lo = window(cor.lo, np.max)
         hi = window(cor.hi, np.min)
         lam = np.interp(kn + 2 * _KNOT_M, st, cor.lam_cum)
-        h = window(cor.h_max, np.max)
+        # the hazard's H must reach as far ahead as its intensity does: Lam is sampled two
+        # knots ahead, and the spline reaches two knots more (plus one for the stage's step)
+        h = window(cor.h_max, np.max, ahead=5 * _KNOT_M)
         route = np.interp(kn, st, cor.route)
         tol = self.route_tolerance_m
         return lo, hi, route - tol, route + tol, lam, h
@@ -557,8 +598,10 @@ class CorridorNMPC:
                 seen.add(key)
                 corridors.append(cor)
         s_needed = self._s_needed(n, dt)
-        corridors.sort(key=lambda cr: (cr.hard_end, -min(cr.s_end, s_needed),
-                                       cr.name != self.committed, cr.name != "reference"))
+        # a route that a known obstacle closes is the last resort; then the route already
+        # being driven (no dithering between sides), the reference, the longest reach
+        corridors.sort(key=lambda cr: (cr.hard_end, cr.name != self.committed,
+                                       cr.name != "reference", -min(cr.s_end, s_needed)))
 
         candidates = []
         results = []
