@@ -372,16 +372,16 @@ def test_point_cloud_layout_ring_and_ray_index(flat_ground) -> None:
 
 
 def test_backends_do_not_depend_on_the_memory_layout_of_the_rays(paper_scene, client) -> None:
-    """The sensor hands the backends transposed (Fortran-order) starts: both backends return
-    exactly the same answer for C-ordered copies."""
+    """Both backends return exactly the same answer for the sensor's C-ordered rays and for
+    Fortran-ordered copies of them (any (N, 3) layout is accepted)."""
     sc, objects = paper_scene
     add_static_objects(client, objects)
     sensor = LidarSensor(VLP16, EmbreeRayBackend(objects), rng=np.random.default_rng(0))
     starts, dirs = sensor.rays(np.array([sc.start.x_m, sc.start.y_m, 1.0]), IDENTITY)
-    assert not starts.flags.c_contiguous and dirs.flags.c_contiguous
+    assert starts.flags.c_contiguous and dirs.flags.c_contiguous
     reach = VLP16.max_range_m - VLP16.min_range_m
     for backend in (sensor.backend, PyBulletRayBackend(client)):
-        h_f, d_f = backend.cast(starts, dirs, reach)
-        h_c, d_c = backend.cast(np.ascontiguousarray(starts), dirs, reach)
-        assert h_f.sum() > 20_000
+        h_c, d_c = backend.cast(starts, dirs, reach)
+        h_f, d_f = backend.cast(np.asfortranarray(starts), np.asfortranarray(dirs), reach)
+        assert h_c.sum() > 20_000
         assert np.array_equal(h_f, h_c) and np.array_equal(d_f, d_c)

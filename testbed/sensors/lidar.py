@@ -125,34 +125,48 @@ class LidarSensor:
         self.dropout_prob = float(dropout_prob)
         self.rng = rng
         # float32 throughout: what Embree consumes; 1e-7 relative error (10 um at 100 m) is far
-        # below the lidar's noise. Per scan the sensor reads and writes as little memory as it
-        # can: after the backend's cast the caches are cold, and memory traffic is its cost.
-        dirs = pattern.directions()
-        n = len(dirs)
-        self._dirs = np.ascontiguousarray(dirs, dtype=np.float32)  # (N, 3), sensor frame
+        # below the lidar's noise. Per scan the sensor touches as little memory as it can: its
+        # memory traffic evicts the backend's data from the caches, which costs as much again.
+        # Ray (column c, channel j) has direction cos(e_j) (cos a_c, sin a_c, 0) + sin(e_j) z, so
+        # in the world frame R d = [cos a_c, sin a_c, 1] @ M with a (3, 3 * channels) matrix M of
+        # the pose: the (N, 3) rays are one (columns, 3) @ (3, 3 * channels) product that reads a
+        # 22 kB table (VLP-16) instead of the (N, 3) sensor-frame directions.
+        az, el = pattern.azimuths_rad(), pattern.elevations_rad()
+        n = pattern.ray_count
+        self._basis = np.stack([np.cos(az), np.sin(az), np.ones_like(az)], axis=1).astype(
+            np.float32)  # (columns, 3)
+        self._cos_el, self._sin_el = np.cos(el), np.sin(el)
         # scratch buffers reused by every scan (fresh large arrays cost page faults each time)
         self._dw = np.empty((n, 3), dtype=np.float32)  # world-frame directions
-        self._starts_t = np.empty((3, n), dtype=np.float32)  # ray starts, transposed
-        self._rot_t = np.empty((3, 3), dtype=np.float32)
+        self._starts = np.empty((n, 3), dtype=np.float32)
+        self._m = np.empty((3, pattern.channels, 3))  # the pose matrix M, float64
+        self._m32 = np.empty((3, 3 * pattern.channels), dtype=np.float32)
         self._dist_buf = np.empty(n, dtype=np.float64)
 
     def _fill_rays(self, origin: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        # directions: C-contiguous (N, 3) float32, the Embree backend's input as is (no copy);
-        # starts: any layout does (every backend copies them into its own form), so they are
-        # written row by row from the directions while those are still in the cache
-        self._rot_t[:] = rot.T
-        np.dot(self._dirs, self._rot_t, out=self._dw)
-        np.multiply(self._dw.T, np.float32(self.pattern.min_range_m), out=self._starts_t)
-        self._starts_t += origin.astype(np.float32)[:, None]
-        return self._starts_t.T, self._dw
+        """World rays of the pose into the scratch buffers: (starts, directions), both (N, 3)
+        C-contiguous float32 (the Embree backend's input as is, no copy)."""
+        m = self._m  # M[i, j, k]: row i of the basis, channel j, world axis k
+        np.multiply(self._cos_el[:, None], rot[:, 0], out=m[0])
+        np.multiply(self._cos_el[:, None], rot[:, 1], out=m[1])
+        np.multiply(self._sin_el[:, None], rot[:, 2], out=m[2])
+        cols, width = self._basis.shape[0], self._m32.shape[1]
+        self._m32[:] = m.reshape(3, width)
+        np.dot(self._basis, self._m32, out=self._dw.reshape(cols, width))
+        # starts = origin + min_range * R d: the constant 1 of the basis carries the origin
+        m *= self.pattern.min_range_m
+        m[2] += origin
+        self._m32[:] = m.reshape(3, width)
+        np.dot(self._basis, self._m32, out=self._starts.reshape(cols, width))
+        return self._starts, self._dw
 
     def rays(self, position: np.ndarray, quat_xyzw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World-frame ray starts (N, 3) (``min_range_m`` out from the origin) and unit
-        directions (N, 3) C-contiguous, float32, in the pattern's ray order: copies of exactly
-        what :meth:`scan` passes to the backend (same values, same memory layouts)."""
+        directions (N, 3), float32 C-contiguous, in the pattern's ray order: copies of exactly
+        what :meth:`scan` passes to the backend."""
         starts, dirs = self._fill_rays(np.asarray(position, dtype=float).reshape(3),
                                        quat_to_matrix(quat_xyzw))
-        return starts.copy(order="K"), dirs.copy()
+        return starts.copy(), dirs.copy()
 
     def returns(self, hit: np.ndarray, distance_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A backend's answer -> (ray indices (n,) int64, measured ranges (n,) float32) of the
