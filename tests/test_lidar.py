@@ -371,6 +371,20 @@ def test_point_cloud_layout_ring_and_ray_index(flat_ground) -> None:
     assert np.allclose(p, starts[k] + along * dirs[k], atol=1e-4)
 
 
+def test_rays_are_the_rotated_pattern_for_custom_patterns(flat_ground) -> None:
+    """rays() = (origin + min_range * R d, R d) for every pattern direction d (1e-6, float32),
+    for a custom pattern (explicit uneven channels, 120 deg field of view) and a tilted pose."""
+    pattern = LidarPattern(channels=5, vertical_angles_deg=(-40.0, -7.5, 0.0, 3.0, 22.0),
+                           columns=37, horizontal_fov_deg=120.0, min_range_m=0.45)
+    sensor = LidarSensor(pattern, EmbreeRayBackend([flat_ground]), rng=np.random.default_rng(0))
+    pos, q = np.array([-2.0, 4.0, 0.8]), _quat_yaw_pitch(2.5, -0.3)
+    starts, dirs = sensor.rays(pos, q)
+    expect = pattern.directions() @ quat_to_matrix(q).T
+    assert starts.dtype == dirs.dtype == np.float32 and dirs.shape == (5 * 37, 3)
+    assert np.allclose(dirs, expect, atol=1e-6)
+    assert np.allclose(starts, pos + 0.45 * expect, atol=1e-6)
+
+
 def test_backends_do_not_depend_on_the_memory_layout_of_the_rays(paper_scene, client) -> None:
     """Both backends return exactly the same answer for the sensor's C-ordered rays and for
     Fortran-ordered copies of them (any (N, 3) layout is accepted)."""

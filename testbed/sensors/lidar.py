@@ -125,8 +125,8 @@ class LidarSensor:
         self.dropout_prob = float(dropout_prob)
         self.rng = rng
         # float32 throughout: what Embree consumes; 1e-7 relative error (10 um at 100 m) is far
-        # below the lidar's noise. Per scan the sensor touches as little memory as it can: its
-        # memory traffic evicts the backend's data from the caches, which costs as much again.
+        # below the lidar's noise. Per scan the sensor touches as little memory as it can (after
+        # the backend's cast the caches are cold: memory traffic is most of its cost).
         # Ray (column c, channel j) has direction cos(e_j) (cos a_c, sin a_c, 0) + sin(e_j) z, so
         # in the world frame R d = [cos a_c, sin a_c, 1] @ M with a (3, 3 * channels) matrix M of
         # the pose: the (N, 3) rays are one (columns, 3) @ (3, 3 * channels) product that reads a
