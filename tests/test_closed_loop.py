@@ -1,18 +1,17 @@
-"""Closed-loop runs in physics on the paper's speed-bump scene: safety invariants and determinism.
+"""The paper's scenarios, closed in physics: lidar -> mapper -> NMPC -> PyBullet car.
 
-Each scenario is run once per module (lidar -> mapper -> NMPC -> PyBullet car) for the first
-12 simulated seconds, which take the car from its start to the bump, and checked:
+Each scenario runs once per module, to its end (goal, stopped for good, or the scenario's
+40 s timeout), and is checked against the paper's outcomes (section VII):
 
-- 3 J: every executed plan has an exact E[r] within 3 J; every wheel that reaches the bump does
-  so no faster than the analytic speed for 3 J at the bump's true border height, and the tyre
-  energy it measures is within the threshold;
-- 0 J: no wheel ever touches the bump, every executed plan has E[r] = 0;
-- lane closed, 0 J: no wheel touches the bump and the footprint never enters the closed lane.
+- 0 J: reaches the goal through the other lane (lane 1, y > 0) and no wheel ever touches the
+  bump; every executed plan has E[r] = 0;
+- 3 J: reaches the goal over the bump; every executed plan has an exact E[r] within 3 J; every
+  wheel meets the bump's borders no faster than the analytic speed for 3 J at the border height
+  it met (5 % for speed tracking), and the tyre energy it measures is within the threshold;
+- 40 J: reaches the goal over the bump, meets it faster than at 3 J and arrives sooner;
+- lane closed, 0 J: stops for good in front of the bump, never touches it, and the footprint
+  never enters the closed lane.
 In none of them does any part of the car touch a curb, cone, pole or wall.
-
-The paper's full outcomes (0 J reaching the goal through the other lane, 3 J and 40 J crossing
-to the goal, 40 J faster) are not asserted here: the planner does not achieve them yet (see the
-README's "Status" section).
 """
 
 from __future__ import annotations
@@ -38,13 +37,10 @@ SPEED_TOLERANCE = 0.05
 RISK_TOLERANCE_J = 1e-6
 
 
-DURATION_S = 12.0
-
-
 def _run(tmp_path_factory, scenario: str, risk: float, seed: int = 0, **kw) -> tuple:
     out = tmp_path_factory.mktemp("runs") / f"{scenario}-{risk}.mcap"
     options = RunOptions(scenario_path=WORLDS / f"{scenario}.toml", out_path=out,
-                         risk_threshold_j=risk, seed=seed, duration_s=DURATION_S, **kw)
+                         risk_threshold_j=risk, seed=seed, log_point_clouds=False, **kw)
     result = ClosedLoop(options).run()
     return result, read_log(out)
 
@@ -57,6 +53,11 @@ def run_0j(tmp_path_factory):
 @pytest.fixture(scope="module")
 def run_3j(tmp_path_factory):
     return _run(tmp_path_factory, "speed_bump", 3.0)
+
+
+@pytest.fixture(scope="module")
+def run_40j(tmp_path_factory):
+    return _run(tmp_path_factory, "speed_bump", 40.0)
 
 
 @pytest.fixture(scope="module")
@@ -79,31 +80,59 @@ def _assert_no_forbidden_contacts(result: RunResult, log) -> None:
                                                     "sidewalk"))}, touched
 
 
-def test_zero_joule_never_touches_the_bump(run_0j) -> None:
-    result, log = run_0j
-    assert result.outcome in ("goal", "stopped", "timeout"), result
-    assert BUMP not in _touched(log)
-    assert not [i for i in result.impacts if i["obstacle"] == BUMP]
-    risks = [m.data["predicted_risk_j"] for m in log.topic("/control")]
-    assert risks and max(risks) <= RISK_TOLERANCE_J
-    states = [m.data for m in log.topic("/vehicle/state")]
-    assert states[-1]["x_m"] > 5.0  # it drove toward the bump
-    _assert_no_forbidden_contacts(result, log)
+def _bump_hits(result: RunResult) -> list[dict]:
+    return [i for i in result.impacts if i["obstacle"] == BUMP]
 
 
-def test_three_joule_plans_and_impacts_stay_within_the_threshold(run_3j) -> None:
-    result, log = run_3j
-    assert result.outcome in ("goal", "stopped", "timeout"), result
-    risks = [m.data["predicted_risk_j"] for m in log.topic("/control")]
-    assert risks and max(risks) <= 3.0 + RISK_TOLERANCE_J
+def _assert_border_speeds_within(result: RunResult, threshold_j: float) -> None:
     robot = load_robot(load_scenario(WORLDS / "speed_bump.toml").robot_path)
-    for hit in [i for i in result.impacts if i["obstacle"] == BUMP]:
+    for hit in _bump_hits(result):
         limit = max_speed_for_energy_mps(
-            3.0, hit["height_m"], stiffness_n_per_m=robot.tyre_stiffness_n_per_m,
+            threshold_j, hit["height_m"], stiffness_n_per_m=robot.tyre_stiffness_n_per_m,
             mass_kg=robot.mass_kg, wheel_radius_m=robot.wheel_radius_m,
         )
         assert hit["speed_mps"] <= limit * (1 + SPEED_TOLERANCE), (hit, limit)
+
+
+def test_zero_joule_goes_around_the_bump_through_the_other_lane(run_0j) -> None:
+    result, log = run_0j
+    assert result.outcome == "goal", result
+    assert BUMP not in _touched(log)
+    assert not _bump_hits(result)
+    risks = [m.data["predicted_risk_j"] for m in log.topic("/control")]
+    assert risks and max(risks) <= RISK_TOLERANCE_J
+    states = [m.data for m in log.topic("/vehicle/state")]
+    # alongside the bump (x 10.13-10.87 m) the rear axle is in lane 1 (y > 0)
+    beside = [s for s in states if 10.0 <= s["x_m"] <= 11.0]
+    assert beside and min(s["y_m"] for s in beside) > 0.0
+    assert abs(states[-1]["y_m"] - (-1.5)) < 0.5  # and back on the reference at the goal
+    _assert_no_forbidden_contacts(result, log)
+
+
+def test_three_joule_crosses_the_bump_slowly_within_the_threshold(run_3j) -> None:
+    result, log = run_3j
+    assert result.outcome == "goal", result
+    risks = [m.data["predicted_risk_j"] for m in log.topic("/control")]
+    assert risks and max(risks) <= 3.0 + RISK_TOLERANCE_J
+    hits = _bump_hits(result)
+    assert {h["wheel"].split("_")[0] for h in hits} == {"front", "rear"}  # it crossed
+    _assert_border_speeds_within(result, 3.0)
+    for hit in hits:
         assert hit["measured_j"] <= 3.0, hit
+    _assert_no_forbidden_contacts(result, log)
+
+
+def test_forty_joule_crosses_faster_and_arrives_sooner(run_3j, run_40j) -> None:
+    slow, _ = run_3j
+    result, log = run_40j
+    assert result.outcome == "goal", result
+    risks = [m.data["predicted_risk_j"] for m in log.topic("/control")]
+    assert risks and max(risks) <= 40.0 + RISK_TOLERANCE_J
+    _assert_border_speeds_within(result, 40.0)
+    fast_hits, slow_hits = _bump_hits(result), _bump_hits(slow)
+    assert fast_hits and slow_hits
+    assert max(h["speed_mps"] for h in fast_hits) > max(h["speed_mps"] for h in slow_hits)
+    assert result.sim_time_s < slow.sim_time_s
     _assert_no_forbidden_contacts(result, log)
 
 

@@ -59,6 +59,11 @@ _STATION_M = 0.1  # sampling of the map along s (m)
 _LATERAL_M = 0.1  # sampling of the map across d (m)
 _HALF_WIDTH_M = 6.0  # lateral extent of the sampled corridor (m)
 _LOOKAHEAD_M = 9.5  # stations sampled ahead of the rear axle (the map reaches 10 m)
+_IPOPT_OPTIONS = {
+    "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+    "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 5,
+    "ipopt.mu_init": 1e-2,
+}
 
 
 def _bspline_kernel(t: Any) -> Any:
@@ -143,11 +148,16 @@ class CorridorNMPC:
         self._solver: Any = None
         self._last_plan: tuple[np.ndarray, np.ndarray] | None = None  # (poses, controls)
         self._last_w: np.ndarray | None = None
+        self.last_problem: tuple[np.ndarray, np.ndarray] | None = None  # (guess, parameters)
         self.build_s = 0.0
 
     # -- the NLP (built once) ---------------------------------------------------------------
-    def _build(self) -> None:
-        t0 = time.perf_counter()
+    def _nlp(self, naive: bool = False) -> tuple[dict, list, list, float]:
+        """The NLP ``{x, p, f, g}`` with its row bounds (lbg, ubg) and options.
+
+        ``naive``: evaluate the profiles as plain sums of every basis function a stage can
+        reach (the same spline, the textbook way): the baseline of ``testbed bench nmpc``.
+        """
         c = self.config
         n, dt, L = c.horizon_steps, c.dt_s, self.wheelbase
         nk = self._knots.size
@@ -170,11 +180,33 @@ class CorridorNMPC:
         nrm = ca.vertcat(-tng[1], tng[0])
 
         def field(coef: Any, s: Any, s_lo: float, s_hi: float) -> Any:
+            if naive:
+                lo_k = max(0, math.floor((s_lo - self._knots[0]) / _KNOT_M) - 2)
+                hi_k = min(nk - 1, math.ceil((s_hi - self._knots[0]) / _KNOT_M) + 2)
+                total = 0
+                for j in range(lo_k, hi_k + 1):
+                    total += coef[j] * _bspline_kernel((s - self._knots[j]) / _KNOT_M)
+                return total
+            # The uniform cubic B-spline at s, evaluated on its knot interval: the four control
+            # points of the interval are picked by piecewise-constant selection (zero
+            # derivative), so the derivatives only see one cubic in the interval's local
+            # coordinate - far cheaper than summing every basis function the stage can reach.
             lo_j = max(0, math.floor((s_lo - self._knots[0]) / _KNOT_M) - 2)
             hi_j = min(nk - 1, math.ceil((s_hi - self._knots[0]) / _KNOT_M) + 2)
+            i_first, i_last = lo_j + 1, hi_j - 2  # intervals whose four points are in range
+            t = ca.fmin(ca.fmax((s - self._knots[0]) / _KNOT_M, i_first), i_last + 1 - 1e-9)
+            intervals = list(range(i_first, i_last + 1))
+            breaks = ca.DM([float(i) for i in intervals[1:]])
+            i = ca.pw_const(t, breaks, ca.DM([float(i) for i in intervals]))
+            u = t - i
+            u2 = u * u
+            u3 = u2 * u
+            w = ((1 - u) ** 3 / 6, (3 * u3 - 6 * u2 + 4) / 6, (-3 * u3 + 3 * u2 + 3 * u + 1) / 6,
+                 u3 / 6)
             acc = 0
-            for j in range(lo_j, hi_j + 1):
-                acc += coef[j] * _bspline_kernel((s - self._knots[j]) / _KNOT_M)
+            for m_off in range(4):
+                pts = ca.vertcat(*[coef[i_ + m_off - 1] for i_ in intervals])
+                acc += ca.pw_const(t, breaks, pts) * w[m_off]
             return acc
 
         m, R = self.wheel.mass_kg, self.wheel.wheel_radius_m
@@ -260,14 +292,15 @@ class CorridorNMPC:
         ubg.append(0.0)
         w = ca.vertcat(ca.vec(X), ca.vec(U))
         nlp = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
-        opts = {
-            "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-            "ipopt.max_iter": c.max_iter * 2, "ipopt.tol": 1e-6,
-            "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 5,
-            "ipopt.mu_init": 1e-2,
-        }
+        return nlp, lbg, ubg, n
+
+    def _build(self) -> None:
+        t0 = time.perf_counter()
+        nlp, lbg, ubg, n = self._nlp()
+        opts = {**_IPOPT_OPTIONS, "ipopt.max_iter": self.config.max_iter * 2}
         self._solver = ca.nlpsol("corridor_nmpc", "ipopt", nlp, opts)
         self._lbg, self._ubg = np.array(lbg, float), np.array(ubg, float)
+        w = nlp["x"]
         lbx = np.full(w.shape[0], -np.inf)
         ubx = np.full(w.shape[0], np.inf)
         nu0 = 3 * (n + 1)
@@ -280,6 +313,45 @@ class CorridorNMPC:
     def ensure_built(self) -> None:
         if self._solver is None:
             self._build()
+
+    def baseline_solver(self) -> Any:
+        """The same NLP as a plain Opti + IPOPT formulation (basis-function sums, Opti's own
+        bookkeeping, same options): ``solve(w0, p) -> (wall_ms, success)``. For benchmarks."""
+        self.ensure_built()
+        nlp, lbg, ubg, _ = self._nlp(naive=True)
+        fun = ca.Function("corridor_naive", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+        opti = ca.Opti()
+        w = opti.variable(nlp["x"].shape[0])
+        p = opti.parameter(nlp["p"].shape[0])
+        f, g = fun(w, p)
+        opti.minimize(f)
+        lbg_a, ubg_a = np.asarray(lbg, float), np.asarray(ubg, float)
+        eq = lbg_a == ubg_a
+        up = ~eq & np.isfinite(ubg_a)
+        low = ~eq & np.isfinite(lbg_a)
+        if eq.any():
+            opti.subject_to(g[np.flatnonzero(eq).tolist()] == lbg_a[eq])
+        if up.any():
+            opti.subject_to(g[np.flatnonzero(up).tolist()] <= ubg_a[up])
+        if low.any():
+            opti.subject_to(g[np.flatnonzero(low).tolist()] >= lbg_a[low])
+        bx = np.isfinite(self._lbx) | np.isfinite(self._ubx)
+        for i in np.flatnonzero(bx):
+            opti.subject_to(opti.bounded(self._lbx[i], w[int(i)], self._ubx[i]))
+        opti.solver("ipopt", {**_IPOPT_OPTIONS, "ipopt.max_iter": self.config.max_iter * 2})
+
+        def solve(w0: np.ndarray, pvec: np.ndarray) -> tuple[float, bool]:
+            opti.set_initial(w, w0)
+            opti.set_value(p, pvec)
+            t0 = time.perf_counter()
+            try:
+                opti.solve()
+                ok = True
+            except RuntimeError:
+                ok = False
+            return (time.perf_counter() - t0) * 1e3, ok
+
+        return solve
 
     def reset(self) -> None:
         """Forget the warm start (a new run)."""
@@ -319,41 +391,36 @@ class CorridorNMPC:
         return blocked, hard, lam * snapshot.cell_area_m2, hgt
 
     def _corridor(
-        self, blocked: np.ndarray, hard: np.ndarray, lam_da: np.ndarray, hgt: np.ndarray,
-        d0: float, psi0: float, policy: str,
+        self, ok: np.ndarray, ok_hard: np.ndarray, lam_da: np.ndarray, hgt: np.ndarray,
+        d0: float, psi0: float, policy: str, cache: dict | None = None,
     ) -> _Corridor:
         """The free band of one route policy, the route inside it and its hazard profiles.
 
         ``policy`` decides at forks: "reference" keeps the run nearest the reference, "left" /
         "right" the leftmost / rightmost run. ``d0``, ``psi0``: the rear axle's lateral offset
-        and heading in the frame.
+        and heading in the frame. ``ok`` / ``ok_hard``: where a footprint centred on the
+        station x lateral cell is clear of blocked / of hard-blocked cells
+        (:meth:`_footprint_free`). ``cache``: a dict shared by the calls of one control step
+        (the free runs of each station, and corridors already built for the same band).
         """
+        cache = {} if cache is None else cache
+        if "runs" not in cache:
+            cache["runs"] = [_runs(row) for row in ok]
+            cache["runs_hard"] = [_runs(row) for row in ok_hard]
         stations, lat = self._stations, self._lat
         k_lat = math.ceil(self.half_width_m / _LATERAL_M)
-        k_s = math.ceil(self.wheel.wheel_radius_m / _STATION_M)
-        S, D = blocked.shape
-
-        def footprint_free(free: np.ndarray) -> np.ndarray:
-            # a footprint centred on lateral cell j at station i is free if a window is free
-            pad = np.pad(free, ((k_s, k_s), (k_lat, k_lat)), constant_values=False)
-            ok = np.ones((S, D), bool)
-            for di in range(-k_s, k_s + 1):
-                for dj in range(-k_lat, k_lat + 1):
-                    ok &= pad[k_s + di : k_s + di + S, k_lat + dj : k_lat + dj + D]
-            return ok
-
+        S, D = ok.shape
         i0 = int(np.argmin(np.abs(stations)))
         j0 = int(np.argmin(np.abs(lat - d0)))
         # 1. the route is chosen among what is known to be passable: unobserved cells may
         #    still open up, so they end the corridor (below) but do not steer the route
-        ok_hard = footprint_free(~hard)
         lo_o = np.zeros(S)
         hi_o = np.zeros(S)
         cur: tuple[int, int] | None = None
         s_end = float(stations[-1])
         hard_end = False
         for i in range(S):
-            runs = _runs(ok_hard[i])
+            runs = cache["runs_hard"][i]
             if i <= i0:
                 # behind and at the rear axle: the band around the robot itself
                 pick = [r for r in runs if r[0] <= j0 <= r[1]]
@@ -376,17 +443,19 @@ class CorridorNMPC:
                     cur = min(cand, key=lambda r: 0 if r[0] <= j_ref <= r[1]
                               else min(abs(r[0] - j_ref), abs(r[1] - j_ref)))
             lo_o[i], hi_o[i] = lat[cur[0]], lat[cur[1]]
+        key = (s_end, hard_end, lo_o.tobytes(), hi_o.tobytes())
+        if key in cache:  # another policy made the same choices: the same corridor
+            return dataclasses.replace(cache[key], name=policy)
         route = self._route(stations, lo_o, hi_o, s_end, d0, psi0)
         # 2. the band the NLP may use: the free run (unobserved cells blocked) around the
         #    route at each station; where there is none, or the route leaves the known-free
         #    band, the corridor ends and the plan must stop before it
-        ok = footprint_free(~blocked)
         lo = np.zeros(S)
         hi = np.zeros(S)
         tol = 0.5 * _LATERAL_M
         for i in range(S):
             j = int(np.clip(np.rint((route[i] - lat[0]) / _LATERAL_M), 0, D - 1))
-            runs = _runs(ok[i])
+            runs = cache["runs"][i]
             pick = [r for r in runs if r[0] - 1 <= j <= r[1] + 1]
             if i <= i0:
                 pick = pick or [r for r in runs if r[0] <= j0 <= r[1]] or [(j0, j0)]
@@ -417,8 +486,23 @@ class CorridorNMPC:
                 sums = csum[i, a + w : b + 1] - csum[i, a : b + 1 - w]
                 row_mass[i] = sums.max()
             row_h[i] = hgt[i, a:b].max()
-        return _Corridor(stations, lo, hi, route, np.cumsum(row_mass), row_h, s_end, hard_end,
-                         policy)
+        cor = _Corridor(stations, lo, hi, route, np.cumsum(row_mass), row_h, s_end, hard_end,
+                        policy)
+        cache[key] = cor
+        return cor
+
+    def _footprint_free(self, free: np.ndarray) -> np.ndarray:
+        """Where a footprint (half-width plus margin across, a wheel radius along) centred on
+        the station x lateral cell covers only ``free`` cells: a box sum of the blocked ones."""
+        k_lat = math.ceil(self.half_width_m / _LATERAL_M)
+        k_s = math.ceil(self.wheel.wheel_radius_m / _STATION_M)
+        bad = np.pad((~free).astype(np.int32), ((k_s + 1, k_s), (k_lat + 1, k_lat)),
+                     constant_values=1)
+        c = bad.cumsum(axis=0).cumsum(axis=1)
+        S, D = free.shape
+        hs, hd = 2 * k_s + 1, 2 * k_lat + 1
+        box = c[hs:hs + S, hd:hd + D] - c[:S, hd:hd + D] - c[hs:hs + S, :D] + c[:S, :D]
+        return box == 0
 
     def _route(
         self, stations: np.ndarray, lo: np.ndarray, hi: np.ndarray, s_end: float, d0: float,
@@ -591,8 +675,10 @@ class CorridorNMPC:
         # the discrete choice: one corridor per route policy, best first (module docstring)
         corridors: list[_Corridor] = []
         seen = set()
+        ok, ok_hard = self._footprint_free(~blocked), self._footprint_free(~hard)
+        cache: dict = {}
         for policy in ("reference", "left", "right"):
-            cor = self._corridor(blocked, hard, lam_da, hgt, d0, psi0, policy)
+            cor = self._corridor(ok, ok_hard, lam_da, hgt, d0, psi0, policy, cache)
             key = (round(cor.s_end, 2), tuple(np.round(cor.lo, 2)), tuple(np.round(cor.hi, 2)))
             if key not in seen:
                 seen.add(key)
@@ -625,6 +711,7 @@ class CorridorNMPC:
             if self._last_w is not None and policy == self.committed:
                 guesses.append(("warm", self._shifted_warm(st)))
             guesses.append(("pursuit", self._guess(st, cor, origin, tangent, thr)))
+            self.last_problem = (guesses[0][1], pvec)
             for gname, w0 in guesses:
                 t0 = time.perf_counter()
                 try:
