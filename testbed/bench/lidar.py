@@ -64,9 +64,9 @@ def _measure(sensor: Any, backend: Any, pos: np.ndarray, quat: np.ndarray, n: in
         c1 = clock()
         hit, dist = backend.cast(ray_starts, ray_dirs, reach)
         c2 = clock()
-        idx, ranges = sensor.returns(hit, dist)
+        mask, ranges = sensor.returns(hit, dist)
         c3 = clock()
-        sensor.points(idx, ranges, origin)
+        sensor.points(mask, ranges, origin)
         c4 = clock()
         for name, dt in zip(parts, (c1 - c0, c2 - c1, c3 - c2, c4 - c3), strict=True):
             parts[name].append(dt)

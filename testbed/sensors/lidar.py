@@ -34,24 +34,32 @@ class PointCloud:
         origin: (3,) float64 sensor origin in the world frame (m).
         time_s: time of the scan (s).
         ranges_m: (N,) float32 measured range of each point from the origin (noise included).
-        ray_index: (N,) int64 index of each point's ray in the pattern's ray order (ray ``k`` is
-            channel ``k % channels`` of column ``k // channels``), increasing.
+        ray_mask: (rays,) bool over the pattern's rays, True for those that returned (the points
+            are in ray order).
         channels: the pattern's channel count.
+
+    ``ray_index`` and ``ring`` are derived from the mask on first access.
     """
 
     points_world: np.ndarray
     origin: np.ndarray
     time_s: float
     ranges_m: np.ndarray
-    ray_index: np.ndarray
+    ray_mask: np.ndarray
     channels: int
 
     def __len__(self) -> int:
         return len(self.points_world)
 
     @functools.cached_property
+    def ray_index(self) -> np.ndarray:
+        """(N,) int64 increasing index of each point's ray in the pattern's ray order (ray ``k``
+        is channel ``k % channels`` of column ``k // channels``)."""
+        return np.flatnonzero(self.ray_mask)
+
+    @functools.cached_property
     def ring(self) -> np.ndarray:
-        """(N,) int16 channel of each point (0 = lowest elevation), computed on first access."""
+        """(N,) int16 channel of each point (0 = lowest elevation)."""
         return (self.ray_index % self.channels).astype(np.int16)
 
 
@@ -141,7 +149,6 @@ class LidarSensor:
         self._starts = np.empty((n, 3), dtype=np.float32)
         self._m = np.empty((3, pattern.channels, 3))  # the pose matrix M, float64
         self._m32 = np.empty((3, 3 * pattern.channels), dtype=np.float32)
-        self._dist_buf = np.empty(n, dtype=np.float64)
 
     def _fill_rays(self, origin: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World rays of the pose into the scratch buffers: (starts, directions), both (N, 3)
@@ -169,33 +176,33 @@ class LidarSensor:
         return starts.copy(), dirs.copy()
 
     def returns(self, hit: np.ndarray, distance_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A backend's answer -> (ray indices (n,) int64, measured ranges (n,) float32) of the
-        rays that return: hits, minus dropouts, with range noise (draws as in :meth:`scan`)."""
+        """A backend's answer -> (mask (N,) bool of the rays that return, their measured ranges
+        (n,) float32 in ray order): hits minus dropouts, with range noise (draws as in
+        :meth:`scan`)."""
         p = self.pattern
-        idx = np.flatnonzero(hit)
+        mask = np.asarray(hit, dtype=bool)
         if self.dropout_prob > 0:
-            idx = idx[self.rng.random(len(idx), dtype=np.float32) >= self.dropout_prob]
-        n = len(idx)
-        # mode="clip" skips the bounds check (the indices come from flatnonzero); out= reuses a
-        # buffer instead of a fresh 200 kB array every scan
-        np.take(distance_m, idx, out=self._dist_buf[:n], mode="clip")
-        ranges = np.empty(n, dtype=np.float32)
-        np.add(self._dist_buf[:n], p.min_range_m, out=ranges, casting="same_kind")
+            mask = mask.copy()
+            mask[mask] = self.rng.random(int(mask.sum()), dtype=np.float32) >= self.dropout_prob
+        # boolean selection reads the 29 kB mask, not a 230 kB index array (the caches are cold
+        # after the backend's cast)
+        picked = distance_m[mask]
+        ranges = np.empty(len(picked), dtype=np.float32)
+        np.add(picked, p.min_range_m, out=ranges, casting="same_kind")
         if self.range_noise_std_m > 0:
             add_gaussian_f32(self.rng, ranges, self.range_noise_std_m)
             np.maximum(ranges, np.float32(p.min_range_m), out=ranges)
-        return idx, ranges
+        return mask, ranges
 
-    def points(self, ray_index: np.ndarray, ranges_m: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    def points(self, ray_mask: np.ndarray, ranges_m: np.ndarray, origin: np.ndarray) -> np.ndarray:
         """World points (n, 3) float32 (a transposed (3, n) array) at ``ranges_m`` along the
-        rays ``ray_index`` of the last pose passed to :meth:`rays` or :meth:`scan` (origin (3,))."""
-        # origin + range * direction, coordinate by coordinate: the world directions were just
-        # read by the backend (warm), and every pass writes contiguously
-        world = np.empty((3, len(ray_index)), dtype=np.float32)
+        rays selected by ``ray_mask`` of the last pose passed to :meth:`rays` or :meth:`scan`
+        (origin (3,))."""
+        # origin + range * direction, coordinate by coordinate: every pass writes contiguously
+        world = np.empty((3, len(ranges_m)), dtype=np.float32)
         for k in range(3):
             row = world[k]
-            np.take(self._dw[:, k], ray_index, out=row, mode="clip")
-            row *= ranges_m
+            np.multiply(self._dw[:, k][ray_mask], ranges_m, out=row)
             row += np.float32(origin[k])
         return world.T
 
@@ -217,7 +224,7 @@ class LidarSensor:
         starts, dirs = self._fill_rays(origin, rot)
         p = self.pattern
         hit, dist = self.backend.cast(starts, dirs, p.max_range_m - p.min_range_m)
-        idx, ranges = self.returns(hit, dist)
-        return PointCloud(points_world=self.points(idx, ranges, origin), origin=origin,
-                          time_s=float(time_s), ranges_m=ranges, ray_index=idx,
+        mask, ranges = self.returns(hit, dist)
+        return PointCloud(points_world=self.points(mask, ranges, origin), origin=origin,
+                          time_s=float(time_s), ranges_m=ranges, ray_mask=mask,
                           channels=p.channels)
