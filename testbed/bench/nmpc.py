@@ -7,16 +7,20 @@ every ``--point-spacing`` metres; the blind disc is seeded flat at the start), a
 lane / off-road mask comes from the world. Otherwise a synthetic bump map is used. The JSON
 says which (``map_source``).
 
-``solve_ms`` is the whole control step (all solves, verification, fallbacks);
-``baseline_solve_ms`` is the plain Opti + IPOPT formulation of the same NMPC on a subset of the
-same problems (the first attempt of every ``--baseline-every``-th step, warm-started with its
-own previous solution).
+The controller is the closed loop's, :class:`~testbed.control.corridor.CorridorNMPC`.
+``solve_ms`` is its whole control step (map preparation, route choice, all solves, exact
+verification, fallbacks); ``solver_only_ms`` the IPOPT calls alone. ``baseline_solve_ms`` is the
+same NLP as a plain Opti + IPOPT formulation (every basis function summed, Opti's bookkeeping,
+``expand``), solved on the first problem of every ``--baseline-every``-th step from the same
+initial guess and parameters. ``--patch`` adds the 2-D patch formulation (RiskNMPC) with its
+own baseline under ``patch``.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -39,8 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--baseline-max", type=int, default=12, help="at most this many")
     parser.add_argument("--synthetic", action="store_true", help="force the synthetic map")
     parser.add_argument(
-        "--no-corridor", dest="corridor", action="store_false",
-        help="skip the replay with the corridor NMPC (the closed loop's default controller)",
+        "--patch", action="store_true",
+        help="also replay the 2-D patch NMPC (RiskNMPC) with its own baseline (slow)",
     )
     parser.add_argument("--point-spacing", type=float, default=0.04, help="terrain sampling [m]")
     parser.add_argument(
@@ -129,24 +133,40 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     robot = load_robot(DEFAULT_ROBOT_PATH)
     source = "synthetic bump map"
-    scene: Any
+    scene_cls: Any = _SyntheticBump
     if not args.synthetic:
         try:
-            scene = _MappedWorld(args.point_spacing)
+            _MappedWorld(args.point_spacing)
+            scene_cls = _MappedWorld
             source = "mapper fed with worlds/speed_bump.toml terrain samples"
         except (ImportError, OSError, AttributeError) as exc:  # pieces not there: synthetic
-            scene = _SyntheticBump()
             source = f"synthetic bump map ({type(exc).__name__}: {exc})"
-    else:
-        scene = _SyntheticBump()
-    cfg = NMPCConfig(solver=args.solver, time_budget_ms=args.time_budget_ms)
-    ctl = RiskNMPC(cfg, robot, baseline=True)
+    out = _corridor_replay(args, robot, scene_cls)
+    out["map_source"] = source
+    out["patch"] = _patch_replay(args, robot, scene_cls) if args.patch else None
+    return out
+
+
+def _scene(args: argparse.Namespace, scene_cls: Any) -> Any:
+    return scene_cls(args.point_spacing) if scene_cls is _MappedWorld else scene_cls()
+
+
+def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> dict[str, Any]:
+    """The replay driven by :class:`~testbed.control.corridor.CorridorNMPC` (the closed loop's
+    controller), with its plain Opti + IPOPT baseline on every n-th step's problem."""
+    from testbed.control.corridor import CorridorNMPC
+
+    scene = _scene(args, scene_cls)
+    cfg = NMPCConfig(time_budget_ms=args.time_budget_ms)
+    ctl = CorridorNMPC(cfg, robot)
     t0 = time.perf_counter()
-    ctl.ensure_built(0.1)
+    ctl.ensure_built()
     build_s = time.perf_counter() - t0
     st = scene.start.copy()
     solve_ms: list[float] = []
     solver_ms: list[float] = []
+    iterations: list[int] = []
+    reasons: Counter[str] = Counter()
     problems = []
     fallbacks = 0
     max_exact = 0.0
@@ -156,7 +176,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         r = ctl.step(st, snap, scene.reference, args.threshold, forbidden)
         solve_ms.append(r.solve_ms)
         solver_ms.append(r.solver_ms)
+        iterations.append(r.iterations)
         fallbacks += r.fallback is not None
+        if r.fallback is not None:
+            why = r.fallback.split(": ", 1)[-1].split(";")[0]
+            reasons[why.split(" J")[0] if "exact risk" in why else why] += 1
         max_exact = max(max_exact, r.exact_risk_j)
         if k % args.baseline_every == 0 and ctl.last_problem is not None:
             problems.append(ctl.last_problem)
@@ -166,64 +190,88 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), cfg.dt_s, robot.wheelbase_m)[1]
     base_ms: list[float] = []
     base_ok = 0
-    w_prev = None
-    assert ctl.baseline is not None
-    for w0, p_small, coeffs in problems[: args.baseline_max]:
-        out = ctl.baseline.solve(w0 if w_prev is None else w_prev, p_small, coeffs)
-        base_ms.append(out.wall_ms)
-        base_ok += out.success
-        w_prev = None  # each replayed problem is a different step: start from its own guess
+    if problems and args.baseline_max > 0:
+        t0 = time.perf_counter()
+        baseline = ctl.baseline_solver()
+        baseline_build_s = time.perf_counter() - t0
+        baseline(*problems[0])  # Opti sets itself up on its first solve: not timed
+        for w0, pvec in problems[: args.baseline_max]:
+            wall_ms, ok = baseline(w0, pvec)
+            base_ms.append(wall_ms)
+            base_ok += ok
+    else:
+        baseline_build_s = 0.0
     fast = _stats(solve_ms)
     base = _stats(base_ms)
-    corridor = _corridor_replay(args, robot, type(scene)) if args.corridor else None
+    replayed = [solver_ms[k] for k in range(0, args.steps, args.baseline_every)]
+    replayed = replayed[: len(base_ms)]
     return {
-        "corridor": corridor,
+        "controller": "corridor",
         "solve_ms": fast,
         "solver_only_ms": _stats(solver_ms),
+        "iterations": _stats([float(i) for i in iterations]),
         "baseline_solve_ms": base,
-        "speedup_p50": base["p50"] / fast["p50"] if fast["n"] and base["n"] else float("nan"),
+        "baseline_problems": len(base_ms),
         "baseline_converged": base_ok,
-        "map_source": source,
-        "solver": args.solver,
+        "solver_ms_on_baseline_problems": _stats(replayed),
+        # same problems, same first guess: the IPOPT calls of those steps against the baseline
+        "speedup_p50": base["p50"] / _stats(replayed)["p50"] if base["n"] else float("nan"),
         "steps": args.steps,
         "fallbacks": fallbacks,
+        "fallback_reasons": dict(reasons.most_common(8)),
         "threshold_j": args.threshold,
         "max_exact_risk_j": max_exact,
         "max_speed_on_hazard_mps": max(crossing) if crossing else 0.0,
         "steps_on_hazard": len(crossing),
         "final_x_m": float(st[0]),
         "build_s": build_s,
+        "baseline_build_s": baseline_build_s,
         "horizon_steps": cfg.horizon_steps,
         "time_budget_ms": cfg.time_budget_ms,
-        "over_80ms_steps": int(np.sum(np.asarray(solve_ms) > 80.0)),
+        "over_100ms_steps": int(np.sum(np.asarray(solve_ms) > 100.0)),
     }
 
 
-def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> dict[str, Any]:
-    """The same kind of replay driven by :class:`~testbed.control.corridor.CorridorNMPC`."""
-    from testbed.control.corridor import CorridorNMPC
-
-    scene = scene_cls(args.point_spacing) if scene_cls.__name__ == "_MappedWorld" else scene_cls()
-    cfg = NMPCConfig(time_budget_ms=args.time_budget_ms)
-    ctl = CorridorNMPC(cfg, robot)
+def _patch_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> dict[str, Any]:
+    """The same replay with :class:`~testbed.control.RiskNMPC` (2-D spline patches) and its own
+    Opti baseline."""
+    scene = _scene(args, scene_cls)
+    cfg = NMPCConfig(solver=args.solver, time_budget_ms=args.time_budget_ms)
+    ctl = RiskNMPC(cfg, robot, baseline=True)
     t0 = time.perf_counter()
-    ctl.ensure_built()
+    ctl.ensure_built(0.1)
     build_s = time.perf_counter() - t0
     st = scene.start.copy()
     solve_ms: list[float] = []
+    problems = []
     fallbacks = 0
     max_exact = 0.0
-    for _ in range(args.steps):
+    for k in range(args.steps):
         snap, forbidden = scene.update(st)
         r = ctl.step(st, snap, scene.reference, args.threshold, forbidden)
         solve_ms.append(r.solve_ms)
         fallbacks += r.fallback is not None
         max_exact = max(max_exact, r.exact_risk_j)
+        if k % args.baseline_every == 0 and ctl.last_problem is not None:
+            problems.append(ctl.last_problem)
         st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), cfg.dt_s, robot.wheelbase_m)[1]
+    base_ms: list[float] = []
+    base_ok = 0
+    assert ctl.baseline is not None
+    for w0, p_small, coeffs in problems[: args.baseline_max]:
+        out = ctl.baseline.solve(w0, p_small, coeffs)
+        base_ms.append(out.wall_ms)
+        base_ok += out.success
+    fast, base = _stats(solve_ms), _stats(base_ms)
     return {
-        "solve_ms": _stats(solve_ms),
+        "controller": "patch",
+        "solve_ms": fast,
+        "baseline_solve_ms": base,
+        "baseline_converged": base_ok,
+        "speedup_p50": base["p50"] / fast["p50"] if fast["n"] and base["n"] else float("nan"),
         "fallbacks": fallbacks,
         "max_exact_risk_j": max_exact,
         "final_x_m": float(st[0]),
         "build_s": build_s,
+        "solver": args.solver,
     }

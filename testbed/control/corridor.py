@@ -338,7 +338,8 @@ class CorridorNMPC:
         bx = np.isfinite(self._lbx) | np.isfinite(self._ubx)
         for i in np.flatnonzero(bx):
             opti.subject_to(opti.bounded(self._lbx[i], w[int(i)], self._ubx[i]))
-        opti.solver("ipopt", {**_IPOPT_OPTIONS, "ipopt.max_iter": self.config.max_iter * 2})
+        opti.solver("ipopt", {**_IPOPT_OPTIONS, "ipopt.max_iter": self.config.max_iter * 2,
+                              "expand": True})
 
         def solve(w0: np.ndarray, pvec: np.ndarray) -> tuple[float, bool]:
             opti.set_initial(w, w0)
@@ -570,10 +571,13 @@ class CorridorNMPC:
 
         lo = window(cor.lo, np.max)
         hi = window(cor.hi, np.min)
-        lam = np.interp(kn + 2 * _KNOT_M, st, cor.lam_cum)
-        # the hazard's H must reach as far ahead as its intensity does: Lam is sampled two
-        # knots ahead, and the spline reaches two knots more (plus one for the stage's step)
-        h = window(cor.h_max, np.max, ahead=5 * _KNOT_M)
+        # Lam is sampled at the knots, not ahead of them: the spline then rises over two knots
+        # either side of a border, so the stages whose own collision term is bounded (see
+        # _nlp) bracket the true border. (Sampling ahead made the rise end before it, and a
+        # plan could cross the border itself at full speed after the rise.)
+        lam = np.interp(kn, st, cor.lam_cum)
+        # H must be there wherever Lam rises: two knots of spline support, one for the step
+        h = window(cor.h_max, np.max, ahead=3 * _KNOT_M)
         route = np.interp(kn, st, cor.route)
         tol = self.route_tolerance_m
         return lo, hi, route - tol, route + tol, lam, h
