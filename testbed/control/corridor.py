@@ -252,7 +252,9 @@ class CorridorNMPC:
                 lbg += [0.0] * 3
                 ubg += [0.0] * 3
                 h_f = field(c_h, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
-                survive = ca.exp(-(lam_prev - lam_front0))
+                # survival includes the cells under the car now (counted once, as the exact
+                # model does: otherwise a hazard under the car counts again as the row goes on)
+                survive = ca.exp(-(now_lam + lam_prev - lam_front0))
                 hit = (1.0 - ca.exp(-(lam_f - lam_prev))) * energy(U[0, k - 1], h_f)
                 risk += survive * hit
                 # The spline spreads a hazard over ~0.8 m of stations and starts it early, so in
@@ -598,11 +600,17 @@ class CorridorNMPC:
         hazard = np.diff(cor.lam_cum, prepend=0.0) > 0.0
         caps = np.full(cor.stations.size, self.v_max)
         if hazard.any():
+            # the solver's profiles spread a hazard over two knots either side: cap there too,
+            # at the solver's threshold, with the largest H of the neighbourhood
+            spread = math.ceil(2 * _KNOT_M / _STATION_M) + 1
+            h_near = np.array([cor.h_max[max(i - spread, 0) : i + spread + 1].max()
+                               for i in range(cor.stations.size)])
+            near = np.convolve(hazard, np.ones(2 * spread + 1), mode="same") > 0
             if threshold_j > c.zero_threshold_j:
-                caps[hazard] = np.minimum(
-                    self.wheel.max_speed_mps(threshold_j, cor.h_max[hazard]), self.v_max)
+                thr = threshold_j * (1.0 - c.risk_margin) * 0.9
+                caps[near] = np.minimum(self.wheel.max_speed_mps(thr, h_near[near]), self.v_max)
             else:
-                caps[hazard] = 0.0
+                caps[near] = 0.0
         ds = np.clip(cor.stations[None, :] - cor.stations[:, None], 0.0, None)
         caps = np.min(np.sqrt(caps[None, :] ** 2 + 2.0 * decel * ds) + np.where(
             cor.stations[None, :] >= cor.stations[:, None], 0.0, np.inf), axis=1)
@@ -765,7 +773,7 @@ class CorridorNMPC:
                 candidates=tuple(candidates), solver_ms=solver_ms, iterations=iters,
                 reference_xy_yaw=xr,
             )
-        reason = "; ".join(r[9] for r in results) or "no candidate solved"
+        reason = "; ".join(r[9] for r in results) or "; ".join(candidates) or "no candidate"
         return self._fallback(st, snapshot, thr, forbidden, exempt, reason, t_start, notes,
                               tuple(candidates), solver_ms, iters, xr)
 

@@ -1,0 +1,278 @@
+"""The closed loop's controller, :class:`~testbed.control.corridor.CorridorNMPC`, on synthetic
+Lambda-Field maps, with the NMPC issue's checks; and the planner's map view (occlusion gaps).
+
+The loop integrates the controller's own kinematic model (testbed.control.simulate) with the
+first control of each step. Time budgets are generous so the results do not depend on this
+machine's load (speed is measured by `testbed bench nmpc`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from testbed.control import NMPCConfig, simulate
+from testbed.control.corridor import CorridorNMPC
+from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
+from testbed.mapping.snapshot import MapSnapshot
+from testbed.risk import Footprint, max_speed_for_energy_mps, path_risk
+
+
+@dataclasses.dataclass(frozen=True)
+class _Car:
+    """The paper's robot (R, m, k_r) with the testbed car's geometry."""
+
+    wheel_radius_m: float = 0.25
+    mass_kg: float = 50.0
+    tyre_stiffness_n_per_m: float = 150_000.0
+    wheelbase_m: float = 0.9
+    track_m: float = 0.6
+    wheel_width_m: float = 0.10
+    max_speed_mps: float = 1.5
+    max_steer_rad: float = math.radians(11.0)
+
+
+CAR = _Car()
+BUMP_X = (15.0, 15.2)  # a 2-cell hazardous border across the road
+H_BORDER = 0.07
+LAMBDA_BORDER = 1941.0  # h = s = 1 and p = H / R: (1/e) ln 2 * 0.28
+REF = np.array([[0.0, 4.0], [40.0, 4.0]])
+
+
+def _map(hazard: bool = True, lane_only: bool = False) -> MapSnapshot:
+    """An 8 m x 40 m map, all known; the border spans the width, or only y in [3, 5) m."""
+    ny, nx = 80, 400
+    lam = np.zeros((ny, nx))
+    hgt = np.zeros((ny, nx))
+    if hazard:
+        i0, i1 = round(BUMP_X[0] / 0.1), round(BUMP_X[1] / 0.1)
+        rows = slice(30, 50) if lane_only else slice(None)
+        lam[rows, i0:i1] = LAMBDA_BORDER
+        hgt[rows, i0:i1] = H_BORDER
+    return MapSnapshot.synthetic(lam, hgt, resolution_m=0.1)
+
+
+def _config(**kw) -> NMPCConfig:
+    return NMPCConfig(**{"time_budget_ms": 5000.0, **kw})
+
+
+@pytest.fixture(scope="module")
+def ctl() -> CorridorNMPC:
+    c = CorridorNMPC(_config(), CAR)
+    c.ensure_built()
+    return c
+
+
+def _foot(c: CorridorNMPC) -> Footprint:
+    return c.footprint  # rows at the tyres' contact points, as the exact check uses
+
+
+def _run(c, snap, start, thr, steps, forbidden=None):
+    c.reset()
+    st = np.asarray(start, float)
+    out = []
+    for _ in range(steps):
+        r = c.step(st, snap, REF, thr, forbidden)
+        out.append((st.copy(), r))
+        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
+    return out, st
+
+
+def _touches_hazard(c, snap, pose) -> bool:
+    pr = path_risk(snap, np.asarray(pose).reshape(1, 3), [0.0], CAR, _foot(c))
+    return bool(np.any(pr.lambdas > 0))
+
+
+def test_free_road_tracks_reference_at_vmax(ctl) -> None:
+    # 20 cm beside the reference at the start; after settling: lateral error < 5 cm, v_max
+    snap = _map(hazard=False)
+    hist, _ = _run(ctl, snap, (2.0, 4.2, 0.0), 3.0, 45)
+    assert max(abs(s[1] - 4.0) for s, _ in hist[25:]) < 0.05
+    assert min(r.speed_mps for _, r in hist[5:]) >= 0.99 * CAR.max_speed_mps
+    assert all(r.fallback is None for _, r in hist)
+
+
+def test_zero_threshold_goes_around_a_lane_hazard(ctl) -> None:
+    snap = _map(lane_only=True)  # the border blocks y in [3, 5); the rest of the road is free
+    hist, st = _run(ctl, snap, (3.0, 4.0, 0.0), 0.0, 110)
+    for s, r in hist:
+        # exact model: no plan sweeps a cell with lambda > 0; the car never touches one
+        pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, _foot(ctl))
+        assert pr.expected_j == 0.0 and r.exact_risk_j == 0.0, r.fallback
+        assert not _touches_hazard(ctl, snap, s)
+    assert st[0] > BUMP_X[1] + 2.0, "it did not get past the border"
+    assert all(r.fallback is None for _, r in hist)
+
+
+def test_three_joules_crosses_at_the_analytic_speed(ctl) -> None:
+    snap = _map()
+    v_max3 = float(max_speed_for_energy_mps(
+        3.0, H_BORDER, stiffness_n_per_m=150_000.0, mass_kg=50.0, wheel_radius_m=0.25))
+    assert v_max3 == pytest.approx(0.499, abs=1e-3)  # notes' table
+    hist, st = _run(ctl, snap, (8.0, 4.0, 0.0), 3.0, 90)
+    speeds = [r.speed_mps for s, r in hist if _touches_hazard(ctl, snap, s)]
+    assert speeds, "the car never reached the border"
+    assert st[0] > BUMP_X[1] + 1.0, "the car did not cross"
+    # the speed on the border: <= the analytic limit, >= 80 % of it (the solver keeps a 5 %
+    # risk margin: sqrt(0.95) = 97.5 % of the limit at best)
+    assert max(speeds) <= v_max3 * (1 + 1e-6)
+    assert min(speeds) >= 0.8 * v_max3
+    assert all(r.exact_risk_j <= 3.0 + 1e-9 for _, r in hist)
+
+
+def test_crossing_speed_grows_with_the_threshold(ctl) -> None:
+    # one plan per threshold from the same state; crossing speed = the largest planned speed
+    # on a segment whose footprint touches the border (0 when the plan avoids or stops)
+    snap = _map()
+    crossing = []
+    for thr in (0.0, 3.0, 10.0, 40.0):
+        ctl.reset()
+        r = ctl.step((12.8, 4.0, 0.0), snap, REF, thr, None)
+        assert r.exact_risk_j <= thr + 1e-9
+        v = 0.0
+        for k in range(len(r.plan_speeds)):
+            pr = path_risk(snap, r.plan_xy_yaw[k : k + 2], [r.plan_speeds[k]], CAR, _foot(ctl))
+            if np.any(pr.lambdas > 0):
+                v = max(v, float(r.plan_speeds[k]))
+        crossing.append(v)
+    assert all(b >= a - 1e-6 for a, b in itertools.pairwise(crossing)), crossing
+    assert crossing[0] == 0.0 and crossing[-1] > crossing[1] > 0.0, crossing
+
+
+def test_closed_lane_at_zero_joules_stops_before_the_hazard(ctl) -> None:
+    snap = _map()
+    forbidden = np.zeros(snap.shape, bool)
+    forbidden[47:, :] = True  # y >= 4.7 m: the other lane is closed
+    forbidden[:33, :] = True  # y < 3.3 m: off the road
+    hist, st = _run(ctl, snap, (10.0, 4.0, 0.0), 0.0, 50, forbidden)
+    for s, r in hist:
+        assert r.exact_risk_j == 0.0
+        assert not _touches_hazard(ctl, snap, s)
+    front = st[0] + CAR.wheelbase_m + ctl.lead_m  # the front tyres' contact points
+    assert front < BUMP_X[0]
+    assert front > BUMP_X[0] - 1.0  # it drove up to the hazard before stopping
+    assert st[0] - hist[-6][0][0] < 0.05  # standing for the last half second
+
+
+def _safe(c, r, snap, thr) -> bool:
+    pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, _foot(c))
+    return pr.expected_j <= thr + 1e-9 and math.isfinite(r.speed_mps)
+
+
+def test_injected_solver_failure_falls_back_and_reports() -> None:
+    c = CorridorNMPC(_config(max_iter=1), CAR)
+    snap = _map()
+    r = c.step((13.0, 4.0, 0.0), snap, REF, 3.0, None)
+    assert r.fallback is not None and "solve failed" in r.fallback
+    assert r.fallback.startswith("stop here")  # no earlier plan: stopping is the safe one
+    assert r.speed_mps == 0.0 and _safe(c, r, snap, 3.0)
+
+
+def test_solver_exception_falls_back_to_the_last_plan(monkeypatch) -> None:
+    c = CorridorNMPC(_config(), CAR)
+    snap = _map()
+    r0 = c.step((10.0, 4.0, 0.0), snap, REF, 3.0, None)
+    assert r0.fallback is None
+
+    def boom(**kw):
+        raise RuntimeError("injected")
+
+    monkeypatch.setattr(c, "_solver", boom)
+    st = simulate(np.array([10.0, 4.0, 0.0]), np.array([[r0.speed_mps, r0.steer_rad]]), 0.1,
+                  0.9)[1]
+    r = c.step(st, snap, REF, 3.0, None)
+    assert r.fallback is not None and "injected" in " ".join(r.candidates)
+    assert r.fallback.startswith("last good plan shifted")
+    assert r.speed_mps == pytest.approx(float(r0.plan_speeds[1]))
+    assert _safe(c, r, snap, 3.0)
+
+
+def test_time_out_falls_back() -> None:
+    c = CorridorNMPC(_config(time_budget_ms=1e-3), CAR)
+    snap = _map()
+    r = c.step((13.0, 4.0, 0.0), snap, REF, 3.0, None)
+    assert r.fallback is not None and "time budget" in r.fallback
+    assert _safe(c, r, snap, 3.0)
+
+
+def test_nan_map_is_unknown_reported_and_never_entered(ctl) -> None:
+    snap = _map()
+    lam = np.array(snap.lambda_)
+    lam[:, 130:140] = np.nan  # 2 m ahead of the car, across the road
+    bad = MapSnapshot.synthetic(lam, snap.height_diff_m, resolution_m=0.1)
+    ctl.reset()
+    r = ctl.step((11.0, 4.0, 0.0), bad, REF, 40.0, None)
+    assert "non-finite" in r.status or "non-finite" in (r.fallback or "")
+    front = r.plan_xy_yaw[:, 0] + (CAR.wheelbase_m + ctl.lead_m) * np.cos(r.plan_xy_yaw[:, 2])
+    assert np.all(front < 13.0)  # the plan's footprint never reaches the first NaN column
+    allnan = MapSnapshot.synthetic(np.full(snap.shape, np.nan), 0.0, resolution_m=0.1)
+    ctl.reset()
+    r2 = ctl.step((11.0, 4.0, 0.0), allnan, REF, 40.0, None)
+    assert float(np.sum(r2.plan_speeds)) * 0.1 < 0.1  # it may not leave the cells it is on
+
+
+def test_bad_inputs_raise(ctl) -> None:
+    snap = _map()
+    with pytest.raises(ValueError):
+        ctl.step((np.nan, 0.0, 0.0), snap, REF, 3.0, None)
+    with pytest.raises(ValueError):
+        ctl.step((1.0, 4.0, 0.0), snap, REF, -1.0, None)
+    with pytest.raises(ValueError):
+        ctl.step((1.0, 4.0, 0.0), snap, REF, 3.0, np.zeros((3, 3), bool))
+
+
+# -- the planner's map view ---------------------------------------------------------------------
+def _row_map(elevation: list[float | None]) -> MapSnapshot:
+    """A 3-row map whose middle row has the given elevations (None: never observed); the other
+    rows are unknown. lambda and H are 0 where known."""
+    nx = len(elevation)
+    known = np.zeros((3, nx), bool)
+    elev = np.zeros((3, nx))
+    for j, z in enumerate(elevation):
+        if z is not None:
+            known[1, j] = True
+            elev[1, j] = z
+    snap = MapSnapshot.synthetic(np.zeros((3, nx)), 0.0, resolution_m=0.1)
+    return dataclasses.replace(snap, known=known, elevation_m=elev)
+
+
+def test_occlusion_gap_behind_a_bump_is_a_certain_hazard_of_the_drop() -> None:
+    # bump top (9 cm) observed, 3 cells of shadow, then road: the shadow becomes known, with
+    # H = 0.09 m and lambda = lambda_max * H / R (measured hazardous, never safe)
+    snap = _row_map([0.0, 0.09, 0.09, None, None, None, 0.0, 0.0])
+    out = fill_occlusion_gaps(snap, max_gap_m=0.6, h_safe_m=0.05, wheel_radius_m=0.25,
+                              lambda_max_per_m2=1e5)
+    assert out.known[1, 3:6].all() and not out.known[0].any() and not out.known[2].any()
+    np.testing.assert_allclose(out.height_diff_m[1, 3:6], 0.09)
+    np.testing.assert_allclose(out.lambda_[1, 3:6], 1e5 * 0.09 / 0.25)
+    # observed cells are untouched
+    np.testing.assert_array_equal(out.lambda_[1, [0, 1, 2, 6, 7]], 0.0)
+
+
+def test_occlusion_gaps_fill_only_short_gaps_between_observed_cells() -> None:
+    # a 7-cell gap is longer than 0.6 m; a gap open at the map's end has no far side; a gap
+    # between equal elevations is filled as safe (lambda = H = 0)
+    snap = _row_map([0.0, None, None, 0.0] + [None] * 7 + [0.0, None, None])
+    out = fill_occlusion_gaps(snap, max_gap_m=0.6, h_safe_m=0.05, wheel_radius_m=0.25,
+                              lambda_max_per_m2=1e5)
+    assert out.known[1, 1:3].all()
+    assert out.lambda_[1, 1:3].tolist() == [0.0, 0.0] and out.height_diff_m[1, 1:3].max() == 0.0
+    assert not out.known[1, 4:11].any()
+    assert not out.known[1, 12:].any()
+
+
+def test_small_holes_take_the_worst_neighbour() -> None:
+    lam = np.zeros((5, 5))
+    lam[1, 1] = 7.0
+    hgt = np.zeros((5, 5))
+    hgt[3, 3] = 0.04
+    snap = MapSnapshot.synthetic(lam, hgt, resolution_m=0.1)
+    known = np.ones((5, 5), bool)
+    known[2, 2] = False
+    out = fill_small_holes(dataclasses.replace(snap, known=known))
+    assert out.known.all()
+    assert out.lambda_[2, 2] == 7.0 and out.height_diff_m[2, 2] == pytest.approx(0.04)
