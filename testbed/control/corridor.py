@@ -1,31 +1,46 @@
-"""The fast risk-constrained NMPC: the map enters the solver as 1-D corridor profiles.
+"""The closed loop's risk-constrained NMPC: the map enters the solver as 1-D corridor profiles.
 
 The paper's NMPC (Ackermann kinematics at the rear axle, cost Z1 + Z2 + Z3, bounds on v and
-delta, hard constraint E[r] <= r_threshold) with the map reduced, before each solve, to four
-smooth functions of the arc length s along a straight frame laid on the reference path at the
-robot (s ahead, d to the left; the frame's origin is the rear axle's projection):
+delta, hard constraint E[r] <= r_threshold) with the map reduced, before each solve, to smooth
+functions of the arc length s along a straight frame laid on the reference path at the robot
+(s ahead, d to the left; the frame's origin is the rear axle's projection).
 
-- ``lo(s)``, ``hi(s)``: the lateral band the axle centres may occupy at station s, so that the
-  footprint (track + wheel width, plus a margin) stays out of blocked cells: unknown, forbidden
-  (closed lane, off the road), off-map, not climbable (H >= R: walls, poles, cones) and, at a
-  zero threshold, every cell with lambda > 0. Which band when a station has several (go left
-  or right of an obstacle, or keep to the reference) is a discrete choice made outside the NLP:
-  the band is propagated from the robot's own position forward, preferring the one nearest the
-  reference path, so the car leaves the reference only where it is blocked. Where no band
-  continues, the corridor ends and the plan must stop before it.
-- ``Lam(s)``: the cumulative ``da * lambda`` swept by the leading footprint row up to s, taken at
-  the worst lateral placement inside the band (conservative), and ``Hd(s)`` the largest H there.
-  The surrogate risk along the plan is then the paper's sum
-  ``E = sum_k exp(-(Lam(f_k) - Lam(f_0))) (1 - exp(-(Lam(f_k+1) - Lam(f_k)))) r(v_k, Hd(f_k+1))``
-  over the leading-row stations ``f_k``, plus the cells under the car now.
+**The discrete choice, outside the NLP.** Cells are *blocked* when unknown, forbidden (closed
+lane, off the road), off-map, not climbable (H >= R: walls, poles, cones) or, at a zero
+threshold, hazardous (lambda > 0); *hard*-blocked when blocked by what is known (all but
+unknown). For each route policy ("reference", "left", "right": which run to keep where the free
+band forks) the band of free footprint positions is propagated forward from the robot over the
+hard-blocked cells only - unobserved cells may still open up, so they do not steer the route -
+and a *route* is laid in it: pure pursuit (90 % of the steering limit) of the point nearest the
+reference, moved early toward what the band requires further on, so that a lane change starts
+as soon as it is seen to be needed. The NLP's band ``lo(s)``, ``hi(s)`` is the free run (now
+with unknown cells blocked) around the route; where there is none, the corridor ends and the
+plan must stop before it. Corridors are ranked: not closed by a known obstacle first, then the
+route being driven (no dithering between sides), then the reference, then the longest reach.
 
-Each profile is a uniform cubic B-spline whose control points are solver parameters; the
-control points are dilated by two knots (max for lo, Lam, Hd; min for hi) so that the spline,
-which never leaves the hull of its local control points, is conservative. Every stage sums only
-the basis functions its station can reach (the rear axle moves at most ``v_max dt`` per step),
-so the NLP is small, pure SX, and built once. The exact discrete model then verifies every plan
-(:func:`testbed.control.verify.verify_plan`), with the footprint rows placed at the tyres'
-contact points (``contact_lead_m`` ahead of each axle), where the wheels meet a border.
+**The NLP.** The rear axle keeps within ``route_tolerance_m`` of the route (hard), both axles in
+the band, the front tyres short of the corridor's end. The cost's reference states are the
+scenario's reference moved sideways onto the route (where the route is the reference, they are
+the paper's): with a 3 s horizon the paper's cost alone leaves a lane change until it is too
+late for an 11 deg steering limit. ``Lam(s)`` is the cumulative ``da * lambda`` a footprint row
+sweeps up to s at the worst lateral placement near the route, ``Hd(s)`` the largest H there. The
+surrogate risk is the paper's sum over the leading (front-tyre) row's stations ``f_k``,
+``E = sum_k exp(-(Lam_now + Lam(f_k) - Lam(f_0))) (1 - exp(-(Lam(f_k+1) - Lam(f_k)))) r(v_k, Hd)``
+plus the cells under the car now. Because a spline spreads a border over two knots either side,
+each stage's own collision term is bounded by the threshold as well (E[r] <= max_i r_i, so this
+is exact for a hazard met with certainty), for the front row and for the rear row: the exact
+model counts a cell once, when the front tyres sweep it, but the rear tyres hit the same border
+later (an addition to the paper's constraint).
+
+Each profile is a uniform cubic B-spline whose control points are solver parameters (the band
+and H dilated so that the spline is conservative), evaluated on its knot interval with the
+interval's four control points picked by piecewise-constant selection, so the derivatives see
+one cubic per evaluation. The NLP is pure SX, built once. The exact discrete model then verifies
+every plan (:func:`testbed.control.verify.verify_plan`), with the footprint rows placed at the
+tyres' contact points (``contact_lead_m`` ahead of each axle), where the wheels meet a border; a
+rejected plan is never executed (fallback: the last executed plan shifted, its longest verified
+prefix followed by a stop, or stopping here). The planner sees the map through
+:mod:`testbed.control.map_view` (isolated holes and short occlusion gaps filled conservatively).
 """
 
 from __future__ import annotations
