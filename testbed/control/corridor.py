@@ -193,6 +193,10 @@ class CorridorNMPC:
                        now_lam, now_h, risk_on)
         o, tng = frame[0:2], frame[2:4]
         nrm = ca.vertcat(-tng[1], tng[0])
+        # where the front tyres are now (from the parameters): a car already standing at or
+        # past the corridor's end (braking overshoot) may stay there, but not go further
+        s_lead_now = ca.dot(x0[0:2] + L * ca.vertcat(ca.cos(x0[2]), ca.sin(x0[2])) - o, tng)
+        end_slack = ca.fmin(s_end - s_lead_now - self.lead_m, 0.0)
 
         def field(coef: Any, s: Any, s_lo: float, s_hi: float) -> Any:
             if naive:
@@ -259,7 +263,8 @@ class CorridorNMPC:
                 # the rear axle keeps to the band around the chosen route
                 los = field(c_los, s_r, -0.5, s_reach + 0.1)
                 his = field(c_his, s_r, -0.5, s_reach + 0.1)
-                g += [d_r - lo_r, hi_r - d_r, d_f - lo_f, hi_f - d_f, s_end - s_lead, s_r,
+                g += [d_r - lo_r, hi_r - d_r, d_f - lo_f, hi_f - d_f, s_end - s_lead - end_slack,
+                      s_r,
                       d_r - los, his - d_r]
                 lbg += [0.0, 0.0, 0.0, 0.0, 0.0, -0.5, 0.0, 0.0]
                 ubg += [ca.inf] * 8
