@@ -327,7 +327,7 @@ def test_box_muller_noise_is_standard_normal_and_draws_a_fixed_count() -> None:
     """add_gaussian_f32 on 200,001 zeros (odd n): Kolmogorov-Smirnov distance to N(0, sigma)
     below 0.005 (the 1 % critical value at this n is 0.0036; seeded, so deterministic), mean
     within 4 standard errors, std within 1 %, the 3-sigma tail fraction within 5 binomial
-    standard deviations of 0.27 %; it draws exactly 2 * ceil(n / 2) float32 uniforms."""
+    standard deviations of 0.27 %; it draws exactly ceil(n / 2) float64 uniforms."""
     from scipy import stats
 
     from testbed.sensors.lidar import add_gaussian_f32
@@ -343,7 +343,7 @@ def test_box_muller_noise_is_standard_normal_and_draws_a_fixed_count() -> None:
     p3 = 2 * stats.norm.sf(3.0)
     assert abs(np.mean(np.abs(values) > 3 * sigma) - p3) < 5 * math.sqrt(p3 * (1 - p3) / n)
     twin = np.random.default_rng(11)
-    twin.random(2 * ((n + 1) // 2), dtype=np.float32)
+    twin.random((n + 1) // 2)
     assert rng.random() == twin.random()  # same generator state afterwards
     # adds in place to what is there; n = 0 and n = 1 work
     base = np.arange(5, dtype=np.float32)

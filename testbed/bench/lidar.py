@@ -5,10 +5,15 @@ lidar ``--height`` above the road) are cast alternately through :meth:`LidarSens
 rays, cast, dropouts, noise, points) and through the bare ``backend.cast`` call; the medians of the
 per-call wall times give ``rays_per_s`` and ``raw_rays_per_s``, and ``overhead`` is the sensor's
 extra time relative to the bare call. ``parts_ms`` are the medians of the sensor's steps timed
-one by one in a second series of scans: ``rays`` (pose -> world rays), ``cast`` (the backend),
-``returns`` (hits -> ranges, dropouts, noise) and ``points`` (ranges -> world points). The
-PyBullet world is the scenario's static meshes in a private DIRECT client (no car), so both
-backends see the same scene.
+one by one in a second series of scans: ``rays`` (pose -> world rays), ``cast`` (the backend)
+and ``returns_points`` (hits -> dropouts, ranges, noise, world points). The PyBullet world is the
+scenario's static meshes in a private DIRECT client (no car), so both backends see the same scene.
+
+``kernels`` says which sensor path ran: ``numba`` (the compiled kernels, the default when numba
+is importable) or ``numpy`` (``--numpy``). ``warmup_s`` is the first scan's time, made before
+any timed call: it includes loading the kernels (numba's on-disk cache, or compiling them, about
+a second, on a fresh install), which no timed scan pays. The bare call is the backend's own
+``cast`` on the same rays, as a consumer would call it.
 """
 
 from __future__ import annotations
@@ -34,19 +39,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--height", type=float, default=1.0, help="lidar height above road (m)")
     parser.add_argument("--noise", type=float, default=0.01, help="range noise sigma (m)")
     parser.add_argument("--dropout", type=float, default=0.0, help="dropout probability")
+    parser.add_argument("--numpy", action="store_true",
+                        help="run the sensor's numpy path even when numba is importable")
 
 
 def _measure(sensor: Any, backend: Any, pos: np.ndarray, quat: np.ndarray, n: int) -> dict:
     from testbed.sensors import quat_to_matrix
 
+    clock = time.perf_counter
+    t0 = clock()
+    sensor.scan(pos, quat, 0.0)  # warm-up (kernels loaded or compiled, caches, lazy imports)
+    warmup_s = clock() - t0
     starts, dirs = sensor.rays(pos, quat)
     reach = sensor.pattern.max_range_m - sensor.pattern.min_range_m
-    sensor.scan(pos, quat, 0.0)  # warm-up (caches, lazy imports)
     backend.cast(starts, dirs, reach)
     t_scan, t_raw = [], []
-    parts: dict[str, list[float]] = {"rays": [], "cast": [], "returns": [], "points": []}
+    parts: dict[str, list[float]] = {"rays": [], "cast": [], "returns_points": []}
     points = 0
-    clock = time.perf_counter
     for _ in range(n):  # interleaved, so a load change on the machine hits both alike
         t0 = clock()
         cloud = sensor.scan(pos, quat, 0.0)
@@ -64,18 +73,17 @@ def _measure(sensor: Any, backend: Any, pos: np.ndarray, quat: np.ndarray, n: in
         c1 = clock()
         hit, dist = backend.cast(ray_starts, ray_dirs, reach)
         c2 = clock()
-        mask, ranges = sensor.returns(hit, dist)
+        sensor.returns_points(hit, dist, origin)
         c3 = clock()
-        sensor.points(mask, ranges, origin)
-        c4 = clock()
-        for name, dt in zip(parts, (c1 - c0, c2 - c1, c3 - c2, c4 - c3), strict=True):
+        for name, dt in zip(parts, (c1 - c0, c2 - c1, c3 - c2), strict=True):
             parts[name].append(dt)
     rays = len(starts)
     scan_s, raw_s = float(np.median(t_scan)), float(np.median(t_raw))
     return {"rays_per_s": rays / scan_s, "raw_rays_per_s": rays / raw_s,
             "overhead": scan_s / raw_s - 1.0, "scan_ms": scan_s * 1e3, "raw_ms": raw_s * 1e3,
             "parts_ms": {k: float(np.median(v)) * 1e3 for k, v in parts.items()},
-            "points_per_scan": points, "scans": n}
+            "points_per_scan": points, "scans": n,
+            "kernels": "numba" if sensor.use_numba else "numpy", "warmup_s": warmup_s}
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -110,7 +118,8 @@ def run(args: argparse.Namespace) -> dict:
         }
         for name, (backend, n) in backends.items():
             sensor = LidarSensor(pattern, backend, range_noise_std_m=args.noise,
-                                 dropout_prob=args.dropout, rng=np.random.default_rng(0))
+                                 dropout_prob=args.dropout, rng=np.random.default_rng(0),
+                                 use_numba=False if args.numpy else None)
             result["backends"][name] = _measure(sensor, backend, pos, quat, max(1, n))
     finally:
         client.disconnect()
