@@ -14,50 +14,15 @@ import math
 
 import numpy as np
 import pytest
+from nmpc_scene import BUMP_X, CAR, H_BORDER, REF
+from nmpc_scene import config as _config
+from nmpc_scene import road_map as _map
 
-from testbed.control import NMPCConfig, simulate
+from testbed.control import simulate
 from testbed.control.corridor import CorridorNMPC
 from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk import Footprint, max_speed_for_energy_mps, path_risk
-
-
-@dataclasses.dataclass(frozen=True)
-class _Car:
-    """The paper's robot (R, m, k_r) with the testbed car's geometry."""
-
-    wheel_radius_m: float = 0.25
-    mass_kg: float = 50.0
-    tyre_stiffness_n_per_m: float = 150_000.0
-    wheelbase_m: float = 0.9
-    track_m: float = 0.6
-    wheel_width_m: float = 0.10
-    max_speed_mps: float = 1.5
-    max_steer_rad: float = math.radians(11.0)
-
-
-CAR = _Car()
-BUMP_X = (15.0, 15.2)  # a 2-cell hazardous border across the road
-H_BORDER = 0.07
-LAMBDA_BORDER = 1941.0  # h = s = 1 and p = H / R: (1/e) ln 2 * 0.28
-REF = np.array([[0.0, 4.0], [40.0, 4.0]])
-
-
-def _map(hazard: bool = True, lane_only: bool = False) -> MapSnapshot:
-    """An 8 m x 40 m map, all known; the border spans the width, or only y in [3, 5) m."""
-    ny, nx = 80, 400
-    lam = np.zeros((ny, nx))
-    hgt = np.zeros((ny, nx))
-    if hazard:
-        i0, i1 = round(BUMP_X[0] / 0.1), round(BUMP_X[1] / 0.1)
-        rows = slice(30, 50) if lane_only else slice(None)
-        lam[rows, i0:i1] = LAMBDA_BORDER
-        hgt[rows, i0:i1] = H_BORDER
-    return MapSnapshot.synthetic(lam, hgt, resolution_m=0.1)
-
-
-def _config(**kw) -> NMPCConfig:
-    return NMPCConfig(**{"time_budget_ms": 5000.0, **kw})
 
 
 @pytest.fixture(scope="module")

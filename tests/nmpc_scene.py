@@ -1,0 +1,51 @@
+"""The synthetic road both NMPC test modules drive on: the paper's robot on an 8 m x 40 m map,
+a hazardous 2-cell border across the road (or only across the car's lane)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from testbed.control import NMPCConfig
+from testbed.mapping.snapshot import MapSnapshot
+
+
+@dataclasses.dataclass(frozen=True)
+class Car:
+    """The paper's robot (R, m, k_r) with the testbed car's geometry (RobotConfig fields)."""
+
+    wheel_radius_m: float = 0.25
+    mass_kg: float = 50.0
+    tyre_stiffness_n_per_m: float = 150_000.0
+    wheelbase_m: float = 0.9
+    track_m: float = 0.6
+    wheel_width_m: float = 0.10
+    max_speed_mps: float = 1.5
+    max_steer_rad: float = math.radians(11.0)
+
+
+CAR = Car()
+BUMP_X = (15.0, 15.2)  # a 2-cell hazardous border across the road
+H_BORDER = 0.07
+LAMBDA_BORDER = 1941.0  # h = s = 1 and p = H / R: (1/e) ln 2 * 0.28
+REF = np.array([[0.0, 4.0], [40.0, 4.0]])
+
+
+def road_map(hazard: bool = True, lane_only: bool = False) -> MapSnapshot:
+    """An 8 m x 40 m map, all known; the border spans the width, or only y in [3, 5) m."""
+    ny, nx = 80, 400
+    lam = np.zeros((ny, nx))
+    hgt = np.zeros((ny, nx))
+    if hazard:
+        i0, i1 = round(BUMP_X[0] / 0.1), round(BUMP_X[1] / 0.1)
+        rows = slice(30, 50) if lane_only else slice(None)
+        lam[rows, i0:i1] = LAMBDA_BORDER
+        hgt[rows, i0:i1] = H_BORDER
+    return MapSnapshot.synthetic(lam, hgt, resolution_m=0.1)
+
+
+def config(**kw) -> NMPCConfig:
+    """Generous time budget: results do not depend on this machine's load."""
+    return NMPCConfig(**{"time_budget_ms": 5000.0, **kw})
