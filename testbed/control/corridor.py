@@ -181,16 +181,17 @@ class CorridorNMPC:
         x0 = ca.SX.sym("x0", 3)
         xr = ca.SX.sym("xr", 3, n + 1)
         frame = ca.SX.sym("frame", 4)  # origin (2), tangent (2)
-        c_lo, c_hi, c_los, c_his, c_lam, c_h = (
-            ca.SX.sym(nm, nk) for nm in ("c_lo", "c_hi", "c_los", "c_his", "c_lam", "c_h")
+        c_lo, c_hi, c_los, c_his, c_lam, c_h, c_hs = (
+            ca.SX.sym(nm, nk)
+            for nm in ("c_lo", "c_hi", "c_los", "c_his", "c_lam", "c_h", "c_hs")
         )
         s_end = ca.SX.sym("s_end")
         thr = ca.SX.sym("thr")
         now_lam = ca.SX.sym("now_lam")  # da*lambda of the cells under the car now
         now_h = ca.SX.sym("now_h")  # their largest H
         risk_on = ca.SX.sym("risk_on")  # 0 at a zero threshold: the risk row is 0 <= thr
-        p = ca.vertcat(x0, ca.vec(xr), frame, c_lo, c_hi, c_los, c_his, c_lam, c_h, s_end, thr,
-                       now_lam, now_h, risk_on)
+        p = ca.vertcat(x0, ca.vec(xr), frame, c_lo, c_hi, c_los, c_his, c_lam, c_h, c_hs, s_end,
+                       thr, now_lam, now_h, risk_on)
         o, tng = frame[0:2], frame[2:4]
         nrm = ca.vertcat(-tng[1], tng[0])
         # where the front tyres are now (from the parameters): a car already standing at or
@@ -259,6 +260,17 @@ class CorridorNMPC:
             lo_f = field(c_lo, s_f, L - 0.5, L + s_reach + 0.1)
             hi_f = field(c_hi, s_f, L - 0.5, L + s_reach + 0.1)
             lam_f = field(c_lam, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
+            if k < n:
+                # While a hazard lies between the rear and the front tyres the car is in the
+                # act of crossing it (front over, rear still to come): the speed of this step
+                # keeps within the threshold for the largest H in between. Without it the car
+                # speeds up on a bump's flat top between its axles' crossings and its tyres
+                # bounce onto the top (an addition to the paper's constraint).
+                h_span = field(c_hs, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
+                straddle = (1.0 - ca.exp(-(lam_f - lam_rr))) * energy(U[0, k], h_span)
+                g.append(risk_on * straddle - thr)
+                lbg.append(-ca.inf)
+                ubg.append(0.0)
             if k > 0:
                 # the rear axle keeps to the band around the chosen route
                 los = field(c_los, s_r, -0.5, s_reach + 0.1)
@@ -582,10 +594,11 @@ class CorridorNMPC:
         kn = self._knots
         st = cor.stations
 
-        def window(values: np.ndarray, reduce: Any, ahead: float = 2 * _KNOT_M) -> np.ndarray:
+        def window(values: np.ndarray, reduce: Any, ahead: float = 2 * _KNOT_M,
+                   behind: float = 2 * _KNOT_M) -> np.ndarray:
             out = np.empty(kn.size)
             for j, s in enumerate(kn):
-                sel = (st >= s - 2 * _KNOT_M) & (st <= s + ahead)
+                sel = (st >= s - behind) & (st <= s + ahead)
                 if not sel.any():
                     sel = np.array([np.argmin(np.abs(st - s))])
                 out[j] = reduce(values[sel])
@@ -602,7 +615,10 @@ class CorridorNMPC:
         h = window(cor.h_max, np.max, ahead=3 * _KNOT_M)
         route = np.interp(kn, st, cor.route)
         tol = self.route_tolerance_m
-        return lo, hi, route - tol, route + tol, lam, h
+        # at the front row's station: the largest H back to the rear row (see _nlp)
+        h_span = window(cor.h_max, np.max, ahead=3 * _KNOT_M,
+                        behind=self.wheelbase + 2 * _KNOT_M)
+        return lo, hi, route - tol, route + tol, lam, h, h_span
 
     # -- guesses ----------------------------------------------------------------------------
     def _guess(
@@ -651,7 +667,9 @@ class CorridorNMPC:
             s_lead = s_r + L + self.lead_m
             room = cor.s_end - s_lead - 0.05
             v = float(np.clip(math.sqrt(max(room, 0.0) * 2.0 * decel), 0.0, self.v_max))
-            v = min(v, float(np.interp(s_lead + 0.3, cor.stations, caps)))
+            # ... and while a hazard is between the rows (the straddle bound of _nlp)
+            span = np.linspace(s_lead - L, s_lead + 0.3, 8)
+            v = min(v, float(np.min(np.interp(span, cor.stations, caps))))
             controls.append((v, delta))
             xs = _step_np(xs, v, delta, dt, L)
             poses.append(xs.copy())
@@ -732,11 +750,11 @@ class CorridorNMPC:
             if time.perf_counter() > deadline:
                 candidates.append(f"{policy}: skipped (time budget)")
                 continue
-            lo, hi, los, his, lam, h = self._coefficients(cor)
+            lo, hi, los, his, lam, h, h_span = self._coefficients(cor)
             xr_route = _onto_route(xr, cor, origin, tangent)
             pvec = np.concatenate([
                 st, xr_route.reshape(-1),
-                origin, tangent, lo, hi, los, his, lam, h,
+                origin, tangent, lo, hi, los, his, lam, h, h_span,
                 [cor.s_end, thr_solver, now_lam, now_h, 1.0 if thr > c.zero_threshold_j else 0.0],
             ])
             guesses = []
