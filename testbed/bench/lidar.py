@@ -44,8 +44,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _measure(sensor: Any, backend: Any, pos: np.ndarray, quat: np.ndarray, n: int) -> dict:
-    from testbed.sensors import quat_to_matrix
-
     clock = time.perf_counter
     t0 = clock()
     sensor.scan(pos, quat, 0.0)  # warm-up (kernels loaded or compiled, caches, lazy imports)
@@ -69,7 +67,7 @@ def _measure(sensor: Any, backend: Any, pos: np.ndarray, quat: np.ndarray, n: in
     for _ in range(n):  # the sensor's steps one by one (each after a cast, as in a scan)
         c0 = clock()
         origin = np.array(pos, dtype=float)
-        ray_starts, ray_dirs = sensor._fill_rays(origin, quat_to_matrix(quat))
+        ray_starts, ray_dirs = sensor._fill_rays(origin, quat)
         c1 = clock()
         hit, dist = backend.cast(ray_starts, ray_dirs, reach)
         c2 = clock()

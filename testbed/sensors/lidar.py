@@ -176,7 +176,8 @@ class LidarSensor:
         # Ray (column c, channel j) has direction cos(e_j) (cos a_c, sin a_c, 0) + sin(e_j) z, so
         # in the world frame R d = [cos a_c, sin a_c, 1] @ M with a (3, 3 * channels) matrix M of
         # the pose: the (N, 3) rays are one (columns, 3) @ (3, 3 * channels) product that reads a
-        # 22 kB table (VLP-16) instead of the (N, 3) sensor-frame directions.
+        # 22 kB table (VLP-16) instead of the (N, 3) sensor-frame directions (numpy: two matrix
+        # products; numba: both in one pass, the same float32 arithmetic).
         az, el = pattern.azimuths_rad(), pattern.elevations_rad()
         n = pattern.ray_count
         self._basis = np.stack([np.cos(az), np.sin(az), np.ones_like(az)], axis=1).astype(
@@ -189,13 +190,17 @@ class LidarSensor:
         # M of the directions and M of the starts, float32
         self._m32 = np.empty((2, 3, 3 * pattern.channels), dtype=np.float32)
 
-    def _fill_rays(self, origin: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """World rays of the pose into the scratch buffers: (starts, directions), both (N, 3)
-        C-contiguous float32 (the Embree backend's input as is, no copy)."""
-        if self.use_numba:
-            _kernels.fill_rays(self._basis, self._cos_el, self._sin_el, rot, origin,
+    def _fill_rays(self, origin: np.ndarray, quat_xyzw: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """World rays of the pose (origin (3,) float64, quaternion (4,)) into the scratch
+        buffers: (starts, directions), both (N, 3) C-contiguous float32 (the Embree backend's
+        input as is, no copy)."""
+        if self.use_numba:  # the rotation too: the Python one costs ~20 us of cold code here
+            _kernels.fill_rays(self._basis, self._cos_el, self._sin_el,
+                               np.asarray(quat_xyzw, dtype=np.float64), origin,
                                self.pattern.min_range_m, self._m32, self._starts, self._dw)
             return self._starts, self._dw
+        rot = quat_to_matrix(quat_xyzw)
         m = self._m  # M[i, j, k]: row i of the basis, channel j, world axis k
         np.multiply(self._cos_el[:, None], rot[:, 0], out=m[0])
         np.multiply(self._cos_el[:, None], rot[:, 1], out=m[1])
@@ -214,8 +219,7 @@ class LidarSensor:
         """World-frame ray starts (N, 3) (``min_range_m`` out from the origin) and unit
         directions (N, 3), float32 C-contiguous, in the pattern's ray order: copies of exactly
         what :meth:`scan` passes to the backend."""
-        starts, dirs = self._fill_rays(np.asarray(position, dtype=float).reshape(3),
-                                       quat_to_matrix(quat_xyzw))
+        starts, dirs = self._fill_rays(np.asarray(position, dtype=float).reshape(3), quat_xyzw)
         return starts.copy(), dirs.copy()
 
     def returns_points(self, hit: np.ndarray, distance_m: np.ndarray, origin: np.ndarray
@@ -267,9 +271,8 @@ class LidarSensor:
 
     def points(self, ray_mask: np.ndarray, ranges_m: np.ndarray, origin: np.ndarray) -> np.ndarray:
         """The numpy path's second half: world points (n, 3) float32 (a transposed (3, n)
-        array) at ``ranges_m`` along the
-        rays selected by ``ray_mask`` of the last pose passed to :meth:`rays` or :meth:`scan`
-        (origin (3,))."""
+        array) at ``ranges_m`` along the rays selected by ``ray_mask`` of the last pose passed
+        to :meth:`rays` or :meth:`scan` (origin (3,))."""
         # origin + range * direction, coordinate by coordinate: every pass writes contiguously
         world = np.empty((3, len(ranges_m)), dtype=np.float32)
         for k in range(3):
@@ -286,16 +289,16 @@ class LidarSensor:
             quat_xyzw: (4,) sensor orientation (sensor frame x forward, z up), world frame.
             time_s: the scan's time stamp (s).
 
-        The random draws per scan, in this order, each one ``rng.random(k, dtype=np.float32)``
-        call: ``k`` = the number of rays that hit something, for dropouts (only when
+        The random draws per scan, in this order: one ``rng.random(hits, dtype=np.float32)``
+        call, one uniform per ray that hit something in ray order, for dropouts (only when
         ``dropout_prob > 0``; a hit whose uniform is < ``dropout_prob`` is dropped); then one
-        ``rng.random(ceil(n / 2))`` call (float64) for the Box-Muller noise of the ``n``
-        returned rays as in :func:`add_gaussian_f32` (only when the noise is > 0). Both paths
-        (numba or numpy) draw exactly this. Same generator state and pose: the same cloud.
+        ``rng.random(ceil(n / 2))`` call (float64, one per pair) for the Box-Muller noise of the
+        ``n`` returned rays as in :func:`add_gaussian_f32` (only when the noise is > 0). Both
+        paths (numba or numpy) draw exactly this. Same generator state and pose: the same
+        cloud.
         """
         origin = np.array(position, dtype=float).reshape(3)
-        rot = quat_to_matrix(quat_xyzw)
-        starts, dirs = self._fill_rays(origin, rot)
+        starts, dirs = self._fill_rays(origin, quat_xyzw)
         p = self.pattern
         hit, dist = self.backend.cast(starts, dirs, p.max_range_m - p.min_range_m)
         mask, ranges, points = self.returns_points(hit, dist, origin)

@@ -122,29 +122,54 @@ def gaussian_f32(uniforms, n, sigma, out):
     value m + i)."""
     m = (n + 1) // 2
     scale = np.float32(-2.0 * sigma * sigma)
-    for i in range(m):  # no early exit in the loop: LLVM vectorises it
+    # the split in a loop of its own: float64 lanes would halve the float32 loop's width
+    xs = np.empty(m, dtype=np.float32)
+    ts = np.empty(m, dtype=np.float32)
+    for i in range(m):
         v = uniforms[i] * _TWO24
         top = np.floor(v)
-        x = np.float32(1.0 - top * _INV_TWO24)  # (0, 1], exact
-        t = np.float32(np.floor((v - top) * _TWO24) * _INV_TWO24)  # [0, 1), exact
-        r = np.sqrt(ln_f32(x) * scale)
-        c, s = cos_sin_2pi_f32(t)
+        xs[i] = 1.0 - top * _INV_TWO24  # (0, 1], exact
+        ts[i] = np.floor((v - top) * _TWO24) * _INV_TWO24  # [0, 1), exact
+    for i in range(m):  # no early exit in the loop: LLVM vectorises it
+        r = np.sqrt(ln_f32(xs[i]) * scale)
+        c, s = cos_sin_2pi_f32(ts[i])
         out[i] = r * c
         out[m + i] = r * s  # n odd: out[n] is a spare slot (out has 2 m values)
 
 
 @numba.njit(**_JIT)
-def fill_rays(basis, cos_el, sin_el, rot, origin, min_range_m, table, starts, dirs):
+def quat_to_matrix(quat_xyzw, rot):
+    """Rotation matrix of a quaternion (x, y, z, w) (4,) into ``rot`` (3, 3) float64, normalised
+    first: the same float64 operations as :func:`testbed.sensors.lidar.quat_to_matrix`."""
+    x, y, z, w = quat_xyzw[0], quat_xyzw[1], quat_xyzw[2], quat_xyzw[3]
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    rot[0, 0] = 1 - 2 * (y * y + z * z)
+    rot[0, 1] = 2 * (x * y - z * w)
+    rot[0, 2] = 2 * (x * z + y * w)
+    rot[1, 0] = 2 * (x * y + z * w)
+    rot[1, 1] = 1 - 2 * (x * x + z * z)
+    rot[1, 2] = 2 * (y * z - x * w)
+    rot[2, 0] = 2 * (x * z - y * w)
+    rot[2, 1] = 2 * (y * z + x * w)
+    rot[2, 2] = 1 - 2 * (x * x + y * y)
+
+
+@numba.njit(**_JIT)
+def fill_rays(basis, cos_el, sin_el, quat_xyzw, origin, min_range_m, table, starts, dirs):
     """World rays of a pose into ``starts`` and ``dirs`` (N, 3) float32, column-major ray order.
 
     Ray (column c, channel j) has world direction d = [cos a_c, sin a_c, 1] @ D_j, with the
-    (3, 3) block D_j (rows cos e_j R x, cos e_j R y, sin e_j R z; R = ``rot`` (3, 3) float64),
+    (3, 3) block D_j (rows cos e_j R x, cos e_j R y, sin e_j R z; R the rotation of
+    ``quat_xyzw`` (4,) float64, by :func:`quat_to_matrix`),
     and start [cos a_c, sin a_c, 1] @ S_j with S_j = min_range_m D_j plus the origin (3,) on
     its last row. ``basis`` (columns, 3) float32 holds [cos a_c, sin a_c, 1]; ``cos_el``,
     ``sin_el`` (channels,) float64; ``table`` (2, 3, 3 channels) float32 is scratch for the
     D and S blocks (made in float64, rounded once). The products are float32, as the numpy
     path's matrix products.
     """
+    rot = np.empty((3, 3))
+    quat_to_matrix(quat_xyzw, rot)
     channels = len(cos_el)
     for j in range(channels):
         for k in range(3):
