@@ -71,8 +71,14 @@ def _handle(args: argparse.Namespace) -> int:
     risk = _number("--risk", args.risk, minimum=0.0)
     seed = _number("--seed", args.seed, minimum=0, integer=True)
     duration = _number("--duration", args.duration, minimum=1e-9)
-    out = Path(args.out) if args.out else default_log_path(scenario, risk)
-    if args.out is None:
+    if args.out:
+        out = Path(args.out)
+    else:
+        # the file name carries the threshold the run will use: the scenario's when not given
+        from testbed.world import load_scenario
+
+        named = risk if risk is not None else load_scenario(scenario).run.risk_threshold_j
+        out = default_log_path(scenario, named)
         out.parent.mkdir(parents=True, exist_ok=True)
     # Imported after the flags are checked: the simulator stack takes a second to import.
     from testbed.loop.config import RunOptions
