@@ -6,6 +6,7 @@ test). The kernels' own log, sine and cosine are checked against float64 numpy.
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 
@@ -220,3 +221,37 @@ print("ok")
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().endswith("ok")
+
+
+@pytest.mark.parametrize("columns", [1, 3, 37])
+def test_both_paths_agree_when_the_rays_do_not_fill_whole_blocks(flat_ground, columns) -> None:
+    """5 uneven channels x 1, 3 or 37 columns (5, 15, 185 rays: none a multiple of the kernel's
+    16-ray block, the first two below one block), pitched down so that some rays hit: equal
+    masks, ranges and points within float32 rounding (as above), with noise and dropouts."""
+    assert kernels.BLOCK == 16
+    pattern = LidarPattern(channels=5, vertical_angles_deg=(-40.0, -7.5, 0.0, 3.0, 22.0),
+                           columns=columns, horizontal_fov_deg=120.0, min_range_m=0.45)
+    backend = EmbreeRayBackend([flat_ground])
+    pitch = 0.4  # +pitch about y tilts +x downwards: the forward rays of 3 deg and 0 deg hit
+    q = np.array([0.0, math.sin(pitch / 2), 0.0, math.cos(pitch / 2)])
+    pos = np.array([-2.0, 4.0, 0.8])
+    a, b = (LidarSensor(pattern, backend, range_noise_std_m=0.01, dropout_prob=0.2,
+                        rng=np.random.default_rng(6), use_numba=flag) for flag in (True, False))
+    ca, cb = a.scan(pos, q, 0.0), b.scan(pos, q, 0.0)
+    assert 0 < len(cb) < pattern.ray_count or columns == 1
+    _assert_same_returns((ca.ray_mask, ca.ranges_m, ca.points_world),
+                         (cb.ray_mask, cb.ranges_m, cb.points_world))
+
+
+def test_kernel_rejects_a_wrong_return_count(flat_ground) -> None:
+    """The outputs are sized by n: a count that does not match the mask raises ValueError
+    (no write past the arrays)."""
+    sensor = LidarSensor(VLP16, EmbreeRayBackend([flat_ground]), rng=np.random.default_rng(0))
+    pos = np.array([0.0, 0.0, 1.0])
+    starts, dirs = sensor.rays(pos, IDENTITY)
+    hit, dist = sensor.backend.cast(starts, dirs, 99.7)
+    none = np.empty(0, dtype=np.float32)
+    for n in (int(hit.sum()) - 1, int(hit.sum()) + 1):
+        with pytest.raises(ValueError, match="number of returns"):
+            kernels.returns_points(hit, dist, dirs, pos, VLP16.min_range_m, none, 0.0,
+                                   np.empty(0), n, 0.0)

@@ -197,7 +197,7 @@ class LidarSensor:
         input as is, no copy)."""
         if self.use_numba:  # the rotation too: the Python one costs ~20 us of cold code here
             _kernels.fill_rays(self._basis, self._cos_el, self._sin_el,
-                               np.asarray(quat_xyzw, dtype=np.float64), origin,
+                               np.asarray(quat_xyzw, dtype=np.float64).reshape(4), origin,
                                self.pattern.min_range_m, self._m32, self._starts, self._dw)
             return self._starts, self._dw
         rot = quat_to_matrix(quat_xyzw)

@@ -21,6 +21,7 @@ import numba
 import numpy as np
 from llvmlite import ir
 from numba import types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
 # error_model="numpy": no ZeroDivisionError branches (they would stop vectorisation)
@@ -199,53 +200,125 @@ def _ray_products(basis, table, out_s, out_d):
             out_s[base + w] = ca * table[1, 0, w] + sa * table[1, 1, w] + table[1, 2, w]
 
 
+#: rays per block of :func:`_compress_block` (one AVX-512 vector of float32)
+BLOCK = 16
+
+
+@intrinsic
+def _compress_block(typingctx, keep_addr, dist_addr, dirs_addr, r_addr, w0_addr, w1_addr,
+                    w2_addr, min_range_m):
+    """Compaction of BLOCK rays: those whose keep byte (uint8) is non-zero store, contiguously
+    from their output addresses, float32(distance + min_range_m) (distance float64) and the
+    three coordinates of their direction (dirs float32, interleaved (BLOCK, 3)); returns how
+    many were kept (int64). Addresses are raw byte addresses (intp). One
+    ``llvm.masked.compressstore`` per output: vcompressps on AVX-512, a scalar loop elsewhere.
+    """
+    intp = types.intp
+    sig = types.int64(intp, intp, intp, intp, intp, intp, intp, types.float64)
+
+    def codegen(context, builder, signature, args):
+        keep_a, dist_a, dirs_a, r_a, w0_a, w1_a, w2_a, min_range = args
+        f32, i32 = ir.FloatType(), ir.IntType(32)
+        v_i8 = ir.VectorType(ir.IntType(8), BLOCK)
+        v_f64 = ir.VectorType(ir.DoubleType(), BLOCK)
+        v_f32 = ir.VectorType(f32, BLOCK)
+        v_dirs = ir.VectorType(f32, 3 * BLOCK)
+        v_idx = ir.VectorType(i32, BLOCK)
+        mod = builder.module
+        store = cgutils.get_or_insert_function(
+            mod, ir.FunctionType(ir.VoidType(), [v_f32, f32.as_pointer(),
+                                                 ir.VectorType(ir.IntType(1), BLOCK)]),
+            f"llvm.masked.compressstore.v{BLOCK}f32")
+        keep = builder.load(builder.inttoptr(keep_a, v_i8.as_pointer()), align=1)
+        mask = builder.icmp_unsigned("!=", keep, ir.Constant(v_i8, [0] * BLOCK))
+        dist = builder.load(builder.inttoptr(dist_a, v_f64.as_pointer()), align=8)
+        undef = ir.Constant(v_f64, ir.Undefined)
+        add = builder.insert_element(undef, min_range, ir.Constant(i32, 0))
+        add = builder.shuffle_vector(add, undef, ir.Constant(v_idx, [0] * BLOCK))  # splat
+        ranges = builder.fptrunc(builder.fadd(dist, add), v_f32)
+        builder.call(store, [ranges, builder.inttoptr(r_a, f32.as_pointer()), mask])
+        dirs = builder.load(builder.inttoptr(dirs_a, v_dirs.as_pointer()), align=4)
+        for axis, out_a in enumerate((w0_a, w1_a, w2_a)):
+            coord = builder.shuffle_vector(dirs, ir.Constant(v_dirs, ir.Undefined), ir.Constant(
+                v_idx, [3 * j + axis for j in range(BLOCK)]))
+            builder.call(store, [coord, builder.inttoptr(out_a, f32.as_pointer()), mask])
+        bits = builder.bitcast(mask, ir.IntType(BLOCK))
+        count = builder.call(cgutils.get_or_insert_function(
+            mod, ir.FunctionType(ir.IntType(BLOCK), [ir.IntType(BLOCK)]), f"llvm.ctpop.i{BLOCK}"),
+            [bits])
+        return builder.zext(count, ir.IntType(64))
+
+    return sig, codegen
+
+
 @numba.njit(**_JIT)
 def returns_points(hit, distance, dirs, origin, min_range_m, drop_uniforms, dropout_prob,
                    noise_uniforms, n, sigma):
-    """Hits -> (mask (N,) bool, ranges (n,) float32, world (3, n) float32) in one pass over the
-    rays, after the noise values have been made from their uniforms.
+    """Hits -> (mask (N,) bool, ranges (n,) float32, world (3, n) float32).
 
     Args:
-        hit: (N,) bool, distance: (N,) float64 from the ray start (the backend's answer).
-        dirs: (N, 3) float32 world directions of the cast rays; origin: (3,) float64.
+        hit: (N,) bool, distance: (N,) float64 from the ray start (the backend's answer), both
+            C-contiguous.
+        dirs: (N, 3) C-contiguous float32 world directions of the cast rays; origin: (3,).
         drop_uniforms: float32 uniforms, one per hit in ray order (ignored if dropout_prob = 0);
             a hit is dropped when its uniform is < dropout_prob.
         noise_uniforms: the ``ceil(n / 2)`` float64 uniforms of the noise (ignored if
-            sigma = 0); n: the number of rays that return (hits minus dropouts).
+            sigma = 0); n: the number of rays that return (hits minus dropouts); ValueError if
+            the mask does not have n rays (the outputs are sized by it).
 
     Range of a return: float32(distance + min_range_m) + noise, clamped at min_range_m (from
-    below); its point: float32(origin) + range * direction, coordinate by coordinate.
+    below); its point: float32(origin) + range * direction, coordinate by coordinate (the numpy
+    path's float32 operations). Three tight loops, each faster than one fused scalar loop: the
+    mask (a copy of ``hit`` without dropouts), the compaction of ranges and directions in
+    blocks of BLOCK rays (vector compress stores), then noise, clamp and points vectorised over
+    the returns.
     """
     count = len(hit)
-    mask = np.zeros(count, dtype=np.bool_)
-    ranges = np.empty(n + (n & 1), dtype=np.float32)  # the spare slot of gaussian_f32
-    world = np.empty((3, n), dtype=np.float32)
-    if sigma > 0:
-        gaussian_f32(noise_uniforms, n, sigma, ranges)
+    mask = np.empty(count, dtype=np.bool_)
+    if dropout_prob > 0:
+        p = np.float32(dropout_prob)
+        h = 0
+        for k in range(count):
+            keep = False
+            if hit[k]:
+                keep = drop_uniforms[h] >= p
+                h += 1
+            mask[k] = keep
     else:
-        ranges[:] = _F0
-    lo = np.float32(min_range_m)
+        mask[:] = hit
+    if np.count_nonzero(mask) != n:
+        raise ValueError("n is not the number of returns")
+    ranges = np.empty(n, dtype=np.float32)
+    world = np.empty((3, n), dtype=np.float32)
+    w0, w1, w2 = world[0], world[1], world[2]
+    keep_a, dist_a, dirs_a = mask.ctypes.data, distance.ctypes.data, dirs.ctypes.data
+    r_a, w0_a, w1_a, w2_a = ranges.ctypes.data, w0.ctypes.data, w1.ctypes.data, w2.ctypes.data
+    i = 0
+    blocks = count // BLOCK
+    for b in range(blocks):
+        k = b * BLOCK
+        i += _compress_block(keep_a + k, dist_a + 8 * k, dirs_a + 12 * k, r_a + 4 * i,
+                             w0_a + 4 * i, w1_a + 4 * i, w2_a + 4 * i, min_range_m)
+    for k in range(blocks * BLOCK, count):  # the last partial block
+        if mask[k]:
+            ranges[i] = distance[k] + min_range_m
+            w0[i], w1[i], w2[i] = dirs[k, 0], dirs[k, 1], dirs[k, 2]
+            i += 1
     o0, o1, o2 = np.float32(origin[0]), np.float32(origin[1]), np.float32(origin[2])
-    drops = dropout_prob > 0
-    p = np.float32(dropout_prob)
-    h = 0  # index among the hits
-    i = 0  # index among the returns
-    for k in range(count):
-        if not hit[k]:
-            continue
-        if drops:
-            keep = drop_uniforms[h] >= p
-            h += 1
-            if not keep:
-                continue
-        if i == n:  # more returns than announced: cannot happen with consistent arguments
-            break
-        r = np.float32(distance[k] + min_range_m) + ranges[i]
-        r = max(r, lo)
-        ranges[i] = r
-        world[0, i] = o0 + r * dirs[k, 0]
-        world[1, i] = o1 + r * dirs[k, 1]
-        world[2, i] = o2 + r * dirs[k, 2]
-        mask[k] = True
-        i += 1
-    return mask, ranges[:n], world
+    if sigma > 0:
+        noise = np.empty(n + (n & 1), dtype=np.float32)  # with gaussian_f32's spare slot
+        gaussian_f32(noise_uniforms, n, sigma, noise)
+        lo = np.float32(min_range_m)
+        for i in range(n):
+            r = max(ranges[i] + noise[i], lo)
+            ranges[i] = r
+            w0[i] = o0 + r * w0[i]
+            w1[i] = o1 + r * w1[i]
+            w2[i] = o2 + r * w2[i]
+    else:
+        for i in range(n):
+            r = ranges[i]
+            w0[i] = o0 + r * w0[i]
+            w1[i] = o1 + r * w1[i]
+            w2[i] = o2 + r * w2[i]
+    return mask, ranges, world
