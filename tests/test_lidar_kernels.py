@@ -226,9 +226,9 @@ print("ok")
 @pytest.mark.parametrize("columns", [1, 3, 37])
 def test_both_paths_agree_when_the_rays_do_not_fill_whole_blocks(flat_ground, columns) -> None:
     """5 uneven channels x 1, 3 or 37 columns (5, 15, 185 rays: none a multiple of the kernel's
-    16-ray block, the first two below one block), pitched down so that some rays hit: equal
-    masks, ranges and points within float32 rounding (as above), with noise and dropouts."""
-    assert kernels.BLOCK == 16
+    8-ray block, the first below one block), pitched down so that some rays hit: equal masks,
+    ranges and points within float32 rounding (as above), with noise and dropouts."""
+    assert kernels.BLOCK == 8
     pattern = LidarPattern(channels=5, vertical_angles_deg=(-40.0, -7.5, 0.0, 3.0, 22.0),
                            columns=columns, horizontal_fov_deg=120.0, min_range_m=0.45)
     backend = EmbreeRayBackend([flat_ground])
@@ -245,7 +245,8 @@ def test_both_paths_agree_when_the_rays_do_not_fill_whole_blocks(flat_ground, co
 
 def test_kernel_rejects_a_wrong_return_count(flat_ground) -> None:
     """The outputs are sized by n: a count that does not match the mask raises ValueError
-    (no write past the arrays)."""
+    (no write past the arrays), as do non-contiguous or mismatched inputs; the sensor makes
+    strided inputs contiguous (ranges exactly float32(distance + min_range) without noise)."""
     sensor = LidarSensor(VLP16, EmbreeRayBackend([flat_ground]), rng=np.random.default_rng(0))
     pos = np.array([0.0, 0.0, 1.0])
     starts, dirs = sensor.rays(pos, IDENTITY)
@@ -255,3 +256,15 @@ def test_kernel_rejects_a_wrong_return_count(flat_ground) -> None:
         with pytest.raises(ValueError, match="number of returns"):
             kernels.returns_points(hit, dist, dirs, pos, VLP16.min_range_m, none, 0.0,
                                    np.empty(0), n, 0.0)
+    n = int(hit[::2].sum())  # strided inputs would be read wrongly by the blocks: refused
+    with pytest.raises(ValueError, match="C-contiguous"):
+        kernels.returns_points(hit[::2], dist[::2], dirs[::2], pos, VLP16.min_range_m, none,
+                               0.0, np.empty(0), n, 0.0)
+    with pytest.raises(ValueError, match="do not match"):
+        kernels.returns_points(hit, dist[:-1], dirs, pos, VLP16.min_range_m, none, 0.0,
+                               np.empty(0), int(hit.sum()), 0.0)
+    # through the sensor, any layout is made contiguous first: the same returns
+    mask, ranges, _ = sensor.returns_points(np.repeat(hit, 2)[::2], np.repeat(dist, 2)[::2],
+                                            pos)
+    assert np.array_equal(mask, hit) and np.array_equal(ranges, (dist[hit] + 0.3).astype(
+        np.float32))

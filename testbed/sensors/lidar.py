@@ -236,7 +236,7 @@ class LidarSensor:
         if not self.use_numba:
             mask, ranges = self.returns(hit, distance_m)
             return mask, ranges, self.points(mask, ranges, origin)
-        hit = np.asarray(hit, dtype=np.bool_)
+        hit = np.ascontiguousarray(hit, dtype=np.bool_)  # no copies of a backend's answer
         n = int(np.count_nonzero(hit))
         drops = _NO_DRAWS
         if self.dropout_prob > 0:
@@ -246,7 +246,7 @@ class LidarSensor:
         if self.range_noise_std_m > 0:
             noise = self.rng.random((n + 1) // 2)
         mask, ranges, world = _kernels.returns_points(
-            hit, np.asarray(distance_m, dtype=np.float64), self._dw, origin,
+            hit, np.ascontiguousarray(distance_m, dtype=np.float64), self._dw, origin,
             self.pattern.min_range_m, drops, self.dropout_prob, noise, n, self.range_noise_std_m)
         return mask, ranges, world.T
 

@@ -200,8 +200,9 @@ def _ray_products(basis, table, out_s, out_d):
             out_s[base + w] = ca * table[1, 0, w] + sa * table[1, 1, w] + table[1, 2, w]
 
 
-#: rays per block of :func:`_compress_block` (one AVX-512 vector of float32)
-BLOCK = 16
+#: rays per block of :func:`_compress_block`: one 256-bit vector of float32 (measured a few
+#: per cent faster here than 16 in a 512-bit one)
+BLOCK = 8
 
 
 @intrinsic
@@ -211,7 +212,7 @@ def _compress_block(typingctx, keep_addr, dist_addr, dirs_addr, r_addr, w0_addr,
     from their output addresses, float32(distance + min_range_m) (distance float64) and the
     three coordinates of their direction (dirs float32, interleaved (BLOCK, 3)); returns how
     many were kept (int64). Addresses are raw byte addresses (intp). One
-    ``llvm.masked.compressstore`` per output: vcompressps on AVX-512, a scalar loop elsewhere.
+    ``llvm.masked.compressstore`` per output: vcompressps with AVX-512VL, scalar code elsewhere.
     """
     intp = types.intp
     sig = types.int64(intp, intp, intp, intp, intp, intp, intp, types.float64)
@@ -274,6 +275,11 @@ def returns_points(hit, distance, dirs, origin, min_range_m, drop_uniforms, drop
     the returns.
     """
     count = len(hit)
+    if not (hit.flags.c_contiguous and distance.flags.c_contiguous
+            and dirs.flags.c_contiguous):  # the blocks read raw addresses
+        raise ValueError("hit, distance and dirs must be C-contiguous")
+    if len(distance) != count or dirs.shape[0] != count or dirs.shape[1] != 3:
+        raise ValueError("hit (N,), distance (N,) and dirs (N, 3) do not match")
     mask = np.empty(count, dtype=np.bool_)
     if dropout_prob > 0:
         p = np.float32(dropout_prob)
