@@ -4,7 +4,9 @@ For each backend the same rays (a full scan of the pattern from the scenario's s
 lidar ``--height`` above the road) are cast alternately through :meth:`LidarSensor.scan` (pose ->
 rays, cast, dropouts, noise, points) and through the bare ``backend.cast`` call; the medians of the
 per-call wall times give ``rays_per_s`` and ``raw_rays_per_s``, and ``overhead`` is the sensor's
-extra time relative to the bare call. ``parts_ms`` are the medians of the sensor's steps timed
+extra time relative to the bare call (ratio of the medians); ``overhead_quartiles`` are the 25th
+and 75th percentiles of the per-pair ratios (scan / the bare call right after it, minus 1), the
+spread a shared machine puts on it. ``parts_ms`` are the medians of the sensor's steps timed
 one by one in a second series of scans: ``rays`` (pose -> world rays), ``cast`` (the backend)
 and ``returns_points`` (hits -> dropouts, ranges, noise, world points). The PyBullet world is the
 scenario's static meshes in a private DIRECT client (no car), so both backends see the same scene.
@@ -33,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--scenario", default=str(WORLDS_DIR / "speed_bump.toml"))
     parser.add_argument("--pattern", default="vlp16", help="preset name or pattern TOML")
-    parser.add_argument("--scans", type=int, default=40, help="Embree scans (each way)")
+    parser.add_argument("--scans", type=int, default=100, help="Embree scans (each way)")
     parser.add_argument("--pybullet-scans", type=int, default=12, help="PyBullet scans (each way)")
     parser.add_argument("--threads", type=int, default=1, help="rayTestBatch numThreads")
     parser.add_argument("--height", type=float, default=1.0, help="lidar height above road (m)")
@@ -77,8 +79,11 @@ def _measure(sensor: Any, backend: Any, pos: np.ndarray, quat: np.ndarray, n: in
             parts[name].append(dt)
     rays = len(starts)
     scan_s, raw_s = float(np.median(t_scan)), float(np.median(t_raw))
+    pair = np.asarray(t_scan) / np.asarray(t_raw) - 1.0
     return {"rays_per_s": rays / scan_s, "raw_rays_per_s": rays / raw_s,
-            "overhead": scan_s / raw_s - 1.0, "scan_ms": scan_s * 1e3, "raw_ms": raw_s * 1e3,
+            "overhead": scan_s / raw_s - 1.0,
+            "overhead_quartiles": [float(q) for q in np.percentile(pair, [25, 75])],
+            "scan_ms": scan_s * 1e3, "raw_ms": raw_s * 1e3,
             "parts_ms": {k: float(np.median(v)) * 1e3 for k, v in parts.items()},
             "points_per_scan": points, "scans": n,
             "kernels": "numba" if sensor.use_numba else "numpy", "warmup_s": warmup_s}

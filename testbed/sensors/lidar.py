@@ -6,7 +6,7 @@ speeds of this testbed (<= 1.5 m/s, 10 Hz) the motion during a real revolution i
 Around the backend's ``cast`` the sensor computes the rays of the pose (:meth:`LidarSensor.rays`)
 and, after it, hits -> ranges with dropouts and noise -> world points
 (:meth:`LidarSensor.returns_points`). Both run as compiled kernels
-(:mod:`testbed.sensors.lidar_kernels`, one pass each) when numba is importable, else as a few
+(:mod:`testbed.sensors.lidar_kernels`, one call each) when numba is importable, else as a few
 vectorised float32 numpy passes; the two paths give the same clouds from the same draws, within
 float32 rounding. ``testbed bench lidar`` measures each part and the whole against the bare
 ``cast``.

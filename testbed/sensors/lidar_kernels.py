@@ -1,5 +1,6 @@
-"""Compiled (numba) kernels of the lidar sensor: world rays of a pose, and everything that follows
-the backend's cast in one pass (dropouts, ranges, Box-Muller noise, clamp, world points).
+"""Compiled (numba) kernels of the lidar sensor: world rays of a pose (one call), and everything
+that follows the backend's cast (one call: dropouts, ranges, Box-Muller noise, clamp, world
+points, as three tight loops that LLVM vectorises; one fused scalar loop measured slower).
 
 Imported by :mod:`testbed.sensors.lidar` only when numba is importable; the sensor then uses
 these instead of its numpy code and produces the same clouds from the same draws (within float32
