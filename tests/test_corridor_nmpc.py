@@ -238,6 +238,15 @@ def test_small_holes_take_the_worst_neighbour() -> None:
     snap = MapSnapshot.synthetic(lam, hgt, resolution_m=0.1)
     known = np.ones((5, 5), bool)
     known[2, 2] = False
-    out = fill_small_holes(dataclasses.replace(snap, known=known))
+    rule = {"h_safe_m": 0.05, "wheel_radius_m": 0.25, "lambda_max_per_m2": 1e5}
+    out = fill_small_holes(dataclasses.replace(snap, known=known), **rule)
     assert out.known.all()
     assert out.lambda_[2, 2] == 7.0 and out.height_diff_m[2, 2] == pytest.approx(0.04)
+    # a hole at the foot of a 6 cm drop (neighbours at 0.06 and 0 m): a certain 6 cm hazard
+    elev = np.zeros((5, 5))
+    elev[:, :2] = 0.06
+    out = fill_small_holes(
+        dataclasses.replace(snap, known=known, elevation_m=elev, lambda_=np.zeros((5, 5))),
+        **rule)
+    assert out.height_diff_m[2, 2] == pytest.approx(0.06)
+    assert out.lambda_[2, 2] == pytest.approx(1e5 * 0.06 / 0.25)

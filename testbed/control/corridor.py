@@ -690,10 +690,12 @@ class CorridorNMPC:
         c = self.config
         st, thr, forbidden = check_step_inputs(state, threshold_j, snapshot, forbidden)
         snapshot, n_bad = sanitize(snapshot)
-        snapshot = fill_occlusion_gaps(
-            fill_small_holes(snapshot), max_gap_m=self.occlusion_gap_m,
-            h_safe_m=self._h_safe_m, wheel_radius_m=self.wheel.wheel_radius_m,
-            lambda_max_per_m2=self._lambda_max_per_m2,
+        # gaps first: a hole on a step must get the step, not its neighbours' flat values
+        hazard_rule = {"h_safe_m": self._h_safe_m, "wheel_radius_m": self.wheel.wheel_radius_m,
+                       "lambda_max_per_m2": self._lambda_max_per_m2}
+        snapshot = fill_small_holes(
+            fill_occlusion_gaps(snapshot, max_gap_m=self.occlusion_gap_m, **hazard_rule),
+            **hazard_rule,
         )
         notes = f"{n_bad} non-finite map cells treated as unknown; " if n_bad else ""
         n, dt = c.horizon_steps, c.dt_s

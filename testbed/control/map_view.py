@@ -3,7 +3,7 @@
 Both functions are conservative completions of a :class:`~testbed.mapping.MapSnapshot` for the
 NMPC and its exact check; the mapper's own arrays are never changed. Pure numpy.
 
-- :func:`fill_small_holes`: isolated unobserved cells between lidar rings.
+- :func:`fill_small_holes`: isolated unobserved cells between lidar rings (after the gaps).
 - :func:`fill_occlusion_gaps`: short unobserved runs between two observed cells on a grid line,
   such as the shadow a speed bump casts on the road right behind it. A roof lidar at 1 m never
   sees the 0.3-0.4 m of road behind a 9 cm bump (the lowest ring grazes the bump's top there),
@@ -25,10 +25,19 @@ from testbed.mapping.snapshot import MapSnapshot
 
 
 def fill_small_holes(
-    snapshot: MapSnapshot, min_known_neighbours: int = 5, passes: int = 2
+    snapshot: MapSnapshot,
+    *,
+    h_safe_m: float,
+    wheel_radius_m: float,
+    lambda_max_per_m2: float,
+    min_known_neighbours: int = 5,
+    passes: int = 2,
 ) -> MapSnapshot:
     """Never-observed cells with at least ``min_known_neighbours`` known 8-neighbours become
-    known, with the largest lambda and H of those neighbours (conservative).
+    known, with the largest lambda and H of those neighbours, and - when the neighbours'
+    elevations differ by at least ``h_safe_m`` (the hole is on a step: a border's foot, the
+    drop behind a bump) - H at least that difference, measured hazardous with certainty
+    (``lambda_max * min(H / R, 1)``), as :func:`fill_occlusion_gaps` does.
 
     A 16-channel lidar leaves isolated unobserved cells between its rings and where a cell got
     fewer than ``min_points_per_cell`` returns; an obstacle there would be hit by the
@@ -39,15 +48,20 @@ def fill_small_holes(
         return snapshot
     lam = np.asarray(snapshot.lambda_, float).copy()
     hgt = np.asarray(snapshot.height_diff_m, float).copy()
+    elev = np.asarray(snapshot.elevation_m, float)
     known = known.copy()
     ny, nx = known.shape
     for _ in range(passes):
         kp = np.pad(known, 1)
         lp = np.pad(np.where(known, lam, 0.0), 1)
         hp = np.pad(np.where(known, hgt, 0.0), 1)
+        zhi = np.pad(np.where(known, elev, -np.inf), 1, constant_values=-np.inf)
+        zlo = np.pad(np.where(known, elev, np.inf), 1, constant_values=np.inf)
         count = np.zeros(known.shape, int)
         lmax = np.zeros(known.shape)
         hmax = np.zeros(known.shape)
+        top = np.full(known.shape, -np.inf)
+        bottom = np.full(known.shape, np.inf)
         for dy in (-1, 0, 1):
             for dx in (-1, 0, 1):
                 if dy == 0 and dx == 0:
@@ -56,9 +70,15 @@ def fill_small_holes(
                 count += kp[sl]
                 lmax = np.maximum(lmax, lp[sl])
                 hmax = np.maximum(hmax, hp[sl])
+                top = np.maximum(top, zhi[sl])
+                bottom = np.minimum(bottom, zlo[sl])
         fill = ~known & (count >= min_known_neighbours)
         if not fill.any():
             break
+        step = np.where(fill, top - bottom, 0.0)
+        certain = lambda_max_per_m2 * np.minimum(step / wheel_radius_m, 1.0)
+        lmax = np.where(step >= h_safe_m, np.maximum(lmax, certain), lmax)
+        hmax = np.maximum(hmax, step)
         lam[fill], hgt[fill] = lmax[fill], hmax[fill]
         known |= fill
     return dataclasses.replace(snapshot, lambda_=lam, height_diff_m=hgt, known=known)
