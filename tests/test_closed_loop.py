@@ -10,7 +10,10 @@ Each scenario runs once per module, to its end (goal, stopped for good, or the s
   it met (5 % for speed tracking), and the tyre energy it measures is within the threshold;
 - 40 J: reaches the goal over the bump, meets it faster than at 3 J and arrives sooner;
 - lane closed, 0 J: stops for good in front of the bump, never touches it, and the footprint
-  never enters the closed lane.
+  never enters the closed lane;
+- the 12 cm curb step at 3 J: the planner allows the step at <= 0.41 m/s, where a 50 kg
+  rear-wheel-drive car cannot climb it (friction: about 1.6 x a front wheel's load is needed
+  to push it up a 12 cm step); the run ends "stopped" as stalled, every impact within 3 J.
 In none of them does any part of the car touch a curb, cone, pole or wall.
 """
 
@@ -58,6 +61,11 @@ def run_3j(tmp_path_factory):
 @pytest.fixture(scope="module")
 def run_40j(tmp_path_factory):
     return _run(tmp_path_factory, "speed_bump", 40.0)
+
+
+@pytest.fixture(scope="module")
+def run_curb_3j(tmp_path_factory):
+    return _run(tmp_path_factory, "curb", 3.0)
 
 
 @pytest.fixture(scope="module")
@@ -154,7 +162,19 @@ def test_closed_lane_at_zero_joule_keeps_out_of_the_lane_and_off_the_bump(run_cl
                 assert not scenario.world.forbidden_mask(np.array([x]), np.array([y]))[0], s
     final_x = states[-1]["x_m"] + robot.wheelbase_m + robot.wheel_radius_m
     assert final_x < 10.13  # the front of the front wheels is short of the bump's border
+    assert result.stop_reason is not None and result.stop_reason.startswith("at rest")
     _assert_no_forbidden_contacts(result, log)
+
+
+def test_curb_at_three_joules_stalls_within_the_threshold(run_curb_3j) -> None:
+    result, log = run_curb_3j
+    assert result.outcome == "stopped", result
+    assert result.stop_reason is not None and result.stop_reason.startswith("stalled"), result
+    risks = [m.data["predicted_risk_j"] for m in log.topic("/control")]
+    assert risks and max(risks) <= 3.0 + RISK_TOLERANCE_J
+    hits = [i for i in result.impacts if i["obstacle"] == "curb_step"]
+    assert hits and max(h["measured_j"] for h in hits) <= 3.0, hits
+    assert result.collision is None
 
 
 def test_same_seed_gives_identical_state_and_control_logs(tmp_path) -> None:

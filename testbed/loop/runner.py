@@ -74,6 +74,7 @@ class RunResult:
     error: str | None = None
     fallbacks: dict[str, int] = field(default_factory=dict)
     breakdown_s: dict[str, float] = field(default_factory=dict)
+    stop_reason: str | None = None  # why "stopped": the planner stopped, or the car stalled
 
     def to_json(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -367,6 +368,7 @@ class ClosedLoop:
                 error=state.error,
                 fallbacks=state.fallbacks,
                 breakdown_s=dict(timers.totals),
+                stop_reason=state.stop_reason if state.outcome == "stopped" else None,
             )
             try:
                 logger.add_metadata("result", result.to_json())
@@ -384,9 +386,23 @@ class ClosedLoop:
             if state.rest_since is None:
                 state.rest_since = t
             elif t - state.rest_since >= self.options.stop_patience_s:
+                state.stop_reason = "at rest with a zero speed command (the planner stopped)"
                 return "stopped"
         else:
             state.rest_since = None
+        # Commanded forward but not moving: the car is stalled against something it may cross
+        # by the risk threshold but cannot climb (a 12 cm step from the speed 3 J allows).
+        # Progress, not the speed estimate, decides: a wheel spinning against a step jitters.
+        if speed_cmd >= 0.05 and t > 1.0:
+            anchor = state.stall_anchor
+            if anchor is None or math.hypot(vs.x_m - anchor[0], vs.y_m - anchor[1]) > 0.05:
+                state.stall_anchor = (vs.x_m, vs.y_m, t)
+            elif t - anchor[2] >= 2.0 * self.options.stop_patience_s:
+                state.stop_reason = (f"stalled: commanded {speed_cmd:.2f} m/s but moved less "
+                                     f"than 5 cm in {t - anchor[2]:.1f} s")
+                return "stopped"
+        else:
+            state.stall_anchor = None
         return None
 
 
@@ -402,6 +418,8 @@ class _RunState:
     collision: str | None = None
     error: str | None = None
     rest_since: float | None = None
+    stall_anchor: tuple[float, float, float] | None = None  # (x, y, t) where progress last was
+    stop_reason: str | None = None
     last_status: str = ""
 
     def record_control(self, result: Any) -> None:

@@ -42,7 +42,7 @@ def default_log_path(scenario: Path, risk_j: float | None) -> Path:
 
 def _summary_lines(result) -> list[str]:
     lines = [
-        f"outcome: {result.outcome}"
+        f"outcome: {result.outcome}" + (f" ({result.stop_reason})" if result.stop_reason else "")
         + (f" ({result.collision})" if result.collision else "")
         + (f" ({result.error})" if result.error else ""),
         f"scenario: {result.scenario}  threshold {result.risk_threshold_j:g} J  seed {result.seed}",
