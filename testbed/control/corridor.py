@@ -77,11 +77,20 @@ _LOOKAHEAD_M = 9.5  # stations sampled ahead of the rear axle (the map reaches 1
 # Adaptive barrier and a 1e-4 optimality tolerance: half the iterations of the defaults on
 # replayed closed-loop problems (p50 12 -> 6). Feasibility keeps IPOPT's own tolerance, the
 # solver threshold a 5 % margin, and every plan is verified exactly before it is executed.
+_IPOPT_MONOTONE = {"ipopt.mu_strategy": "monotone", "ipopt.tol": 1e-6,
+                   "ipopt.acceptable_tol": 1e-4}
 _IPOPT_OPTIONS = {
     "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
     "ipopt.mu_strategy": "adaptive", "ipopt.tol": 1e-4, "ipopt.acceptable_tol": 1e-3,
     "ipopt.acceptable_iter": 5, "ipopt.mu_init": 1e-2,
 }
+
+
+def _p_hit(mass: Any) -> Any:
+    """1 - exp(-mass) for a swept ``da * lambda`` mass; a (spurious) negative mass counts as
+    none. The cumulative profiles reach 1e4 on a border, so a trial step of the solver that
+    moves a row backwards would otherwise overflow exp to inf and stall IPOPT."""
+    return 1.0 - ca.exp(-ca.fmax(mass, 0.0))
 
 
 def _bspline_kernel(t: Any) -> Any:
@@ -164,6 +173,7 @@ class CorridorNMPC:
         self._r_min_m = self.wheelbase / math.tan(self.steer_max)
         self._lat = np.arange(-_HALF_WIDTH_M, _HALF_WIDTH_M + 1e-9, _LATERAL_M)
         self._solver: Any = None
+        self._solver_robust: Any = None
         self._last_plan: tuple[np.ndarray, np.ndarray] | None = None  # (poses, controls)
         self._last_w: np.ndarray | None = None
         self.last_problem: tuple[np.ndarray, np.ndarray] | None = None  # (guess, parameters)
@@ -270,7 +280,7 @@ class CorridorNMPC:
                 # speeds up on a bump's flat top between its axles' crossings and its tyres
                 # bounce onto the top (an addition to the paper's constraint).
                 h_span = field(c_hs, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
-                straddle = (1.0 - ca.exp(-(lam_f - lam_rr))) * energy(U[0, k], h_span)
+                straddle = _p_hit(lam_f - lam_rr) * energy(U[0, k], h_span)
                 g.append(risk_on * straddle - thr)
                 lbg.append(-ca.inf)
                 ubg.append(0.0)
@@ -289,8 +299,8 @@ class CorridorNMPC:
                 h_f = field(c_h, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
                 # survival includes the cells under the car now (counted once, as the exact
                 # model does: otherwise a hazard under the car counts again as the row goes on)
-                survive = ca.exp(-(now_lam + lam_prev - lam_front0))
-                hit = (1.0 - ca.exp(-(lam_f - lam_prev))) * energy(U[0, k - 1], h_f)
+                survive = 1.0 - _p_hit(now_lam + lam_prev - lam_front0)
+                hit = _p_hit(lam_f - lam_prev) * energy(U[0, k - 1], h_f)
                 risk += survive * hit
                 # The spline spreads a hazard over ~0.8 m of stations and starts it early, so in
                 # the sum above its first collision can fall on a slow stage before the real
@@ -306,7 +316,7 @@ class CorridorNMPC:
                 # nothing to E[r] - but they do hit it. Their own collision term is bounded
                 # by the threshold too (an addition to the paper's constraint).
                 h_rr = field(c_h, s_rear, lead - 0.5, lead + s_reach + 0.1)
-                hit_rear = (1.0 - ca.exp(-(lam_rr - lam_rr_prev))) * energy(U[0, k - 1], h_rr)
+                hit_rear = _p_hit(lam_rr - lam_rr_prev) * energy(U[0, k - 1], h_rr)
                 g.append(risk_on * hit_rear - thr)
                 lbg.append(-ca.inf)
                 ubg.append(0.0)
@@ -336,6 +346,10 @@ class CorridorNMPC:
         nlp, lbg, ubg, n = self._nlp()
         opts = {**_IPOPT_OPTIONS, "ipopt.max_iter": self.config.max_iter * 2}
         self._solver = ca.nlpsol("corridor_nmpc", "ipopt", nlp, opts)
+        # the monotone barrier at a tight tolerance: slower, but it converges on the few
+        # problems where the adaptive one fails (tried last, only when the others failed)
+        self._solver_robust = ca.nlpsol("corridor_nmpc_monotone", "ipopt", nlp, {
+            **opts, **_IPOPT_MONOTONE})
         self._lbg, self._ubg = np.array(lbg, float), np.array(ubg, float)
         w = nlp["x"]
         lbx = np.full(w.shape[0], -np.inf)
@@ -764,15 +778,17 @@ class CorridorNMPC:
             ])
             guesses = []
             if self._last_w is not None and policy == self.committed:
-                guesses.append(("warm", self._shifted_warm(st)))
-            guesses.append(("pursuit", self._guess(st, cor, origin, tangent, thr)))
+                guesses.append(("warm", self._shifted_warm(st), self._solver))
+            pursuit = self._guess(st, cor, origin, tangent, thr)
+            guesses.append(("pursuit", pursuit, self._solver))
+            guesses.append(("pursuit/monotone", pursuit, self._solver_robust))
             self.last_problem = (guesses[0][1], pvec)
-            for gname, w0 in guesses:
+            for gname, w0, solver in guesses:
                 t0 = time.perf_counter()
                 try:
-                    sol = self._solver(x0=w0, p=pvec, lbx=self._lbx, ubx=self._ubx,
-                                       lbg=self._lbg, ubg=self._ubg)
-                    stats = self._solver.stats()
+                    sol = solver(x0=w0, p=pvec, lbx=self._lbx, ubx=self._ubx,
+                                 lbg=self._lbg, ubg=self._ubg)
+                    stats = solver.stats()
                     status = stats.get("return_status", "?")
                     success = bool(stats.get("success", False)) or status in (
                         "Solve_Succeeded", "Solved_To_Acceptable_Level")
