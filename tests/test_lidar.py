@@ -40,13 +40,6 @@ def _quat_yaw_pitch(yaw: float, pitch: float) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def flat_ground() -> trimesh.Trimesh:
-    box = trimesh.creation.box(extents=[400.0, 400.0, 1.0])
-    box.apply_translation([0, 0, -0.5])  # top face z = 0
-    return box
-
-
-@pytest.fixture(scope="module")
 def paper_scene():
     sc = load_scenario(WORLDS_DIR / "speed_bump.toml")
     return sc, build_static_objects(sc.world)

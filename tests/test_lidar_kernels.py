@@ -12,7 +12,6 @@ import sys
 
 import numpy as np
 import pytest
-import trimesh
 
 from testbed.sensors import VLP16, EmbreeRayBackend, LidarPattern, LidarSensor
 from testbed.sensors import lidar as lidar_module
@@ -22,13 +21,6 @@ from testbed.world import WORLDS_DIR, build_static_objects, load_scenario
 kernels = pytest.importorskip("testbed.sensors.lidar_kernels")
 
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
-
-
-@pytest.fixture(scope="module")
-def flat_ground() -> trimesh.Trimesh:
-    box = trimesh.creation.box(extents=[400.0, 400.0, 1.0])
-    box.apply_translation([0, 0, -0.5])  # top face z = 0
-    return box
 
 
 @pytest.fixture(scope="module")
