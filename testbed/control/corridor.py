@@ -543,6 +543,47 @@ class CorridorNMPC:
         cache[key] = cor
         return cor
 
+    def _planner_view(
+        self, snapshot: MapSnapshot, origin: np.ndarray, tangent: np.ndarray
+    ) -> MapSnapshot:
+        """The map as the planner sees it (:mod:`testbed.control.map_view`), filled only where
+        the corridor can sample it: the bounding box of the station x lateral grid, widened by
+        the farthest a fill can reach (an occlusion gap and its two ends, two hole passes), so
+        every cell the step reads is filled exactly as on the whole map."""
+        res = snapshot.resolution_m
+        reach = math.ceil(self.occlusion_gap_m / res) + 4  # cells
+        nrm = np.array([-tangent[1], tangent[0]])
+        ss, dd = np.meshgrid(self._stations[[0, -1]], self._lat[[0, -1]], indexing="ij")
+        x = origin[0] + ss * tangent[0] + dd * nrm[0]
+        y = origin[1] + ss * tangent[1] + dd * nrm[1]
+        iy, ix = snapshot.world_to_cell(x.ravel(), y.ravel())
+        ny, nx = snapshot.shape
+        y0, y1 = max(int(iy.min()) - reach, 0), min(int(iy.max()) + reach + 1, ny)
+        x0, x1 = max(int(ix.min()) - reach, 0), min(int(ix.max()) + reach + 1, nx)
+        if y0 >= y1 or x0 >= x1:
+            return snapshot
+        window = (slice(y0, y1), slice(x0, x1))
+        part = dataclasses.replace(
+            snapshot,
+            origin_xy=(snapshot.origin_xy[0] + x0 * res, snapshot.origin_xy[1] + y0 * res),
+            **{name: np.asarray(getattr(snapshot, name))[window] for name in
+               ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count",
+                "known")},
+        )
+        # gaps first: a hole on a step must get the step, not its neighbours' flat values
+        rule = {"h_safe_m": self._h_safe_m, "wheel_radius_m": self.wheel.wheel_radius_m,
+                "lambda_max_per_m2": self._lambda_max_per_m2}
+        filled = fill_small_holes(
+            fill_occlusion_gaps(part, max_gap_m=self.occlusion_gap_m, **rule), **rule)
+        if filled is part:
+            return snapshot
+        out = {}
+        for name in ("lambda_", "height_diff_m", "known"):
+            full = np.array(getattr(snapshot, name))
+            full[window] = getattr(filled, name)
+            out[name] = full
+        return dataclasses.replace(snapshot, **out)
+
     def _footprint_free(self, free: np.ndarray) -> np.ndarray:
         """Where a footprint (half-width plus margin across, a wheel radius along) centred on
         the station x lateral cell covers only ``free`` cells: a box sum of the blocked ones."""
@@ -707,13 +748,8 @@ class CorridorNMPC:
         c = self.config
         st, thr, forbidden = check_step_inputs(state, threshold_j, snapshot, forbidden)
         snapshot, n_bad = sanitize(snapshot)
-        # gaps first: a hole on a step must get the step, not its neighbours' flat values
-        hazard_rule = {"h_safe_m": self._h_safe_m, "wheel_radius_m": self.wheel.wheel_radius_m,
-                       "lambda_max_per_m2": self._lambda_max_per_m2}
-        snapshot = fill_small_holes(
-            fill_occlusion_gaps(snapshot, max_gap_m=self.occlusion_gap_m, **hazard_rule),
-            **hazard_rule,
-        )
+        ref = np.asarray(reference_xy, float)
+        snapshot = self._planner_view(snapshot, *_frame(ref, st))
         notes = f"{n_bad} non-finite map cells treated as unknown; " if n_bad else ""
         n, dt = c.horizon_steps, c.dt_s
         # the cells under the car now: exempt from the unknown check, and counted at the
@@ -721,7 +757,6 @@ class CorridorNMPC:
         exempt, standing = start_risk(snapshot, st, self.wheel, self.footprint)
         now_lam = float(np.sum(standing.lambdas) * snapshot.cell_area_m2)
         now_h = float(standing.max_height_m)
-        ref = np.asarray(reference_xy, float)
 
         def is_known(x: np.ndarray, y: np.ndarray) -> np.ndarray:
             iy, ix = snapshot.world_to_cell(x, y)
