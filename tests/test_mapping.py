@@ -372,3 +372,13 @@ def test_min_known_neighbours_defers_measurements() -> None:
     assert m.hazard_count[4, 4] == 1 and m.safe_count[4, 4] == 0
     assert m.safe_count[5, 4] == 1 and m.hazard_count[5, 4] == 0
     assert m.safe_count[4, 5] == 0  # not observed in the second scan
+
+
+def test_known_at_looks_up_world_points_and_is_false_off_the_window() -> None:
+    known = np.zeros((4, 5), bool)
+    known[1, 2] = True  # the cell [x 1.2-1.3) x [y 0.1-0.2) with the origin at (1.0, 0.0)
+    snap = MapSnapshot.synthetic(np.zeros((4, 5)), 0.0, resolution_m=0.1, origin_xy=(1.0, 0.0),
+                                 known=known)
+    x = np.array([1.25, 1.25, 1.35, 0.95, 1.25])
+    y = np.array([0.15, 0.05, 0.15, 0.15, 0.45])
+    assert snap.known_at(x, y).tolist() == [True, False, False, False, False]

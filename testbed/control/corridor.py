@@ -749,7 +749,8 @@ class CorridorNMPC:
         st, thr, forbidden = check_step_inputs(state, threshold_j, snapshot, forbidden)
         snapshot, n_bad = sanitize(snapshot)
         ref = np.asarray(reference_xy, float)
-        snapshot = self._planner_view(snapshot, *_frame(ref, st))
+        origin, tangent = _frame(ref, st)
+        snapshot = self._planner_view(snapshot, origin, tangent)
         notes = f"{n_bad} non-finite map cells treated as unknown; " if n_bad else ""
         n, dt = c.horizon_steps, c.dt_s
         # the cells under the car now: exempt from the unknown check, and counted at the
@@ -757,16 +758,7 @@ class CorridorNMPC:
         exempt, standing = start_risk(snapshot, st, self.wheel, self.footprint)
         now_lam = float(np.sum(standing.lambdas) * snapshot.cell_area_m2)
         now_h = float(standing.max_height_m)
-
-        def is_known(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-            iy, ix = snapshot.world_to_cell(x, y)
-            inside = snapshot.inside(iy, ix)
-            out = np.zeros(np.shape(x), bool)
-            out[inside] = snapshot.known[iy[inside], ix[inside]]
-            return out
-
-        xr, _ = reference_states(ref, tuple(st), n, self.v_max * dt, is_known)
-        origin, tangent = _frame(ref, st)
+        xr, _ = reference_states(ref, tuple(st), n, self.v_max * dt, snapshot.known_at)
         d0 = float((st[:2] - origin) @ np.array([-tangent[1], tangent[0]]))
         # heading relative to the frame's tangent
         psi0 = math.atan2(math.sin(st[2]) * tangent[0] - math.cos(st[2]) * tangent[1],

@@ -122,6 +122,15 @@ class MapSnapshot:
         ix = np.asarray(ix)
         return (iy >= 0) & (iy < ny) & (ix >= 0) & (ix < nx)
 
+    def known_at(self, x: Any, y: Any) -> np.ndarray:
+        """Boolean mask (broadcast shape of ``x``, ``y``): which world points lie in a known
+        cell of the window (False outside it)."""
+        iy, ix = self.world_to_cell(x, y)
+        inside = self.inside(iy, ix)
+        out = np.zeros(inside.shape, bool)
+        out[inside] = np.asarray(self.known)[iy[inside], ix[inside]]
+        return out
+
     def cell_center(self, iy: Any, ix: Any) -> tuple[np.ndarray, np.ndarray]:
         """World coordinates ``(x, y)`` [m] of the centres of cells ``[iy, ix]`` (broadcast)."""
         x0, y0 = self.origin_xy
