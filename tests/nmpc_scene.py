@@ -8,8 +8,9 @@ import math
 
 import numpy as np
 
-from testbed.control import NMPCConfig
+from testbed.control import NMPCConfig, simulate
 from testbed.mapping.snapshot import MapSnapshot
+from testbed.risk import Footprint, path_risk
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,3 +50,22 @@ def road_map(hazard: bool = True, lane_only: bool = False) -> MapSnapshot:
 def config(**kw) -> NMPCConfig:
     """Generous time budget: results do not depend on this machine's load."""
     return NMPCConfig(**{"time_budget_ms": 5000.0, **kw})
+
+
+def drive(ctl, snap: MapSnapshot, start, thr: float, steps: int, forbidden=None, ref=REF):
+    """Close the loop on the controller's own kinematic model: ``steps`` control steps from
+    ``start``, each applying the step's first control. Returns ([(state, result)], last state)."""
+    ctl.reset()
+    st = np.asarray(start, float)
+    out = []
+    for _ in range(steps):
+        r = ctl.step(st, snap, ref, thr, forbidden)
+        out.append((st.copy(), r))
+        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
+    return out, st
+
+
+def touches_hazard(snap: MapSnapshot, pose, footprint: Footprint) -> bool:
+    """Whether the footprint standing at ``pose`` covers a cell with lambda > 0."""
+    pr = path_risk(snap, np.asarray(pose).reshape(1, 3), [0.0], CAR, footprint)
+    return bool(np.any(pr.lambdas > 0))

@@ -14,8 +14,9 @@ import math
 
 import numpy as np
 import pytest
-from nmpc_scene import BUMP_X, CAR, H_BORDER, REF
+from nmpc_scene import BUMP_X, CAR, H_BORDER, REF, touches_hazard
 from nmpc_scene import config as _config
+from nmpc_scene import drive as _run
 from nmpc_scene import road_map as _map
 
 from testbed.control import simulate
@@ -36,20 +37,8 @@ def _foot(c: CorridorNMPC) -> Footprint:
     return c.footprint  # rows at the tyres' contact points, as the exact check uses
 
 
-def _run(c, snap, start, thr, steps, forbidden=None):
-    c.reset()
-    st = np.asarray(start, float)
-    out = []
-    for _ in range(steps):
-        r = c.step(st, snap, REF, thr, forbidden)
-        out.append((st.copy(), r))
-        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
-    return out, st
-
-
 def _touches_hazard(c, snap, pose) -> bool:
-    pr = path_risk(snap, np.asarray(pose).reshape(1, 3), [0.0], CAR, _foot(c))
-    return bool(np.any(pr.lambdas > 0))
+    return touches_hazard(snap, pose, _foot(c))
 
 
 def test_free_road_tracks_reference_at_vmax(ctl) -> None:
