@@ -19,6 +19,7 @@ own baseline under ``patch``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from collections import Counter
 from pathlib import Path
@@ -151,6 +152,37 @@ def _scene(args: argparse.Namespace, scene_cls: Any) -> Any:
     return scene_cls(args.point_spacing) if scene_cls is _MappedWorld else scene_cls()
 
 
+@dataclasses.dataclass
+class _Replay:
+    """What one replay produced: every step's result, the problems kept for the baseline as
+    ``(step index, problem)``, the speeds commanded while the footprint stood on a hazardous
+    cell, and the final state."""
+
+    results: list[Any]
+    problems: list[tuple[int, Any]]
+    crossing_mps: list[float]
+    final_state: np.ndarray
+
+
+def _replay(ctl: Any, scene: Any, args: argparse.Namespace, dt_s: float,
+            wheelbase_m: float) -> _Replay:
+    """The closed-loop replay on the controller's own kinematic model (both controllers)."""
+    st = scene.start.copy()
+    out = _Replay([], [], [], st)
+    for k in range(args.steps):
+        snap, forbidden = scene.update(st)
+        r = ctl.step(st, snap, scene.reference, args.threshold, forbidden)
+        out.results.append(r)
+        if k % args.baseline_every == 0 and ctl.last_problem is not None:
+            out.problems.append((k, ctl.last_problem))
+        on = path_risk(snap, st.reshape(1, 3), [0.0], ctl.wheel, ctl.footprint)
+        if np.any(on.lambdas > 0.0):  # the footprint is on a hazardous cell now
+            out.crossing_mps.append(r.speed_mps)
+        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), dt_s, wheelbase_m)[1]
+    out.final_state = st
+    return out
+
+
 def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> dict[str, Any]:
     """The replay driven by :class:`~testbed.control.corridor.CorridorNMPC` (the closed loop's
     controller), with its plain Opti + IPOPT baseline on every n-th step's problem."""
@@ -162,68 +194,49 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
     t0 = time.perf_counter()
     ctl.ensure_built()
     build_s = time.perf_counter() - t0
-    st = scene.start.copy()
-    solve_ms: list[float] = []
-    solver_ms: list[float] = []
-    iterations: list[int] = []
+    rep = _replay(ctl, scene, args, cfg.dt_s, robot.wheelbase_m)
+    solve_ms = [r.solve_ms for r in rep.results]
+    solver_ms = [r.solver_ms for r in rep.results]
     reasons: Counter[str] = Counter()
-    problems = []
-    fallbacks = 0
-    max_exact = 0.0
-    crossing = []
-    for k in range(args.steps):
-        snap, forbidden = scene.update(st)
-        r = ctl.step(st, snap, scene.reference, args.threshold, forbidden)
-        solve_ms.append(r.solve_ms)
-        solver_ms.append(r.solver_ms)
-        iterations.append(r.iterations)
-        fallbacks += r.fallback is not None
+    for r in rep.results:
         if r.fallback is not None:
             why = r.fallback.split(": ", 1)[-1].split(";")[0]
             reasons[why.split(" J")[0] if "exact risk" in why else why] += 1
-        max_exact = max(max_exact, r.exact_risk_j)
-        if k % args.baseline_every == 0 and ctl.last_problem is not None:
-            problems.append(ctl.last_problem)
-        on = path_risk(snap, st.reshape(1, 3), [0.0], ctl.wheel, ctl.footprint)
-        if np.any(on.lambdas > 0.0):  # the footprint is on a hazardous cell now
-            crossing.append(r.speed_mps)
-        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), cfg.dt_s, robot.wheelbase_m)[1]
+    kept = rep.problems[: args.baseline_max]
     base_ms: list[float] = []
     base_ok = 0
-    if problems and args.baseline_max > 0:
+    baseline_build_s = 0.0
+    if kept:
         t0 = time.perf_counter()
         baseline = ctl.baseline_solver()
         baseline_build_s = time.perf_counter() - t0
-        baseline(*problems[0])  # Opti sets itself up on its first solve: not timed
-        for w0, pvec in problems[: args.baseline_max]:
+        baseline(*kept[0][1])  # Opti sets itself up on its first solve: not timed
+        for _, (w0, pvec) in kept:
             wall_ms, ok = baseline(w0, pvec)
             base_ms.append(wall_ms)
             base_ok += ok
-    else:
-        baseline_build_s = 0.0
     fast = _stats(solve_ms)
     base = _stats(base_ms)
-    replayed = [solver_ms[k] for k in range(0, args.steps, args.baseline_every)]
-    replayed = replayed[: len(base_ms)]
+    replayed = _stats([solver_ms[k] for k, _ in kept])
     return {
         "controller": "corridor",
         "solve_ms": fast,
         "solver_only_ms": _stats(solver_ms),
-        "iterations": _stats([float(i) for i in iterations]),
+        "iterations": _stats([float(r.iterations) for r in rep.results]),
         "baseline_solve_ms": base,
         "baseline_problems": len(base_ms),
         "baseline_converged": base_ok,
-        "solver_ms_on_baseline_problems": _stats(replayed),
+        "solver_ms_on_baseline_problems": replayed,
         # same problems, same first guess: the IPOPT calls of those steps against the baseline
-        "speedup_p50": base["p50"] / _stats(replayed)["p50"] if base["n"] else float("nan"),
+        "speedup_p50": base["p50"] / replayed["p50"] if base["n"] else float("nan"),
         "steps": args.steps,
-        "fallbacks": fallbacks,
+        "fallbacks": sum(r.fallback is not None for r in rep.results),
         "fallback_reasons": dict(reasons.most_common(8)),
         "threshold_j": args.threshold,
-        "max_exact_risk_j": max_exact,
-        "max_speed_on_hazard_mps": max(crossing) if crossing else 0.0,
-        "steps_on_hazard": len(crossing),
-        "final_x_m": float(st[0]),
+        "max_exact_risk_j": max(r.exact_risk_j for r in rep.results),
+        "max_speed_on_hazard_mps": max(rep.crossing_mps, default=0.0),
+        "steps_on_hazard": len(rep.crossing_mps),
+        "final_x_m": float(rep.final_state[0]),
         "build_s": build_s,
         "baseline_build_s": baseline_build_s,
         "horizon_steps": cfg.horizon_steps,
@@ -241,37 +254,24 @@ def _patch_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> dict[
     t0 = time.perf_counter()
     ctl.ensure_built(0.1)
     build_s = time.perf_counter() - t0
-    st = scene.start.copy()
-    solve_ms: list[float] = []
-    problems = []
-    fallbacks = 0
-    max_exact = 0.0
-    for k in range(args.steps):
-        snap, forbidden = scene.update(st)
-        r = ctl.step(st, snap, scene.reference, args.threshold, forbidden)
-        solve_ms.append(r.solve_ms)
-        fallbacks += r.fallback is not None
-        max_exact = max(max_exact, r.exact_risk_j)
-        if k % args.baseline_every == 0 and ctl.last_problem is not None:
-            problems.append(ctl.last_problem)
-        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), cfg.dt_s, robot.wheelbase_m)[1]
+    rep = _replay(ctl, scene, args, cfg.dt_s, robot.wheelbase_m)
     base_ms: list[float] = []
     base_ok = 0
     assert ctl.baseline is not None
-    for w0, p_small, coeffs in problems[: args.baseline_max]:
+    for _, (w0, p_small, coeffs) in rep.problems[: args.baseline_max]:
         out = ctl.baseline.solve(w0, p_small, coeffs)
         base_ms.append(out.wall_ms)
         base_ok += out.success
-    fast, base = _stats(solve_ms), _stats(base_ms)
+    fast, base = _stats([r.solve_ms for r in rep.results]), _stats(base_ms)
     return {
         "controller": "patch",
         "solve_ms": fast,
         "baseline_solve_ms": base,
         "baseline_converged": base_ok,
         "speedup_p50": base["p50"] / fast["p50"] if fast["n"] and base["n"] else float("nan"),
-        "fallbacks": fallbacks,
-        "max_exact_risk_j": max_exact,
-        "final_x_m": float(st[0]),
+        "fallbacks": sum(r.fallback is not None for r in rep.results),
+        "max_exact_risk_j": max(r.exact_risk_j for r in rep.results),
+        "final_x_m": float(rep.final_state[0]),
         "build_s": build_s,
         "solver": args.solver,
     }
