@@ -102,7 +102,8 @@ def test_closed_lane_at_zero_joules_stops_before_the_hazard(ctl) -> None:
     forbidden = np.zeros(snap.shape, bool)
     forbidden[47:, :] = True  # y >= 4.7 m: the other lane is closed
     forbidden[:33, :] = True  # y < 3.3 m: off the road
-    hist, st = _run(ctl, snap, (10.0, 4.0, 0.0), 0.0, 50, forbidden)
+    # 6 s: it brakes smoothly onto the corridor's end, where it stands from about 5.5 s on
+    hist, st = _run(ctl, snap, (10.0, 4.0, 0.0), 0.0, 60, forbidden)
     for s, r in hist:
         assert r.exact_risk_j == 0.0
         assert not _touches_hazard(ctl, snap, s)

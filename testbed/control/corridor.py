@@ -258,7 +258,9 @@ class CorridorNMPC:
         lam_rr_prev: Any = None
         for k in range(n + 1):
             xk = X[:, k]
-            s_reach = self.v_max * dt * k
+            # how far the stage can be ahead of the frame's origin (the rear axle starts up to
+            # one lattice step ahead of it, see _frame)
+            s_reach = self.v_max * dt * k + _KNOT_M
             pos = xk[0:2]
             head = ca.vertcat(ca.cos(xk[2]), ca.sin(xk[2]))
             s_r = ca.dot(pos - o, tng)
@@ -444,14 +446,15 @@ class CorridorNMPC:
 
     def _corridor(
         self, ok: np.ndarray, ok_hard: np.ndarray, lam_da: np.ndarray, hgt: np.ndarray,
-        d0: float, psi0: float, policy: str, cache: dict | None = None,
+        s0: float, d0: float, psi0: float, policy: str, cache: dict | None = None,
     ) -> _Corridor:
         """The free band of one route policy, the route inside it and its hazard profiles.
 
         ``policy`` decides at forks: "reference" keeps the run nearest the reference, "left" /
-        "right" the leftmost / rightmost run. ``d0``, ``psi0``: the rear axle's lateral offset
-        and heading in the frame. ``ok`` / ``ok_hard``: where a footprint centred on the
-        station x lateral cell is clear of blocked / of hard-blocked cells
+        "right" the leftmost / rightmost run. ``s0``, ``d0``, ``psi0``: the rear axle's
+        station, lateral offset and heading in the frame. ``ok`` / ``ok_hard``: where a
+        footprint centred on the station x lateral cell is clear of blocked / of hard-blocked
+        cells
         (:meth:`_footprint_free`). ``cache``: a dict shared by the calls of one control step
         (the free runs of each station, and corridors already built for the same band).
         """
@@ -462,7 +465,7 @@ class CorridorNMPC:
         stations, lat = self._stations, self._lat
         k_lat = math.ceil(self.half_width_m / _LATERAL_M)
         S, D = ok.shape
-        i0 = int(np.argmin(np.abs(stations)))
+        i0 = int(np.argmin(np.abs(stations - s0)))
         j0 = int(np.argmin(np.abs(lat - d0)))
         # 1. the route is chosen among what is known to be passable: unobserved cells may
         #    still open up, so they end the corridor (below) but do not steer the route
@@ -498,7 +501,7 @@ class CorridorNMPC:
         key = (s_end, hard_end, lo_o.tobytes(), hi_o.tobytes())
         if key in cache:  # another policy made the same choices: the same corridor
             return dataclasses.replace(cache[key], name=policy)
-        route = self._route(stations, lo_o, hi_o, s_end, d0, psi0)
+        route = self._route(stations, lo_o, hi_o, s_end, s0, d0, psi0)
         # 2. the band the NLP may use: the free run (unobserved cells blocked) around the
         #    route at each station; where there is none, or the route leaves the known-free
         #    band, the corridor ends and the plan must stop before it
@@ -598,8 +601,8 @@ class CorridorNMPC:
         return box == 0
 
     def _route(
-        self, stations: np.ndarray, lo: np.ndarray, hi: np.ndarray, s_end: float, d0: float,
-        psi0: float,
+        self, stations: np.ndarray, lo: np.ndarray, hi: np.ndarray, s_end: float, s0: float,
+        d0: float, psi0: float,
     ) -> np.ndarray:
         """Lateral offset of a kinematically feasible route from the rear axle's pose.
 
@@ -628,7 +631,7 @@ class CorridorNMPC:
         target = np.clip(0.0, lo_t, hi_t)
         steer = 0.9 * self.steer_max
         ds = 0.05
-        s, d, psi = 0.0, d0, psi0
+        s, d, psi = s0, d0, psi0
         s_path, d_path = [s], [d]
         s_stop = float(stations[-1]) + look
         while s < s_stop:
@@ -642,7 +645,8 @@ class CorridorNMPC:
             s_path.append(s)
             d_path.append(d)
         route = np.interp(stations, np.asarray(s_path), np.asarray(d_path))
-        route[stations < 0.0] = d0 + stations[stations < 0.0] * math.tan(psi0)
+        back = stations < s0
+        route[back] = d0 + (stations[back] - s0) * math.tan(psi0)
         return route
 
     def _coefficients(self, cor: _Corridor) -> tuple[np.ndarray, ...]:
@@ -749,7 +753,7 @@ class CorridorNMPC:
         st, thr, forbidden = check_step_inputs(state, threshold_j, snapshot, forbidden)
         snapshot, n_bad = sanitize(snapshot)
         ref = np.asarray(reference_xy, float)
-        origin, tangent = _frame(ref, st)
+        origin, tangent = _frame(ref, st, _KNOT_M, snapshot)
         snapshot = self._planner_view(snapshot, origin, tangent)
         notes = f"{n_bad} non-finite map cells treated as unknown; " if n_bad else ""
         n, dt = c.horizon_steps, c.dt_s
@@ -760,6 +764,7 @@ class CorridorNMPC:
         now_h = float(standing.max_height_m)
         xr, _ = reference_states(ref, tuple(st), n, self.v_max * dt, snapshot.known_at)
         d0 = float((st[:2] - origin) @ np.array([-tangent[1], tangent[0]]))
+        s0 = float((st[:2] - origin) @ tangent)  # in [0, _KNOT_M) inside the segment
         # heading relative to the frame's tangent
         psi0 = math.atan2(math.sin(st[2]) * tangent[0] - math.cos(st[2]) * tangent[1],
                           math.cos(st[2]) * tangent[0] + math.sin(st[2]) * tangent[1])
@@ -774,12 +779,12 @@ class CorridorNMPC:
         ok, ok_hard = self._footprint_free(~blocked), self._footprint_free(~hard)
         cache: dict = {}
         for policy in ("reference", "left", "right"):
-            cor = self._corridor(ok, ok_hard, lam_da, hgt, d0, psi0, policy, cache)
+            cor = self._corridor(ok, ok_hard, lam_da, hgt, s0, d0, psi0, policy, cache)
             key = (round(cor.s_end, 2), tuple(np.round(cor.lo, 2)), tuple(np.round(cor.hi, 2)))
             if key not in seen:
                 seen.add(key)
                 corridors.append(cor)
-        s_needed = self._s_needed(n, dt)
+        s_needed = s0 + self._s_needed(n, dt)
         # a route that a known obstacle closes is the last resort; then the route already
         # being driven (no dithering between sides), the reference, the longest reach
         corridors.sort(key=lambda cr: (cr.hard_end, cr.name != self.committed,
@@ -946,14 +951,31 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
-def _frame(ref: np.ndarray, st: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Origin (rear axle's projection on the reference) and unit tangent of its segment."""
+def _frame(
+    ref: np.ndarray, st: np.ndarray, lattice_m: float, snapshot: MapSnapshot
+) -> tuple[np.ndarray, np.ndarray]:
+    """Origin and unit tangent of the frame: on the reference segment nearest the rear axle,
+    on a lattice of pitch ``lattice_m`` along the segment, the last lattice point behind the
+    axle's projection. Anchored to the path, not to the robot, the knots and stations stay
+    where they were from one step to the next, so the profiles of an unchanged map are
+    unchanged and the shifted last plan stays near the optimum (a frame that moved with the
+    robot re-sampled every border differently each step, and IPOPT needed 20-50 iterations to
+    follow). The lattice's phase puts the origin on a map cell's centre along the tangent: on a
+    path along the grid, stations spaced by the cell size then sample cell centres (on cell
+    edges, rounding could skip a one-cell border and read its neighbour twice)."""
     a, seg = ref[:-1], np.diff(ref, axis=0)
     len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-18)
     t = np.clip(np.einsum("ij,ij->i", st[:2] - a, seg) / len2, 0.0, 1.0)
     proj = a + t[:, None] * seg
     i = int(np.argmin(np.sum((proj - st[:2]) ** 2, axis=1)))
-    return proj[i], seg[i] / math.sqrt(len2[i])
+    length = math.sqrt(len2[i])
+    tangent = seg[i] / length
+    along = float(t[i]) * length
+    res = snapshot.resolution_m
+    centre = np.asarray(snapshot.origin_xy, float) + 0.5 * res  # a cell centre (world lattice)
+    phase = float((centre - a[i]) @ tangent) % res
+    k = math.floor((along - phase) / lattice_m + 1e-9)
+    return a[i] + (k * lattice_m + phase) * tangent, tangent
 
 
 def _step(x: Any, u: Any, dt: float, L: float) -> Any:
