@@ -138,6 +138,7 @@ def test_solver_exception_falls_back_to_the_last_plan(monkeypatch) -> None:
 
     monkeypatch.setattr(c, "_solver", boom)
     monkeypatch.setattr(c, "_solver_robust", boom)
+    monkeypatch.setattr(c, "_solver_warm", boom)
     st = simulate(np.array([10.0, 4.0, 0.0]), np.array([[r0.speed_mps, r0.steer_rad]]), 0.1,
                   0.9)[1]
     r = c.step(st, snap, REF, 3.0, None)

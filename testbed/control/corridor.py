@@ -45,6 +45,7 @@ prefix followed by a stop, or stopping here). The planner sees the map through
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 import time
@@ -79,8 +80,11 @@ _LOOKAHEAD_M = 9.5  # stations sampled ahead of the rear axle (the map reaches 1
 # solver threshold a 5 % margin, and every plan is verified exactly before it is executed.
 _IPOPT_MONOTONE = {"ipopt.mu_strategy": "monotone", "ipopt.tol": 1e-6,
                    "ipopt.acceptable_tol": 1e-4}
+_IPOPT_WARM = {"ipopt.warm_start_init_point": "yes"}
+# calc_lam_p: CasADi would otherwise evaluate the constraints' Jacobian in the ~470 parameters
+# after every solve, for multipliers nobody reads (6 ms of a 10 ms solve on a free road).
 _IPOPT_OPTIONS = {
-    "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+    "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "calc_lam_p": False,
     "ipopt.mu_strategy": "adaptive", "ipopt.tol": 1e-4, "ipopt.acceptable_tol": 1e-3,
     "ipopt.acceptable_iter": 5, "ipopt.mu_init": 1e-2,
 }
@@ -176,6 +180,7 @@ class CorridorNMPC:
         self._solver_robust: Any = None
         self._last_plan: tuple[np.ndarray, np.ndarray] | None = None  # (poses, controls)
         self._last_w: np.ndarray | None = None
+        self._last_duals: tuple[np.ndarray, np.ndarray] | None = None  # (lam_x, lam_g)
         self.last_problem: tuple[np.ndarray, np.ndarray] | None = None  # (guess, parameters)
         self.build_s = 0.0
 
@@ -249,6 +254,9 @@ class CorridorNMPC:
             return 0.5 * m * v * v * (2.0 * R * hc - hc * hc) / (R * R)
 
         g, lbg, ubg = [X[:, 0] - x0], [0.0] * 3, [0.0] * 3
+        # (stage, kind) of every row: how the duals of the last solve are shifted one stage on
+        # to warm-start the next (see _shift_duals)
+        tags: list[tuple[int, str]] = [(0, f"x0.{i}") for i in range(3)]
         J = 0
         Q, QN = np.diag(c.q_diag), np.diag(c.qn_diag)
         risk = (1.0 - ca.exp(-now_lam)) * energy(U[0, 0], now_h)
@@ -286,6 +294,7 @@ class CorridorNMPC:
                 g.append(risk_on * straddle - thr)
                 lbg.append(-ca.inf)
                 ubg.append(0.0)
+                tags.append((k, "straddle"))
             if k > 0:
                 # the rear axle keeps to the band around the chosen route
                 los = field(c_los, s_r, -0.5, s_reach + 0.1)
@@ -298,6 +307,7 @@ class CorridorNMPC:
                 g.append(X[:, k] - _step(X[:, k - 1], U[:, k - 1], dt, L))
                 lbg += [0.0] * 3
                 ubg += [0.0] * 3
+                tags += [(k, f"band.{i}") for i in range(8)] + [(k, f"dyn.{i}") for i in range(3)]
                 h_f = field(c_h, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
                 # survival includes the cells under the car now (counted once, as the exact
                 # model does: otherwise a hazard under the car counts again as the row goes on)
@@ -313,6 +323,7 @@ class CorridorNMPC:
                 g.append(risk_on * hit - thr)
                 lbg.append(-ca.inf)
                 ubg.append(0.0)
+                tags.append((k, "hit"))
                 # The exact model counts a cell once, when the footprint's leading row first
                 # sweeps it, so the rear wheels that cross the same border afterwards add
                 # nothing to E[r] - but they do hit it. Their own collision term is bounded
@@ -322,6 +333,7 @@ class CorridorNMPC:
                 g.append(risk_on * hit_rear - thr)
                 lbg.append(-ca.inf)
                 ubg.append(0.0)
+                tags.append((k, "hit_rear"))
             else:
                 lam_front0 = lam_f
             lam_prev = lam_f
@@ -339,6 +351,9 @@ class CorridorNMPC:
         g.append(risk_on * risk - thr - (1.0 - risk_on))
         lbg.append(-ca.inf)
         ubg.append(0.0)
+        tags.append((n, "risk"))
+        assert len(tags) == len(lbg)
+        self._row_tags = tags
         w = ca.vertcat(ca.vec(X), ca.vec(U))
         nlp = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
         return nlp, lbg, ubg, n
@@ -352,6 +367,13 @@ class CorridorNMPC:
         # problems where the adaptive one fails (tried last, only when the others failed)
         self._solver_robust = ca.nlpsol("corridor_nmpc_monotone", "ipopt", nlp, {
             **opts, **_IPOPT_MONOTONE})
+        # the shifted last plan with its shifted duals: IPOPT starts from both instead of
+        # estimating the multipliers (replayed steps: about a quarter fewer iterations)
+        self._solver_warm = ca.nlpsol("corridor_nmpc_warm", "ipopt", nlp, {
+            **opts, **_IPOPT_WARM})
+        where = {tag: i for i, tag in enumerate(self._row_tags)}
+        self._g_shift = np.array([where.get((k + 1, kind), i)
+                                  for i, (k, kind) in enumerate(self._row_tags)])
         self._lbg, self._ubg = np.array(lbg, float), np.array(ubg, float)
         w = nlp["x"]
         lbx = np.full(w.shape[0], -np.inf)
@@ -411,6 +433,7 @@ class CorridorNMPC:
         """Forget the warm start (a new run)."""
         self._last_plan = None
         self._last_w = None
+        self._last_duals = None
         self.committed = None
 
     # -- the map as corridor profiles -------------------------------------------------------
@@ -460,8 +483,8 @@ class CorridorNMPC:
         """
         cache = {} if cache is None else cache
         if "runs" not in cache:
-            cache["runs"] = [_runs(row) for row in ok]
-            cache["runs_hard"] = [_runs(row) for row in ok_hard]
+            cache["runs"] = _runs(ok)
+            cache["runs_hard"] = _runs(ok_hard)
         stations, lat = self._stations, self._lat
         k_lat = math.ceil(self.half_width_m / _LATERAL_M)
         S, D = ok.shape
@@ -521,26 +544,32 @@ class CorridorNMPC:
                 break
             lo[i], hi[i] = lat[pick[0][0]], lat[pick[0][1]]
         # hazard the leading row can meet: worst lateral placement near the route, in the band
-        row_mass = np.zeros(S)
-        row_h = np.zeros(S)
-        csum = np.concatenate([np.zeros((S, 1)), np.cumsum(lam_da, axis=1)], axis=1)
+        # (vectorised over the stations: for each, the cells [a, b) a row can cover)
         spread = self.route_tolerance_m + 0.15  # the front axle runs slightly off the route
+        c_lo = np.maximum(lo, route - spread)
+        c_hi = np.minimum(hi, route + spread)
+        swap = c_hi < c_lo
+        c_lo, c_hi = np.where(swap, lo, c_lo), np.where(swap, hi, c_hi)
+        a = np.searchsorted(lat, c_lo - self.half_width_m)
+        b = np.minimum(np.searchsorted(lat, c_hi + self.half_width_m, side="right"), D)
+        csum = np.concatenate([np.zeros((S, 1)), np.cumsum(lam_da, axis=1)], axis=1)
+        rows = np.arange(S)
         w = 2 * k_lat + 1
-        for i in range(S):
-            c_lo = max(lo[i], route[i] - spread)
-            c_hi = min(hi[i], route[i] + spread)
-            if c_hi < c_lo:
-                c_lo, c_hi = lo[i], hi[i]
-            a = max(int(np.searchsorted(lat, c_lo - self.half_width_m)), 0)
-            b = min(int(np.searchsorted(lat, c_hi + self.half_width_m, side="right")), D)
-            if b <= a:
-                continue
-            if b - a <= w:
-                row_mass[i] = csum[i, b] - csum[i, a]
-            else:
-                sums = csum[i, a + w : b + 1] - csum[i, a : b + 1 - w]
-                row_mass[i] = sums.max()
-            row_h[i] = hgt[i, a:b].max()
+        narrow = b - a <= w  # the row spans all of it: one sum
+        row_mass = np.where(narrow, csum[rows, b] - csum[rows, np.minimum(a, b)], 0.0)
+        if not narrow.all() and w <= D:
+            # wider: the largest sum of a row-wide window inside [a, b)
+            sums = csum[:, w:] - csum[:, :-w]  # (S, D - w + 1), window starting at j
+            j = np.arange(sums.shape[1])
+            inside = (j[None, :] >= a[:, None]) & (j[None, :] <= (b - w)[:, None])
+            best = np.where(inside, sums, -np.inf).max(axis=1)
+            row_mass = np.where(narrow, row_mass, best)
+        cols = np.arange(D)
+        cover = (cols[None, :] >= a[:, None]) & (cols[None, :] < b[:, None])
+        row_h = np.where(cover, hgt, -np.inf).max(axis=1)
+        empty = b <= a
+        row_mass[empty] = 0.0
+        row_h[empty] = 0.0
         cor = _Corridor(stations, lo, hi, route, np.cumsum(row_mass), row_h, s_end, hard_end,
                         policy)
         cache[key] = cor
@@ -634,9 +663,17 @@ class CorridorNMPC:
         s, d, psi = s0, d0, psi0
         s_path, d_path = [s], [d]
         s_stop = float(stations[-1]) + look
+        xs, ys = stations.tolist(), target.tolist()  # plain floats: np.interp per step is slow
+        last = len(xs) - 1
         while s < s_stop:
             s_look = s + look
-            d_look = float(np.interp(s_look, stations, target))
+            j = bisect.bisect_right(xs, s_look) - 1
+            if j < 0:
+                d_look = ys[0]
+            elif j >= last:
+                d_look = ys[last]
+            else:
+                d_look = ys[j] + (ys[j + 1] - ys[j]) * (s_look - xs[j]) / (xs[j + 1] - xs[j])
             alpha = math.atan2(d_look - d, look) - psi
             delta = max(-steer, min(steer, math.atan2(2.0 * L * math.sin(alpha), look)))
             s += ds * math.cos(psi)
@@ -658,12 +695,14 @@ class CorridorNMPC:
 
         def window(values: np.ndarray, reduce: Any, ahead: float = 2 * _KNOT_M,
                    behind: float = 2 * _KNOT_M) -> np.ndarray:
+            # the stations in [knot - behind, knot + ahead] (sorted: a slice), else the nearest
+            first = np.searchsorted(st, kn - behind, side="left")
+            last = np.searchsorted(st, kn + ahead, side="right")
+            nearest = np.abs(st[None, :] - kn[:, None]).argmin(axis=1)
             out = np.empty(kn.size)
-            for j, s in enumerate(kn):
-                sel = (st >= s - behind) & (st <= s + ahead)
-                if not sel.any():
-                    sel = np.array([np.argmin(np.abs(st - s))])
-                out[j] = reduce(values[sel])
+            for j in range(kn.size):
+                a, b = int(first[j]), int(last[j])
+                out[j] = reduce(values[a:b]) if b > a else values[nearest[j]]
             return out
 
         lo = window(cor.lo, np.max)
@@ -808,18 +847,31 @@ class CorridorNMPC:
                 origin, tangent, lo, hi, los, his, lam, h, h_span,
                 [cor.s_end, thr_solver, now_lam, now_h, 1.0 if thr > c.zero_threshold_j else 0.0],
             ])
-            guesses = []
+            # initial guesses, made when first tried (most steps need only the warm one)
+            guesses: list[tuple[str, Any, Any, dict]] = []
             if self._last_w is not None and policy == self.committed:
-                guesses.append(("warm", self._shifted_warm(st), self._solver))
-            pursuit = self._guess(st, cor, origin, tangent, thr)
-            guesses.append(("pursuit", pursuit, self._solver))
-            guesses.append(("pursuit/monotone", pursuit, self._solver_robust))
-            self.last_problem = (guesses[0][1], pvec)
-            for gname, w0, solver in guesses:
+                warm = self._shifted_warm(st)
+                if self._last_duals is not None:
+                    guesses.append(("warm", lambda w=warm: w, self._solver_warm,
+                                    self._shifted_duals()))
+                else:
+                    guesses.append(("warm", lambda w=warm: w, self._solver, {}))
+            made: list[np.ndarray] = []
+
+            def pursuit(cor: _Corridor = cor, made: list = made) -> np.ndarray:
+                if not made:
+                    made.append(self._guess(st, cor, origin, tangent, thr))
+                return made[0]
+
+            guesses.append(("pursuit", pursuit, self._solver, {}))
+            guesses.append(("pursuit/monotone", pursuit, self._solver_robust, {}))
+            self.last_problem = (guesses[0][1](), pvec)
+            for gname, make_guess, solver, duals in guesses:
+                w0 = make_guess()
                 t0 = time.perf_counter()
                 try:
                     sol = solver(x0=w0, p=pvec, lbx=self._lbx, ubx=self._ubx,
-                                 lbg=self._lbg, ubg=self._ubg)
+                                 lbg=self._lbg, ubg=self._ubg, **duals)
                     stats = solver.stats()
                     status = stats.get("return_status", "?")
                     success = bool(stats.get("success", False)) or status in (
@@ -827,6 +879,8 @@ class CorridorNMPC:
                     iters += int(stats.get("iter_count", 0))
                     w = np.asarray(sol["x"]).reshape(-1)
                     cost = float(sol["f"])
+                    lam = (np.asarray(sol["lam_x"]).reshape(-1),
+                           np.asarray(sol["lam_g"]).reshape(-1))
                 except RuntimeError as exc:  # solver crash: a failed attempt, never fatal
                     status, success, w, cost = f"error: {exc}", False, None, math.inf
                 solver_ms += (time.perf_counter() - t0) * 1e3
@@ -846,14 +900,15 @@ class CorridorNMPC:
                     why = f"over the time budget ({c.time_budget_ms:g} ms)"
                 candidates.append(f"{policy}/{gname}: {status}; " + (why or "verified"))
                 results.append((ok, w, cost if ok else math.inf, verdict.exact_risk_j, status,
-                                cor.s_end, policy + "/" + gname, poses, controls, why))
+                                cor.s_end, policy + "/" + gname, poses, controls, why, lam))
                 if ok:
                     break
         good = [r for r in results if r[0]]
         if good:
             best = min(good, key=lambda r: r[2])
-            _, w, cost, exact, status, _, guess, poses, controls, _ = best
+            _, w, cost, exact, status, _, guess, poses, controls, _, lam = best
             self._last_w = w
+            self._last_duals = lam
             self._last_plan = (poses, controls)
             self.committed = guess.split("/")[0]
             return ControlResult(
@@ -877,6 +932,18 @@ class CorridorNMPC:
         shifted = np.vstack([controls[1:], controls[-1:]])
         poses = simulate(st, shifted, self.config.dt_s, self.wheelbase)
         return np.concatenate([poses.reshape(-1), shifted.reshape(-1)])
+
+    def _shifted_duals(self) -> dict[str, np.ndarray]:
+        """The last executed solve's multipliers moved one stage on, as the plan is
+        (:meth:`_shifted_warm`); the last stage keeps its own."""
+        assert self._last_duals is not None
+        lam_x, lam_g = self._last_duals
+        n = self._n
+        X = lam_x[: 3 * (n + 1)].reshape(n + 1, 3)
+        U = lam_x[3 * (n + 1) :].reshape(n, 2)
+        lam_x = np.concatenate([np.vstack([X[1:], X[-1:]]).reshape(-1),
+                                np.vstack([U[1:], U[-1:]]).reshape(-1)])
+        return {"lam_x0": lam_x, "lam_g0": lam_g[self._g_shift]}
 
     def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = self._n
@@ -912,6 +979,7 @@ class CorridorNMPC:
                 # run of failures walks along it to its stop instead of repeating its 2nd step
                 self._last_plan = (poses, controls)
                 self._last_w = np.concatenate([poses.reshape(-1), controls.reshape(-1)])
+                self._last_duals = None  # not a solution: no multipliers to reuse
                 return ControlResult(
                     speed_mps=float(controls[0, 0]), steer_rad=float(controls[0, 1]),
                     plan_xy_yaw=poses, plan_speeds=controls[:, 0].copy(),
@@ -942,13 +1010,18 @@ def _onto_route(
     return out
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """Inclusive index ranges of the True runs of a 1-D bool array."""
-    if not mask.any():
-        return []
-    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
-    edges = np.flatnonzero(np.diff(m))
-    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+def _runs(mask: np.ndarray) -> list[list[tuple[int, int]]]:
+    """For each row of a 2-D bool array, the inclusive index ranges of its True runs."""
+    rows, cols = mask.shape
+    padded = np.zeros((rows, cols + 2), np.int8)
+    padded[:, 1:-1] = mask
+    step = np.diff(padded, axis=1)
+    r_start, c_start = np.nonzero(step == 1)  # row-major: runs in order within each row
+    c_end = np.nonzero(step == -1)[1] - 1
+    out: list[list[tuple[int, int]]] = [[] for _ in range(rows)]
+    for r, a, b in zip(r_start.tolist(), c_start.tolist(), c_end.tolist(), strict=True):
+        out[r].append((a, b))
+    return out
 
 
 def _frame(
