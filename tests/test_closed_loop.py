@@ -187,7 +187,8 @@ def test_same_seed_gives_identical_state_and_control_logs(tmp_path) -> None:
         controls = []
         for m in log.topic("/control"):
             data = dict(m.data)
-            data.pop("solve_ms")  # wall-clock time: the only field allowed to differ
+            data.pop("solve_ms")  # wall-clock times: the only fields allowed to differ
+            data.pop("solver_ms")
             controls.append((m.time_s, data))
         return states, controls
 

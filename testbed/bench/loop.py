@@ -2,8 +2,11 @@
 
 The full run (VLP-16-like lidar at 10 Hz, mapper, NMPC at 10 Hz, physics at its rate, MCAP
 logging on) is run once per lidar backend; ``breakdown_s`` is the wall time spent in each part
-and ``share`` its fraction of the run's wall time. The headline ``real_time_factor`` is that of
-the default (Embree) backend.
+of the loop and ``share`` its fraction of the loop's wall time. ``real_time_factor`` is simulated
+time over the loop's wall time (from the first physics step to the end); ``setup_s`` (world,
+meshes, lidar scene, solver build: once per run) is reported apart, and
+``real_time_factor_with_setup`` counts it too. The headline figures are the default (Embree)
+backend's.
 """
 
 from __future__ import annotations
@@ -43,13 +46,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 lidar_backend=backend,
             )
             result = ClosedLoop(options).run()
-            wall = result.wall_time_s
+            wall = result.wall_time_s - result.setup_s  # the loop itself
             accounted = sum(result.breakdown_s.values())
             breakdown = {**result.breakdown_s, "other": max(wall - accounted, 0.0)}
             per_backend[backend] = {
                 "real_time_factor": result.sim_time_s / wall,
+                "real_time_factor_with_setup": result.sim_time_s / result.wall_time_s,
                 "sim_time_s": result.sim_time_s,
                 "wall_time_s": wall,
+                "setup_s": result.setup_s,
                 "outcome": result.outcome,
                 "breakdown_s": breakdown,
                 "share": {k: v / wall for k, v in breakdown.items()},
@@ -60,6 +65,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "scenario": scenario.stem,
         "risk_threshold_j": args.risk,
         "real_time_factor": first["real_time_factor"],
+        "real_time_factor_with_setup": first["real_time_factor_with_setup"],
+        "setup_s": first["setup_s"],
         "breakdown_s": first["breakdown_s"],
         "target_real_time_factor": 5.0,
         "backends": per_backend,

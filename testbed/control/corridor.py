@@ -531,14 +531,15 @@ class CorridorNMPC:
         lo = np.zeros(S)
         hi = np.zeros(S)
         tol = 0.5 * _LATERAL_M
+        route_j = np.clip(np.rint((route - lat[0]) / _LATERAL_M), 0, D - 1).astype(int).tolist()
+        off_band = ((route < lo_o - tol) | (route > hi_o + tol)).tolist()
         for i in range(S):
-            j = int(np.clip(np.rint((route[i] - lat[0]) / _LATERAL_M), 0, D - 1))
+            j = route_j[i]
             runs = cache["runs"][i]
             pick = [r for r in runs if r[0] - 1 <= j <= r[1] + 1]
             if i <= i0:
                 pick = pick or [r for r in runs if r[0] <= j0 <= r[1]] or [(j0, j0)]
-            off = route[i] < lo_o[i] - tol or route[i] > hi_o[i] + tol
-            if i > i0 and (not pick or off):
+            if i > i0 and (not pick or off_band[i]):
                 s_end = min(s_end, float(stations[i]) - _STATION_M)
                 lo[i:], hi[i:] = lo[i - 1], hi[i - 1]
                 break

@@ -75,6 +75,7 @@ class RunResult:
     fallbacks: dict[str, int] = field(default_factory=dict)
     breakdown_s: dict[str, float] = field(default_factory=dict)
     stop_reason: str | None = None  # why "stopped": the planner stopped, or the car stalled
+    setup_s: float = 0.0  # wall time before the first physics step (world, solver build, ...)
 
     def to_json(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -185,13 +186,19 @@ class ClosedLoop:
                 dropout_prob=run_cfg.dropout_prob, rng=rng,
             )
             start = self.scenario.start
-            mapper = LambdaFieldMapper(MapperConfig.for_robot(self.robot), (start.x_m, start.y_m))
+            mapper_config = MapperConfig.for_robot(self.robot)
+            mapper = LambdaFieldMapper(mapper_config, (start.x_m, start.y_m))
             nmpc_config = NMPCConfig(time_budget_ms=opts.nmpc_time_budget_ms)
             planner = (
                 CorridorNMPC(nmpc_config, self.robot)
                 if opts.controller == "corridor"
                 else RiskNMPC(nmpc_config, self.robot)
             )
+            # the solver is built once per run, before the clock of the loop starts
+            if isinstance(planner, CorridorNMPC):
+                planner.ensure_built()
+            else:
+                planner.ensure_built(mapper_config.resolution_m)
             detector = sim.impact_detector()
             # The lidar never sees the disk around itself (VLP-16 at 1 m: 3.7 m radius), and the
             # planner refuses unknown cells: state the prior that the car was placed on free flat
@@ -216,6 +223,7 @@ class ClosedLoop:
             last_speed_cmd = 0.0
             snapshot, snapshot_step = None, -1
             forbidden, forbidden_origin = None, None
+            state.setup_s = time.perf_counter() - wall_start
             for step in range(max_steps + 1):
                 if stop_signal:
                     raise _InterruptedError(stop_signal[0])
@@ -253,6 +261,9 @@ class ClosedLoop:
                         "speed_cmd_mps": result.speed_mps,
                         "steer_cmd_rad": result.steer_rad,
                         "solve_ms": result.solve_ms,
+                        "solver_ms": result.solver_ms,  # inside the NLP solver
+                        "iterations": result.iterations,
+                        "guess": result.guess,  # the initial guess of the executed plan
                         "status": result.status,
                         "fallback": result.fallback,
                         "predicted_risk_j": result.exact_risk_j,
@@ -369,6 +380,7 @@ class ClosedLoop:
                 fallbacks=state.fallbacks,
                 breakdown_s=dict(timers.totals),
                 stop_reason=state.stop_reason if state.outcome == "stopped" else None,
+                setup_s=state.setup_s,
             )
             try:
                 logger.add_metadata("result", result.to_json())
@@ -421,6 +433,7 @@ class _RunState:
     stall_anchor: tuple[float, float, float] | None = None  # (x, y, t) where progress last was
     stop_reason: str | None = None
     last_status: str = ""
+    setup_s: float = 0.0
 
     def record_control(self, result: Any) -> None:
         if result.exact_risk_j is not None and math.isfinite(result.exact_risk_j):
