@@ -355,7 +355,13 @@ class CorridorNMPC:
         assert len(tags) == len(lbg)
         self._row_tags = tags
         w = ca.vertcat(ca.vec(X), ca.vec(U))
-        nlp = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
+        gv = ca.vertcat(*g)
+        if not naive:
+            # the profiles evaluated at the same station (4 fields at the rear axle, 3 at the
+            # lead row...) build the same knot-interval selections: merged, the constraint
+            # function has half the instructions and a solve is ~25 % faster, same results
+            J, gv = ca.cse(J), ca.cse(gv)
+        nlp = {"x": w, "p": p, "f": J, "g": gv}
         return nlp, lbg, ubg, n
 
     def _build(self) -> None:
@@ -723,6 +729,26 @@ class CorridorNMPC:
         return lo, hi, route - tol, route + tol, lam, h, h_span
 
     # -- guesses ----------------------------------------------------------------------------
+    def _hazard_caps(self, cor: _Corridor, threshold_j: float) -> np.ndarray:
+        """Per station: the speed at which a row meeting the corridor's hazards there stays
+        within the threshold (v_max where there is none). The solver's profiles spread a
+        hazard over two knots either side, so the stations there are capped too, at the
+        solver's threshold with a 10 % margin, for the largest H of the neighbourhood."""
+        c = self.config
+        hazard = np.diff(cor.lam_cum, prepend=0.0) > 0.0
+        caps = np.full(cor.stations.size, self.v_max)
+        if hazard.any():
+            spread = math.ceil(2 * _KNOT_M / _STATION_M) + 1
+            h_near = np.array([cor.h_max[max(i - spread, 0) : i + spread + 1].max()
+                               for i in range(cor.stations.size)])
+            near = np.convolve(hazard, np.ones(2 * spread + 1), mode="same") > 0
+            if threshold_j > c.zero_threshold_j:
+                thr = threshold_j * (1.0 - c.risk_margin) * 0.9
+                caps[near] = np.minimum(self.wheel.max_speed_mps(thr, h_near[near]), self.v_max)
+            else:
+                caps[near] = 0.0
+        return caps
+
     def _guess(
         self, state: np.ndarray, cor: _Corridor, origin: np.ndarray, tangent: np.ndarray,
         threshold_j: float,
@@ -735,20 +761,7 @@ class CorridorNMPC:
         nrm = np.array([-tangent[1], tangent[0]])
         # speed cap along the leading-row station: hazards within the threshold, then braking
         decel = 1.0  # m/s^2, gentle
-        hazard = np.diff(cor.lam_cum, prepend=0.0) > 0.0
-        caps = np.full(cor.stations.size, self.v_max)
-        if hazard.any():
-            # the solver's profiles spread a hazard over two knots either side: cap there too,
-            # at the solver's threshold, with the largest H of the neighbourhood
-            spread = math.ceil(2 * _KNOT_M / _STATION_M) + 1
-            h_near = np.array([cor.h_max[max(i - spread, 0) : i + spread + 1].max()
-                               for i in range(cor.stations.size)])
-            near = np.convolve(hazard, np.ones(2 * spread + 1), mode="same") > 0
-            if threshold_j > c.zero_threshold_j:
-                thr = threshold_j * (1.0 - c.risk_margin) * 0.9
-                caps[near] = np.minimum(self.wheel.max_speed_mps(thr, h_near[near]), self.v_max)
-            else:
-                caps[near] = 0.0
+        caps = self._hazard_caps(cor, threshold_j)
         ds = np.clip(cor.stations[None, :] - cor.stations[:, None], 0.0, None)
         caps = np.min(np.sqrt(caps[None, :] ** 2 + 2.0 * decel * ds) + np.where(
             cor.stations[None, :] >= cor.stations[:, None], 0.0, np.inf), axis=1)
