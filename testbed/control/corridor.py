@@ -54,6 +54,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from testbed.control import map_view
 from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
 from testbed.control.reference import reference_states
@@ -389,6 +390,7 @@ class CorridorNMPC:
         lbx[nu0 + 1 :: 2], ubx[nu0 + 1 :: 2] = -self.steer_max, self.steer_max
         self._lbx, self._ubx = lbx, ubx
         self._n = n
+        map_view.warm_up()
         self.build_s = time.perf_counter() - t0
 
     def ensure_built(self) -> None:

@@ -13,15 +13,44 @@ Assumption, stated because it is what makes the fill conservative: there is no u
 negative obstacle (a hole) shorter than the gap limit. A gap is filled with the worst of what
 bounds it: the higher intensity and H of the two observed cells at its ends, and, when those two
 differ in elevation by at least ``h_safe_m``, a hazard of that height measured with certainty.
+
+With numba importable, both run as compiled cell loops
+(:mod:`testbed.control.map_view_kernels`) that give the same arrays as the numpy code here
+(``use_numba=False`` selects the numpy code; the tests compare the two).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from types import ModuleType
 
 import numpy as np
 
 from testbed.mapping.snapshot import MapSnapshot
+
+_kernels: ModuleType | None
+try:  # numba is optional: without it the numpy code runs
+    from testbed.control import map_view_kernels as _kernels
+except ImportError:  # pragma: no cover - numba is a dependency, but keep the fallback honest
+    _kernels = None
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the kernels now, on a tiny map, so that the first
+    control step does not pay for it (about 1 s on a fresh install)."""
+    if _kernels is None:
+        return
+    known = np.ones((4, 4), bool)
+    known[1:3, 1:3] = False
+    snap = MapSnapshot.synthetic(np.zeros((4, 4)), 0.0, known=known)
+    rule = {"h_safe_m": 0.05, "wheel_radius_m": 0.25, "lambda_max_per_m2": 1.0}
+    fill_small_holes(fill_occlusion_gaps(snap, max_gap_m=0.2, **rule), **rule)
+
+
+def _use_kernels(use_numba: bool | None) -> bool:
+    if use_numba and _kernels is None:
+        raise ImportError("use_numba=True but numba is not importable")
+    return _kernels is not None if use_numba is None else bool(use_numba)
 
 
 def fill_small_holes(
@@ -32,6 +61,7 @@ def fill_small_holes(
     lambda_max_per_m2: float,
     min_known_neighbours: int = 5,
     passes: int = 2,
+    use_numba: bool | None = None,
 ) -> MapSnapshot:
     """Never-observed cells with at least ``min_known_neighbours`` known 8-neighbours become
     known, with the largest lambda and H of those neighbours, and - when the neighbours'
@@ -50,6 +80,13 @@ def fill_small_holes(
     hgt = np.asarray(snapshot.height_diff_m, float).copy()
     elev = np.asarray(snapshot.elevation_m, float)
     known = known.copy()
+    if _use_kernels(use_numba):
+        assert _kernels is not None
+        if not _kernels.small_holes(known, lam, hgt, np.ascontiguousarray(elev), h_safe_m,
+                                    wheel_radius_m, lambda_max_per_m2, min_known_neighbours,
+                                    passes):
+            return snapshot
+        return dataclasses.replace(snapshot, lambda_=lam, height_diff_m=hgt, known=known)
     ny, nx = known.shape
     for _ in range(passes):
         kp = np.pad(known, 1)
@@ -105,6 +142,7 @@ def fill_occlusion_gaps(
     h_safe_m: float,
     wheel_radius_m: float,
     lambda_max_per_m2: float,
+    use_numba: bool | None = None,
 ) -> MapSnapshot:
     """Unknown runs of at most ``max_gap_m`` along a grid row or column, with observed cells at
     both ends, become known with the worst of their two ends (see the module docstring).
@@ -127,6 +165,15 @@ def fill_occlusion_gaps(
     out_lam = lam.copy()
     out_h = hgt.copy()
     filled = np.zeros(known.shape, bool)
+    if _use_kernels(use_numba):
+        assert _kernels is not None
+        _kernels.occlusion_gaps(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
+                                lambda_max_per_m2, out_lam, out_h, filled)
+        if not filled.any():
+            return snapshot
+        return dataclasses.replace(
+            snapshot, lambda_=out_lam, height_diff_m=out_h, known=known | filled
+        )
     for transpose in (False, True):
         k = known.T if transpose else known
         fill, a, b = _gap_brackets(k, max_gap_cells)

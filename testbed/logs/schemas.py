@@ -50,6 +50,7 @@ CONTROL = _obj(
         "solver_ms": _NUM,
         "iterations": {"type": "integer"},
         "guess": _STR,
+        "attempts": _STR,
         "status": _STR,
         "fallback": {"type": ["string", "null"]},
         "predicted_risk_j": _NUM,

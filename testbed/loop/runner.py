@@ -264,6 +264,7 @@ class ClosedLoop:
                         "solver_ms": result.solver_ms,  # inside the NLP solver
                         "iterations": result.iterations,
                         "guess": result.guess,  # the initial guess of the executed plan
+                        "attempts": "; ".join(result.candidates),  # each solve and its verdict
                         "status": result.status,
                         "fallback": result.fallback,
                         "predicted_risk_j": result.exact_risk_j,

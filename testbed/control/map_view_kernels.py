@@ -1,0 +1,128 @@
+"""Compiled (numba) kernels of :mod:`testbed.control.map_view`: the same fills, as cell loops.
+
+Imported by :mod:`testbed.control.map_view` only when numba is importable; the numpy functions
+there stay the reference, and the kernels give identical arrays (``tests/test_map_view.py``
+checks it on random maps). The numpy code makes ~80 whole-array passes per fill on the
+planner's ~130 x 130 cell window, ~3 ms of every control step; these loops touch each cell once
+per pass. Compiled on first call and cached on disk (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@numba.njit(**_JIT)
+def small_holes(
+    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, h_safe_m: float,
+    wheel_radius_m: float, lambda_max_per_m2: float, min_known_neighbours: int, passes: int,
+) -> bool:
+    """:func:`~testbed.control.map_view.fill_small_holes` in place on ``known``, ``lam``,
+    ``hgt`` (copies owned by the caller); returns whether any cell was filled."""
+    ny, nx = known.shape
+    any_fill = False
+    fill = np.zeros((ny, nx), np.bool_)
+    new_lam = np.empty((ny, nx))
+    new_h = np.empty((ny, nx))
+    for _ in range(passes):
+        n_fill = 0
+        for iy in range(ny):
+            for ix in range(nx):
+                fill[iy, ix] = False
+                if known[iy, ix]:
+                    continue
+                count = 0
+                lmax = 0.0
+                hmax = 0.0
+                top = -np.inf
+                bottom = np.inf
+                for dy in range(-1, 2):
+                    y = iy + dy
+                    if y < 0 or y >= ny:
+                        continue
+                    for dx in range(-1, 2):
+                        x = ix + dx
+                        if (dy == 0 and dx == 0) or x < 0 or x >= nx or not known[y, x]:
+                            continue
+                        count += 1
+                        lmax = max(lmax, lam[y, x])
+                        hmax = max(hmax, hgt[y, x])
+                        top = max(top, elev[y, x])
+                        bottom = min(bottom, elev[y, x])
+                if count < min_known_neighbours:
+                    continue
+                step = top - bottom
+                if step >= h_safe_m:
+                    lmax = max(lmax, lambda_max_per_m2 * min(step / wheel_radius_m, 1.0))
+                fill[iy, ix] = True
+                new_lam[iy, ix] = lmax
+                new_h[iy, ix] = max(hmax, step)
+                n_fill += 1
+        if n_fill == 0:
+            break
+        any_fill = True
+        # the pass reads the map as it was at its start: write after the sweep
+        for iy in range(ny):
+            for ix in range(nx):
+                if fill[iy, ix]:
+                    lam[iy, ix] = new_lam[iy, ix]
+                    hgt[iy, ix] = new_h[iy, ix]
+                    known[iy, ix] = True
+    return any_fill
+
+
+@numba.njit(**_JIT)
+def _gaps_along_rows(
+    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, max_gap_cells: int,
+    h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float, out_lam: np.ndarray,
+    out_h: np.ndarray, filled: np.ndarray, transpose: bool,
+) -> None:
+    """One axis of :func:`occlusion_gaps`: along axis 1 of the (possibly transposed) view."""
+    rows, cols = known.shape
+    for r in range(rows):
+        left = -1
+        c = 0
+        while c < cols:
+            if known[r, c]:
+                left = c
+                c += 1
+                continue
+            start = c  # an unknown run [start, end)
+            while c < cols and not known[r, c]:
+                c += 1
+            end = c
+            if left < 0 or end >= cols or end - start > max_gap_cells:
+                continue
+            right = end
+            lb = max(lam[r, left], lam[r, right])
+            hb = max(hgt[r, left], hgt[r, right])
+            step = abs(elev[r, left] - elev[r, right])
+            hb = max(hb, step)
+            if step >= h_safe_m:
+                lb = max(lb, lambda_max_per_m2 * min(step / wheel_radius_m, 1.0))
+            for j in range(start, end):
+                y, x = (j, r) if transpose else (r, j)
+                if filled[y, x]:  # filled along the other axis: the worse of the two
+                    out_lam[y, x] = max(out_lam[y, x], lb)
+                    out_h[y, x] = max(out_h[y, x], hb)
+                else:
+                    out_lam[y, x] = lb
+                    out_h[y, x] = hb
+                    filled[y, x] = True
+
+
+@numba.njit(**_JIT)
+def occlusion_gaps(
+    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, max_gap_cells: int,
+    h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float, out_lam: np.ndarray,
+    out_h: np.ndarray, filled: np.ndarray,
+) -> None:
+    """:func:`~testbed.control.map_view.fill_occlusion_gaps` into ``out_lam``, ``out_h``
+    (copies of ``lam``, ``hgt``) and ``filled`` (all False on entry): rows, then columns."""
+    _gaps_along_rows(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
+                     lambda_max_per_m2, out_lam, out_h, filled, False)
+    _gaps_along_rows(known.T, lam.T, hgt.T, elev.T, max_gap_cells, h_safe_m, wheel_radius_m,
+                     lambda_max_per_m2, out_lam, out_h, filled, True)
