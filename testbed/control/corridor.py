@@ -708,11 +708,13 @@ class CorridorNMPC:
             first = np.searchsorted(st, kn - behind, side="left")
             last = np.searchsorted(st, kn + ahead, side="right")
             nearest = np.abs(st[None, :] - kn[:, None]).argmin(axis=1)
-            out = np.empty(kn.size)
-            for j in range(kn.size):
-                a, b = int(first[j]), int(last[j])
-                out[j] = reduce(values[a:b]) if b > a else values[nearest[j]]
-            return out
+            empty = last <= first
+            first = np.where(empty, nearest, first)
+            last = np.where(empty, nearest + 1, last)
+            # every window as one padded row of station indices (repeating its first one)
+            idx = first[:, None] + np.arange(int((last - first).max()))[None, :]
+            idx = np.where(idx < last[:, None], idx, first[:, None])
+            return reduce(values[idx], axis=1)
 
         lo = window(cor.lo, np.max)
         hi = window(cor.hi, np.min)
