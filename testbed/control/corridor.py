@@ -3,7 +3,9 @@
 The paper's NMPC (Ackermann kinematics at the rear axle, cost Z1 + Z2 + Z3, bounds on v and
 delta, hard constraint E[r] <= r_threshold) with the map reduced, before each solve, to smooth
 functions of the arc length s along a straight frame laid on the reference path at the robot
-(s ahead, d to the left; the frame's origin is the rear axle's projection).
+(s ahead, d to the left; the frame's origin is on a 0.2 m lattice along the path, the last
+lattice point behind the rear axle's projection, so that the profiles of an unchanged map do not
+move from one step to the next).
 
 **The discrete choice, outside the NLP.** Cells are *blocked* when unknown, forbidden (closed
 lane, off the road), off-map, not climbable (H >= R: walls, poles, cones) or, at a zero
@@ -23,7 +25,9 @@ the band, the front tyres short of the corridor's end. The cost's reference stat
 scenario's reference moved sideways onto the route (where the route is the reference, they are
 the paper's): with a 3 s horizon the paper's cost alone leaves a lane change until it is too
 late for an 11 deg steering limit. ``Lam(s)`` is the cumulative ``da * lambda`` a footprint row
-sweeps up to s at the worst lateral placement near the route, ``Hd(s)`` the largest H there. The
+sweeps up to s at the worst lateral placement near the route, ``Hd(s)`` the largest H there; a
+row's station is the rear axle's plus the wheelbase (front row), whatever the heading, so that
+yawing cannot hold a row back on a border's steep profile. The
 surrogate risk is the paper's sum over the leading (front-tyre) row's stations ``f_k``,
 ``E = sum_k exp(-(Lam_now + Lam(f_k) - Lam(f_0))) (1 - exp(-(Lam(f_k+1) - Lam(f_k)))) r(v_k, Hd)``
 plus the cells under the car now. Because a spline spreads a border over two knots either side,
@@ -215,7 +219,7 @@ class CorridorNMPC:
         nrm = ca.vertcat(-tng[1], tng[0])
         # where the front tyres are now (from the parameters): a car already standing at or
         # past the corridor's end (braking overshoot) may stay there, but not go further
-        s_lead_now = ca.dot(x0[0:2] + L * ca.vertcat(ca.cos(x0[2]), ca.sin(x0[2])) - o, tng)
+        s_lead_now = ca.dot(x0[0:2] - o, tng) + L  # as the rows are placed (below)
         end_slack = ca.fmin(s_end - s_lead_now - self.lead_m, 0.0)
 
         def field(coef: Any, s: Any, s_lo: float, s_hi: float) -> Any:
@@ -276,7 +280,11 @@ class CorridorNMPC:
             d_r = ca.dot(pos - o, nrm)
             s_f = ca.dot(pos + L * head - o, tng)
             d_f = ca.dot(pos + L * head - o, nrm)
-            s_lead = s_f + lead
+            # The rows' stations ignore the heading: the front row is a wheelbase ahead of the
+            # rear axle's station, not L cos(yaw). With the heading in, a plan could hold the
+            # front row back by yawing (L (1 - cos) = 4.5 mm at 0.1 rad, worth a lot on a
+            # border's steep profile) and the plans swerved before every border to use it.
+            s_lead = s_r + L + lead
             s_rear = s_r + lead
             lam_rr = field(c_lam, s_rear, lead - 0.5, lead + s_reach + 0.1)
             lo_r = field(c_lo, s_r, -0.5, s_reach + 0.1)
