@@ -505,6 +505,7 @@ class CorridorNMPC:
         k_lat = math.ceil(self.half_width_m / _LATERAL_M)
         S, D = ok.shape
         i0 = int(np.argmin(np.abs(stations - s0)))
+        j_ref = int(np.argmin(np.abs(lat)))  # the reference's own lateral cell
         j0 = int(np.argmin(np.abs(lat - d0)))
         # 1. the route is chosen among what is known to be passable: unobserved cells may
         #    still open up, so they end the corridor (below) but do not steer the route
@@ -533,7 +534,6 @@ class CorridorNMPC:
                 elif policy == "right":
                     cur = min(cand, key=lambda r: r[0])
                 else:
-                    j_ref = int(np.argmin(np.abs(lat)))
                     cur = min(cand, key=lambda r: 0 if r[0] <= j_ref <= r[1]
                               else min(abs(r[0] - j_ref), abs(r[1] - j_ref)))
             lo_o[i], hi_o[i] = lat[cur[0]], lat[cur[1]]
