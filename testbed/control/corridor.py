@@ -383,9 +383,14 @@ class CorridorNMPC:
         self._solver_robust = ca.nlpsol("corridor_nmpc_monotone", "ipopt", nlp, {
             **opts, **_IPOPT_MONOTONE})
         # the shifted last plan with its shifted duals: IPOPT starts from both instead of
-        # estimating the multipliers (replayed steps: about a quarter fewer iterations)
+        # estimating the multipliers (replayed steps: about a quarter fewer iterations). It
+        # gives up after 50 iterations: a shifted plan that needs more is far from the new
+        # optimum (a hazard just came into view) and the pursuit guess then converges in a
+        # fraction of the 120 the warm start would still spend (replayed closed-loop 3 J run:
+        # slowest step 313 -> 211 ms, same plans; the kinematic bench's slowest warm solve
+        # takes 47 iterations)
         self._solver_warm = ca.nlpsol("corridor_nmpc_warm", "ipopt", nlp, {
-            **opts, **_IPOPT_WARM})
+            **opts, **_IPOPT_WARM, "ipopt.max_iter": min(50, opts["ipopt.max_iter"])})
         where = {tag: i for i, tag in enumerate(self._row_tags)}
         self._g_shift = np.array([where.get((k + 1, kind), i)
                                   for i, (k, kind) in enumerate(self._row_tags)])
