@@ -898,6 +898,9 @@ class CorridorNMPC:
             guesses.append(("pursuit/monotone", pursuit, self._solver_robust, {}))
             self.last_problem = (guesses[0][1](), pvec)
             for gname, make_guess, solver, duals in guesses:
+                if time.perf_counter() > deadline:  # a late plan would be rejected anyway
+                    candidates.append(f"{policy}/{gname}: skipped (time budget)")
+                    break
                 w0 = make_guess()
                 t0 = time.perf_counter()
                 try:

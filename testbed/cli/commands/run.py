@@ -71,6 +71,7 @@ def _handle(args: argparse.Namespace) -> int:
     risk = _number("--risk", args.risk, minimum=0.0)
     seed = _number("--seed", args.seed, minimum=0, integer=True)
     duration = _number("--duration", args.duration, minimum=1e-9)
+    budget = _number("--nmpc-budget-ms", args.nmpc_budget_ms, minimum=1e-9)
     if args.out:
         out = Path(args.out)
     else:
@@ -93,6 +94,7 @@ def _handle(args: argparse.Namespace) -> int:
         lidar_backend=args.lidar_backend,
         controller=args.controller,
         gui=args.gui,
+        **({} if budget is None else {"nmpc_time_budget_ms": budget}),
     )
     if args.json:
         loop = ClosedLoop(options)
@@ -148,6 +150,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--controller", choices=("corridor", "patch"), default="corridor",
         help="NMPC formulation: 1-D corridor profiles (fast) or 2-D spline patches",
+    )
+    p.add_argument(
+        "--nmpc-budget-ms", metavar="MS",
+        help="wall-clock budget of one NMPC step; later plans fall back (default 5000: runs "
+        "reproducible on any machine; 80 emulates the real-time deadline of the 100 ms period)",
     )
     p.add_argument("--gui", action="store_true", help="open the PyBullet GUI (needs a display)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
