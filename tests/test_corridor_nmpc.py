@@ -242,3 +242,58 @@ def test_small_holes_take_the_worst_neighbour() -> None:
         **rule)
     assert out.height_diff_m[2, 2] == pytest.approx(0.06)
     assert out.lambda_[2, 2] == pytest.approx(1e5 * 0.06 / 0.25)
+
+
+def test_frame_sits_on_the_path_lattice_phased_onto_cell_centres() -> None:
+    from testbed.control.corridor import _KNOT_M, _frame
+
+    snap = _map(hazard=False)  # cells of 0.1 m from (0, 0): centres at 0.05 + 0.1 k
+    for x in (10.0, 10.03, 10.07, 10.12, 10.19):
+        origin, tangent = _frame(REF, np.array([x, 4.1, 0.0]), _KNOT_M, snap)
+        np.testing.assert_allclose(tangent, [1.0, 0.0])
+        assert origin[1] == pytest.approx(4.0)  # on the reference
+        s0 = x - origin[0]
+        assert 0.0 <= s0 < _KNOT_M + 1e-12  # the last lattice point behind the rear axle
+        # on the lattice (0.2 m), phased onto a cell centre
+        assert (origin[0] - 0.05) / _KNOT_M == pytest.approx(round((origin[0] - 0.05) / _KNOT_M))
+
+
+def test_corridor_sees_a_one_cell_border_from_every_offset_on_the_lattice(ctl) -> None:
+    # A border one cell deep: the corridor's stations, 0.1 m apart, must sample it once from
+    # wherever the robot stands (stations on cell edges once skipped it: 26 J plans followed).
+    ny, nx = 80, 400
+    lam = np.zeros((ny, nx))
+    lam[:, 150] = LAMBDA_ONE = 1000.0  # x in [15.0, 15.1)
+    snap = MapSnapshot.synthetic(lam, np.where(lam > 0, 0.05, 0.0), resolution_m=0.1)
+    seen = []
+    captured: list = []
+    orig = CorridorNMPC._corridor
+
+    def spy(self, *a, **k):
+        cor = orig(self, *a, **k)
+        captured.append(cor)
+        return cor
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(CorridorNMPC, "_corridor", spy)
+        for x in np.arange(10.0, 10.4, 0.05):
+            captured.clear()
+            ctl.reset()
+            ctl.step((float(x), 4.0, 0.0), snap, REF, 3.0, None)
+            seen.append(float(captured[0].lam_cum[-1]))
+    # the row (half-width plus margin either side of its centre cell: 2 ceil(0.45 / 0.1) + 1
+    # = 11 cells) sweeps the border's cells once: 11 * lambda * da, from every offset
+    cells = 2 * math.ceil(ctl.half_width_m / 0.1 - 1e-9) + 1
+    np.testing.assert_allclose(seen, LAMBDA_ONE * 0.01 * cells, rtol=1e-12)
+
+
+def test_three_joules_meets_the_border_square(ctl) -> None:
+    # Approaching a border at 3 J the car stays on its lane's centre line: a plan must not
+    # yaw to hold its front row back on the border's steep profile (it once swerved 0.2 m
+    # before every border, meeting it with one tyre first).
+    snap = _map()
+    hist, _ = _run(ctl, snap, (9.0, 4.0, 0.0), 3.0, 40)
+    before = [s for s, _ in hist if s[0] + CAR.wheelbase_m + ctl.lead_m < BUMP_X[0]]
+    assert len(before) > 20
+    assert max(abs(s[1] - 4.0) for s in before) < 0.02
+    assert max(abs(s[2]) for s in before) < 0.02
