@@ -70,3 +70,29 @@ def test_fully_known_and_never_observed_maps_are_returned_unchanged() -> None:
         assert fill_occlusion_gaps(empty, max_gap_m=0.6, use_numba=use_numba, **RULE) is empty
         out = fill_small_holes(empty, use_numba=use_numba, **RULE)  # no known neighbour
         assert not out.known.any()
+
+
+@pytest.mark.parametrize("use_numba", [False, True])
+def test_filled_cells_carry_an_elevation_so_a_platform_stays_flat(use_numba: bool) -> None:
+    # A 12 cm platform with an unobserved 3 x 3 block (the mapper stores 0 m where it has no
+    # elevation). Pass 1 fills the block's corners (5 known neighbours each), pass 2 its edges
+    # from those corners: the corners must count at the platform's height, or each edge would
+    # see a 12 cm step and become a certain hazard on flat ground.
+    known = np.ones((7, 7), bool)
+    known[2:5, 2:5] = False
+    elev = np.where(known, 0.12, 0.0)
+    snap = MapSnapshot.synthetic(np.zeros((7, 7)), 0.0, known=known, elevation_m=elev)
+    out = fill_small_holes(snap, use_numba=use_numba, **RULE)
+    edges = [(2, 3), (3, 2), (3, 4), (4, 3)]
+    assert all(out.known[c] for c in edges) and not out.known[3, 3]
+    assert all(out.lambda_[c] == 0.0 and out.height_diff_m[c] == 0.0 for c in edges)
+    np.testing.assert_allclose(out.elevation_m[out.known], 0.12)
+    # a gap across the platform: filled at the higher end's elevation
+    known = np.ones((3, 9), bool)
+    known[1, 3:6] = False
+    elev = np.where(known, 0.12, 0.0)
+    elev[1, 6:] = 0.0  # the platform ends at the gap's far side: a real 12 cm drop
+    snap = MapSnapshot.synthetic(np.zeros((3, 9)), 0.0, known=known, elevation_m=elev)
+    out = fill_occlusion_gaps(snap, max_gap_m=0.6, use_numba=use_numba, **RULE)
+    np.testing.assert_allclose(out.elevation_m[1, 3:6], 0.12)
+    np.testing.assert_allclose(out.height_diff_m[1, 3:6], 0.12)  # the drop is still a hazard

@@ -13,6 +13,9 @@ Assumption, stated because it is what makes the fill conservative: there is no u
 negative obstacle (a hole) shorter than the gap limit. A gap is filled with the worst of what
 bounds it: the higher intensity and H of the two observed cells at its ends, and, when those two
 differ in elevation by at least ``h_safe_m``, a hazard of that height measured with certainty.
+A filled cell takes the elevation of its higher bound (the higher gap end, the highest known
+neighbour), so that later fills compare real heights: the mapper reports 0 m where it has no
+elevation, which on a raised platform made every hole next to a filled cell a 12 cm step.
 
 With numba importable, both run as compiled cell loops
 (:mod:`testbed.control.map_view_kernels`) that give the same arrays as the numpy code here
@@ -78,15 +81,15 @@ def fill_small_holes(
         return snapshot
     lam = np.asarray(snapshot.lambda_, float).copy()
     hgt = np.asarray(snapshot.height_diff_m, float).copy()
-    elev = np.asarray(snapshot.elevation_m, float)
+    elev = np.asarray(snapshot.elevation_m, float).copy()
     known = known.copy()
     if _use_kernels(use_numba):
         assert _kernels is not None
-        if not _kernels.small_holes(known, lam, hgt, np.ascontiguousarray(elev), h_safe_m,
-                                    wheel_radius_m, lambda_max_per_m2, min_known_neighbours,
-                                    passes):
+        if not _kernels.small_holes(known, lam, hgt, elev, h_safe_m, wheel_radius_m,
+                                    lambda_max_per_m2, min_known_neighbours, passes):
             return snapshot
-        return dataclasses.replace(snapshot, lambda_=lam, height_diff_m=hgt, known=known)
+        return dataclasses.replace(snapshot, lambda_=lam, height_diff_m=hgt, known=known,
+                                   elevation_m=elev)
     ny, nx = known.shape
     for _ in range(passes):
         kp = np.pad(known, 1)
@@ -117,8 +120,10 @@ def fill_small_holes(
         lmax = np.where(step >= h_safe_m, np.maximum(lmax, certain), lmax)
         hmax = np.maximum(hmax, step)
         lam[fill], hgt[fill] = lmax[fill], hmax[fill]
+        elev[fill] = top[fill]  # the next pass (and the caller) sees the higher neighbour
         known |= fill
-    return dataclasses.replace(snapshot, lambda_=lam, height_diff_m=hgt, known=known)
+    return dataclasses.replace(snapshot, lambda_=lam, height_diff_m=hgt, known=known,
+                               elevation_m=elev)
 
 
 def _gap_brackets(known: np.ndarray, max_gap_cells: int) -> tuple[np.ndarray, ...]:
@@ -164,16 +169,16 @@ def fill_occlusion_gaps(
     elev = np.where(known, np.asarray(snapshot.elevation_m, float), 0.0)
     out_lam = lam.copy()
     out_h = hgt.copy()
+    out_e = np.asarray(snapshot.elevation_m, float).copy()
     filled = np.zeros(known.shape, bool)
     if _use_kernels(use_numba):
         assert _kernels is not None
         _kernels.occlusion_gaps(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
-                                lambda_max_per_m2, out_lam, out_h, filled)
+                                lambda_max_per_m2, out_lam, out_h, out_e, filled)
         if not filled.any():
             return snapshot
-        return dataclasses.replace(
-            snapshot, lambda_=out_lam, height_diff_m=out_h, known=known | filled
-        )
+        return dataclasses.replace(snapshot, lambda_=out_lam, height_diff_m=out_h,
+                                   elevation_m=out_e, known=known | filled)
     for transpose in (False, True):
         k = known.T if transpose else known
         fill, a, b = _gap_brackets(k, max_gap_cells)
@@ -189,17 +194,19 @@ def fill_occlusion_gaps(
         hb = np.maximum(hb, step)
         certain = lambda_max_per_m2 * np.minimum(step / wheel_radius_m, 1.0)
         lb = np.where(step >= h_safe_m, np.maximum(lb, certain), lb)
+        eb = np.maximum(ea[rows, a], ea[rows, b])  # a filled cell lies at the higher end
         if transpose:
-            fill, lb, hb = fill.T, lb.T, hb.T
+            fill, lb, hb, eb = fill.T, lb.T, hb.T, eb.T
         # a cell filled along both axes keeps the worse value of the two
         first = fill & ~filled
         again = fill & filled
-        out_lam[first], out_h[first] = lb[first], hb[first]
+        out_lam[first], out_h[first], out_e[first] = lb[first], hb[first], eb[first]
         out_lam[again] = np.maximum(out_lam[again], lb[again])
         out_h[again] = np.maximum(out_h[again], hb[again])
+        out_e[again] = np.maximum(out_e[again], eb[again])
         filled |= fill
     if not filled.any():
         return snapshot
     return dataclasses.replace(
-        snapshot, lambda_=out_lam, height_diff_m=out_h, known=known | filled
+        snapshot, lambda_=out_lam, height_diff_m=out_h, elevation_m=out_e, known=known | filled
     )

@@ -21,12 +21,13 @@ def small_holes(
     wheel_radius_m: float, lambda_max_per_m2: float, min_known_neighbours: int, passes: int,
 ) -> bool:
     """:func:`~testbed.control.map_view.fill_small_holes` in place on ``known``, ``lam``,
-    ``hgt`` (copies owned by the caller); returns whether any cell was filled."""
+    ``hgt``, ``elev`` (copies owned by the caller); returns whether any cell was filled."""
     ny, nx = known.shape
     any_fill = False
     fill = np.zeros((ny, nx), np.bool_)
     new_lam = np.empty((ny, nx))
     new_h = np.empty((ny, nx))
+    new_e = np.empty((ny, nx))
     for _ in range(passes):
         n_fill = 0
         for iy in range(ny):
@@ -60,6 +61,7 @@ def small_holes(
                 fill[iy, ix] = True
                 new_lam[iy, ix] = lmax
                 new_h[iy, ix] = max(hmax, step)
+                new_e[iy, ix] = top  # a filled cell lies at its highest known neighbour
                 n_fill += 1
         if n_fill == 0:
             break
@@ -70,6 +72,7 @@ def small_holes(
                 if fill[iy, ix]:
                     lam[iy, ix] = new_lam[iy, ix]
                     hgt[iy, ix] = new_h[iy, ix]
+                    elev[iy, ix] = new_e[iy, ix]
                     known[iy, ix] = True
     return any_fill
 
@@ -78,7 +81,7 @@ def small_holes(
 def _gaps_along_rows(
     known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, max_gap_cells: int,
     h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float, out_lam: np.ndarray,
-    out_h: np.ndarray, filled: np.ndarray, transpose: bool,
+    out_h: np.ndarray, out_e: np.ndarray, filled: np.ndarray, transpose: bool,
 ) -> None:
     """One axis of :func:`occlusion_gaps`: along axis 1 of the (possibly transposed) view."""
     rows, cols = known.shape
@@ -103,14 +106,17 @@ def _gaps_along_rows(
             hb = max(hb, step)
             if step >= h_safe_m:
                 lb = max(lb, lambda_max_per_m2 * min(step / wheel_radius_m, 1.0))
+            eb = max(elev[r, left], elev[r, right])  # a filled cell lies at the higher end
             for j in range(start, end):
                 y, x = (j, r) if transpose else (r, j)
                 if filled[y, x]:  # filled along the other axis: the worse of the two
                     out_lam[y, x] = max(out_lam[y, x], lb)
                     out_h[y, x] = max(out_h[y, x], hb)
+                    out_e[y, x] = max(out_e[y, x], eb)
                 else:
                     out_lam[y, x] = lb
                     out_h[y, x] = hb
+                    out_e[y, x] = eb
                     filled[y, x] = True
 
 
@@ -118,11 +124,12 @@ def _gaps_along_rows(
 def occlusion_gaps(
     known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, max_gap_cells: int,
     h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float, out_lam: np.ndarray,
-    out_h: np.ndarray, filled: np.ndarray,
+    out_h: np.ndarray, out_e: np.ndarray, filled: np.ndarray,
 ) -> None:
-    """:func:`~testbed.control.map_view.fill_occlusion_gaps` into ``out_lam``, ``out_h``
-    (copies of ``lam``, ``hgt``) and ``filled`` (all False on entry): rows, then columns."""
+    """:func:`~testbed.control.map_view.fill_occlusion_gaps` into ``out_lam``, ``out_h``,
+    ``out_e`` (copies of ``lam``, ``hgt`` and the elevation) and ``filled`` (all False on
+    entry): rows, then columns."""
     _gaps_along_rows(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
-                     lambda_max_per_m2, out_lam, out_h, filled, False)
+                     lambda_max_per_m2, out_lam, out_h, out_e, filled, False)
     _gaps_along_rows(known.T, lam.T, hgt.T, elev.T, max_gap_cells, h_safe_m, wheel_radius_m,
-                     lambda_max_per_m2, out_lam, out_h, filled, True)
+                     lambda_max_per_m2, out_lam, out_h, out_e, filled, True)
