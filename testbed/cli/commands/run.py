@@ -47,7 +47,9 @@ def _summary_lines(result) -> list[str]:
         + (f" ({result.error})" if result.error else ""),
         f"scenario: {result.scenario}  threshold {result.risk_threshold_j:g} J  seed {result.seed}",
         f"time: {result.sim_time_s:.2f} s simulated in {result.wall_time_s:.2f} s wall "
-        f"({result.sim_time_s / max(result.wall_time_s, 1e-9):.1f}x real time)",
+        f"({result.sim_time_s / max(result.wall_time_s, 1e-9):.1f}x real time; the loop after "
+        f"{result.setup_s:.1f} s of setup: "
+        f"{result.sim_time_s / max(result.wall_time_s - result.setup_s, 1e-9):.1f}x)",
         f"max predicted risk of an executed plan: {result.max_predicted_risk_j:.3f} J",
         f"max measured wheel energy: {result.max_wheel_energy_j:.3f} J",
     ]
