@@ -260,7 +260,7 @@ class CorridorNMPC:
 
         g, lbg, ubg = [X[:, 0] - x0], [0.0] * 3, [0.0] * 3
         # (stage, kind) of every row: how the duals of the last solve are shifted one stage on
-        # to warm-start the next (see _shift_duals)
+        # to warm-start the next (see _shifted_duals)
         tags: list[tuple[int, str]] = [(0, f"x0.{i}") for i in range(3)]
         J = 0
         Q, QN = np.diag(c.q_diag), np.diag(c.qn_diag)
