@@ -69,3 +69,30 @@ def touches_hazard(snap: MapSnapshot, pose, footprint: Footprint) -> bool:
     """Whether the footprint standing at ``pose`` covers a cell with lambda > 0."""
     pr = path_risk(snap, np.asarray(pose).reshape(1, 3), [0.0], CAR, footprint)
     return bool(np.any(pr.lambdas > 0))
+
+
+def plan_crossing_speed(result, snap: MapSnapshot, footprint: Footprint) -> float:
+    """The largest planned speed on a plan segment whose footprint sweeps a cell with
+    lambda > 0 (exact model); 0 when the plan avoids the hazards or stops before them."""
+    v = 0.0
+    for k in range(len(result.plan_speeds)):
+        seg = result.plan_xy_yaw[k : k + 2]
+        pr = path_risk(snap, seg, [result.plan_speeds[k]], CAR, footprint)
+        if np.any(pr.lambdas > 0):
+            v = max(v, float(result.plan_speeds[k]))
+    return v
+
+
+def closed_lane(snap: MapSnapshot) -> np.ndarray:
+    """Forbidden mask of the closed-lane case: the other lane (y >= 4.7 m) is closed and
+    y < 3.3 m is off the road, so only the car's own lane is left."""
+    forbidden = np.zeros(snap.shape, bool)
+    forbidden[47:, :] = True
+    forbidden[:33, :] = True
+    return forbidden
+
+
+def plan_is_safe(result, snap: MapSnapshot, thr: float, footprint: Footprint) -> bool:
+    """The plan's exact E[r] is within ``thr`` and its first command is finite."""
+    pr = path_risk(snap, result.plan_xy_yaw, result.plan_speeds, CAR, footprint)
+    return pr.expected_j <= thr + 1e-9 and math.isfinite(result.speed_mps)

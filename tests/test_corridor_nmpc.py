@@ -14,7 +14,16 @@ import math
 
 import numpy as np
 import pytest
-from nmpc_scene import BUMP_X, CAR, H_BORDER, REF, touches_hazard
+from nmpc_scene import (
+    BUMP_X,
+    CAR,
+    H_BORDER,
+    REF,
+    closed_lane,
+    plan_crossing_speed,
+    plan_is_safe,
+    touches_hazard,
+)
 from nmpc_scene import config as _config
 from nmpc_scene import drive as _run
 from nmpc_scene import road_map as _map
@@ -87,21 +96,14 @@ def test_crossing_speed_grows_with_the_threshold(ctl) -> None:
         ctl.reset()
         r = ctl.step((12.8, 4.0, 0.0), snap, REF, thr, None)
         assert r.exact_risk_j <= thr + 1e-9
-        v = 0.0
-        for k in range(len(r.plan_speeds)):
-            pr = path_risk(snap, r.plan_xy_yaw[k : k + 2], [r.plan_speeds[k]], CAR, _foot(ctl))
-            if np.any(pr.lambdas > 0):
-                v = max(v, float(r.plan_speeds[k]))
-        crossing.append(v)
+        crossing.append(plan_crossing_speed(r, snap, _foot(ctl)))
     assert all(b >= a - 1e-6 for a, b in itertools.pairwise(crossing)), crossing
     assert crossing[0] == 0.0 and crossing[-1] > crossing[1] > 0.0, crossing
 
 
 def test_closed_lane_at_zero_joules_stops_before_the_hazard(ctl) -> None:
     snap = _map()
-    forbidden = np.zeros(snap.shape, bool)
-    forbidden[47:, :] = True  # y >= 4.7 m: the other lane is closed
-    forbidden[:33, :] = True  # y < 3.3 m: off the road
+    forbidden = closed_lane(snap)  # only the car's own lane is open
     # 6 s: it brakes smoothly onto the corridor's end, where it stands from about 5.5 s on
     hist, st = _run(ctl, snap, (10.0, 4.0, 0.0), 0.0, 60, forbidden)
     for s, r in hist:
@@ -114,8 +116,7 @@ def test_closed_lane_at_zero_joules_stops_before_the_hazard(ctl) -> None:
 
 
 def _safe(c, r, snap, thr) -> bool:
-    pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, _foot(c))
-    return pr.expected_j <= thr + 1e-9 and math.isfinite(r.speed_mps)
+    return plan_is_safe(r, snap, thr, _foot(c))
 
 
 def test_injected_solver_failure_falls_back_and_reports() -> None:

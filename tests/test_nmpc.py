@@ -8,11 +8,19 @@ results do not depend on this machine's load (speed is measured by `testbed benc
 from __future__ import annotations
 
 import itertools
-import math
 
 import numpy as np
 import pytest
-from nmpc_scene import BUMP_X, CAR, H_BORDER, REF, touches_hazard
+from nmpc_scene import (
+    BUMP_X,
+    CAR,
+    H_BORDER,
+    REF,
+    closed_lane,
+    plan_crossing_speed,
+    plan_is_safe,
+    touches_hazard,
+)
 from nmpc_scene import config as _config
 from nmpc_scene import drive as _run
 from nmpc_scene import road_map as _map
@@ -97,22 +105,14 @@ def test_crossing_speed_grows_with_the_threshold(nmpc):
         nmpc.reset()
         r = nmpc.step((12.8, 4.0, 0.0), snap, REF, thr, None)
         assert r.exact_risk_j <= thr + 1e-9
-        v = 0.0
-        for k in range(len(r.plan_speeds)):
-            seg = r.plan_xy_yaw[k : k + 2]
-            pr = path_risk(snap, seg, [r.plan_speeds[k]], CAR, FOOT)
-            if np.any(pr.lambdas > 0):
-                v = max(v, float(r.plan_speeds[k]))
-        crossing.append(v)
+        crossing.append(plan_crossing_speed(r, snap, FOOT))
     assert all(b >= a - 1e-6 for a, b in itertools.pairwise(crossing)), crossing
     assert crossing[-1] > crossing[1]
 
 
 def test_closed_lane_at_zero_joules_stops_before_the_hazard(nmpc):
     snap = _map()
-    forbidden = np.zeros(snap.shape, bool)
-    forbidden[47:, :] = True  # y >= 4.7 m: the other lane is closed
-    forbidden[:33, :] = True  # y < 3.3 m: off the road
+    forbidden = closed_lane(snap)  # only the car's own lane is open
     hist, st = _run(nmpc, snap, (12.0, 4.0, 0.0), 0.0, 30, forbidden)
     for s, r in hist:
         assert r.exact_risk_j == 0.0
@@ -128,8 +128,7 @@ def test_closed_lane_at_zero_joules_stops_before_the_hazard(nmpc):
 
 
 def _safe(r, snap, thr):
-    pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, FOOT)
-    return pr.expected_j <= thr + 1e-9 and math.isfinite(r.speed_mps)
+    return plan_is_safe(r, snap, thr, FOOT)
 
 
 def test_injected_solver_failure_falls_back_and_reports():
