@@ -29,6 +29,7 @@ from types import ModuleType
 
 import numpy as np
 
+from testbed.compiled import use_kernels
 from testbed.mapping.snapshot import MapSnapshot
 
 _kernels: ModuleType | None
@@ -51,9 +52,7 @@ def warm_up() -> None:
 
 
 def _use_kernels(use_numba: bool | None) -> bool:
-    if use_numba and _kernels is None:
-        raise ImportError("use_numba=True but numba is not importable")
-    return _kernels is not None if use_numba is None else bool(use_numba)
+    return use_kernels(use_numba, _kernels is not None)
 
 
 def fill_small_holes(

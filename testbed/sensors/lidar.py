@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from testbed.compiled import use_kernels
 from testbed.sensors.backends import RayBackend
 from testbed.sensors.pattern import LidarPattern
 
@@ -161,10 +162,8 @@ class LidarSensor:
             raise ValueError(f"dropout_prob must be in [0, 1), got {dropout_prob}")
         if not isinstance(rng, np.random.Generator):
             raise TypeError("rng must be a numpy.random.Generator")
-        if use_numba and not NUMBA_AVAILABLE:
-            raise ImportError("use_numba=True but numba is not importable")
         #: True when scans run the compiled kernels of :mod:`testbed.sensors.lidar_kernels`
-        self.use_numba = NUMBA_AVAILABLE if use_numba is None else bool(use_numba)
+        self.use_numba = use_kernels(use_numba, NUMBA_AVAILABLE)
         self.pattern = pattern
         self.backend = backend
         self.range_noise_std_m = float(range_noise_std_m)
