@@ -51,9 +51,10 @@ from __future__ import annotations
 
 import bisect
 import dataclasses
+import functools
 import math
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -106,6 +107,21 @@ def _bspline_kernel(t: Any) -> Any:
     """Uniform cubic B-spline basis centred on 0 (support [-2, 2]); C2 in t."""
     a = ca.fabs(t)
     return (ca.fmax(2.0 - a, 0.0) ** 3 - 4.0 * ca.fmax(1.0 - a, 0.0) ** 3) / 6.0
+
+
+class _Attempt(NamedTuple):
+    """One solve of a control step and its exact verdict."""
+
+    ok: bool  # solved, verified and in time: may be executed
+    w: np.ndarray  # the NLP's solution vector
+    cost: float  # its cost (inf when not ok)
+    exact_risk_j: float
+    status: str  # the solver's return status
+    guess: str  # "policy/initial guess"
+    poses: np.ndarray  # re-rolled on the exact model
+    controls: np.ndarray
+    why: str  # why it was rejected ("" when ok)
+    duals: tuple[np.ndarray, np.ndarray]  # (lam_x, lam_g), to warm-start the next step
 
 
 @dataclasses.dataclass
@@ -861,12 +877,12 @@ class CorridorNMPC:
                                        cr.name != "reference", -min(cr.s_end, s_needed)))
 
         candidates = []
-        results = []
+        results: list[_Attempt] = []
         solver_ms = 0.0
         iters = 0
         for cor in corridors:
             policy = cor.name
-            if any(r[0] for r in results):
+            if any(r.ok for r in results):
                 break
             if time.perf_counter() > deadline:
                 candidates.append(f"{policy}: skipped (time budget)")
@@ -882,18 +898,12 @@ class CorridorNMPC:
             guesses: list[tuple[str, Any, Any, dict]] = []
             if self._last_w is not None and policy == self.committed:
                 warm = self._shifted_warm(st)
-                if self._last_duals is not None:
-                    guesses.append(("warm", lambda w=warm: w, self._solver_warm,
-                                    self._shifted_duals()))
-                else:
-                    guesses.append(("warm", lambda w=warm: w, self._solver, {}))
-            made: list[np.ndarray] = []
-
-            def pursuit(cor: _Corridor = cor, made: list = made) -> np.ndarray:
-                if not made:
-                    made.append(self._guess(st, cor, origin, tangent, thr))
-                return made[0]
-
+                with_duals = self._last_duals is not None
+                guesses.append(("warm", lambda w=warm: w,
+                                self._solver_warm if with_duals else self._solver,
+                                self._shifted_duals() if with_duals else {}))
+            pursuit = functools.cache(functools.partial(self._guess, st, cor, origin, tangent,
+                                                        thr))
             guesses.append(("pursuit", pursuit, self._solver, {}))
             guesses.append(("pursuit/monotone", pursuit, self._solver_robust, {}))
             self.last_problem = (guesses[0][1](), pvec)
@@ -913,8 +923,8 @@ class CorridorNMPC:
                     iters += int(stats.get("iter_count", 0))
                     w = np.asarray(sol["x"]).reshape(-1)
                     cost = float(sol["f"])
-                    lam = (np.asarray(sol["lam_x"]).reshape(-1),
-                           np.asarray(sol["lam_g"]).reshape(-1))
+                    duals_out = (np.asarray(sol["lam_x"]).reshape(-1),
+                                 np.asarray(sol["lam_g"]).reshape(-1))
                 except RuntimeError as exc:  # solver crash: a failed attempt, never fatal
                     status, success, w, cost = f"error: {exc}", False, None, math.inf
                 solver_ms += (time.perf_counter() - t0) * 1e3
@@ -933,27 +943,28 @@ class CorridorNMPC:
                 if late and success and verdict.ok:
                     why = f"over the time budget ({c.time_budget_ms:g} ms)"
                 candidates.append(f"{policy}/{gname}: {status}; " + (why or "verified"))
-                results.append((ok, w, cost if ok else math.inf, verdict.exact_risk_j, status,
-                                cor.s_end, policy + "/" + gname, poses, controls, why, lam))
+                results.append(_Attempt(ok, w, cost if ok else math.inf, verdict.exact_risk_j,
+                                        status, policy + "/" + gname, poses, controls, why,
+                                        duals_out))
                 if ok:
                     break
-        good = [r for r in results if r[0]]
+        good = [r for r in results if r.ok]
         if good:
-            best = min(good, key=lambda r: r[2])
-            _, w, cost, exact, status, _, guess, poses, controls, _, lam = best
-            self._last_w = w
-            self._last_duals = lam
-            self._last_plan = (poses, controls)
-            self.committed = guess.split("/")[0]
+            best = min(good, key=lambda r: r.cost)
+            self._last_w = best.w
+            self._last_duals = best.duals
+            self._last_plan = (best.poses, best.controls)
+            self.committed = best.guess.split("/")[0]
             return ControlResult(
-                speed_mps=float(controls[0, 0]), steer_rad=float(controls[0, 1]),
-                plan_xy_yaw=poses, plan_speeds=controls[:, 0].copy(), exact_risk_j=exact,
-                solve_ms=(time.perf_counter() - t_start) * 1e3, status=notes + status,
-                fallback=None, guess=guess, cost=cost,
+                speed_mps=float(best.controls[0, 0]), steer_rad=float(best.controls[0, 1]),
+                plan_xy_yaw=best.poses, plan_speeds=best.controls[:, 0].copy(),
+                exact_risk_j=best.exact_risk_j,
+                solve_ms=(time.perf_counter() - t_start) * 1e3, status=notes + best.status,
+                fallback=None, guess=best.guess, cost=best.cost,
                 candidates=tuple(candidates), solver_ms=solver_ms, iterations=iters,
                 reference_xy_yaw=xr,
             )
-        reason = "; ".join(r[9] for r in results) or "; ".join(candidates) or "no candidate"
+        reason = "; ".join(r.why for r in results) or "; ".join(candidates) or "no candidate"
         return self._fallback(st, snapshot, thr, forbidden, exempt, reason, t_start, notes,
                               tuple(candidates), solver_ms, iters, xr)
 
