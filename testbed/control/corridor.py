@@ -86,7 +86,12 @@ _LOOKAHEAD_M = 9.5  # stations sampled ahead of the rear axle (the map reaches 1
 # solver threshold a 5 % margin, and every plan is verified exactly before it is executed.
 _IPOPT_MONOTONE = {"ipopt.mu_strategy": "monotone", "ipopt.tol": 1e-6,
                    "ipopt.acceptable_tol": 1e-4}
-_IPOPT_WARM = {"ipopt.warm_start_init_point": "yes"}
+# The warm start is the last solution shifted, multipliers included: already close to the
+# central path at a small barrier. A monotone barrier from mu = 1e-7 stays there; the adaptive
+# one re-centres from 1e-2 and pays a quality-function search per iteration (the bench's 149
+# warm solves, replayed: 2.8 -> 2.2 iterations on average, the slowest 47 -> 18, 19 % less time).
+_IPOPT_WARM = {"ipopt.warm_start_init_point": "yes", "ipopt.mu_strategy": "monotone",
+               "ipopt.mu_init": 1e-7}
 # calc_lam_p: CasADi would otherwise evaluate the constraints' Jacobian in the ~470 parameters
 # after every solve, for multipliers nobody reads (6 ms of a 10 ms solve on a free road).
 _IPOPT_OPTIONS = {
