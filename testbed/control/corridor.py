@@ -308,8 +308,6 @@ class CorridorNMPC:
             s_lead = s_r + L + lead
             s_rear = s_r + lead
             lam_rr = field(c_lam, s_rear, lead - 0.5, lead + s_reach + 0.1)
-            lo_r = field(c_lo, s_r, -0.5, s_reach + 0.1)
-            hi_r = field(c_hi, s_r, -0.5, s_reach + 0.1)
             lo_f = field(c_lo, s_f, L - 0.5, L + s_reach + 0.1)
             hi_f = field(c_hi, s_f, L - 0.5, L + s_reach + 0.1)
             lam_f = field(c_lam, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
@@ -326,18 +324,18 @@ class CorridorNMPC:
                 ubg.append(0.0)
                 tags.append((k, "straddle"))
             if k > 0:
-                # the rear axle keeps to the band around the chosen route
-                los = field(c_los, s_r, -0.5, s_reach + 0.1)
-                his = field(c_his, s_r, -0.5, s_reach + 0.1)
+                # the rear axle keeps to the band around the chosen route, inside the free band
+                # (one profile: see _coefficients), the front axle to the free band
+                lo_r = field(c_los, s_r, -0.5, s_reach + 0.1)
+                hi_r = field(c_his, s_r, -0.5, s_reach + 0.1)
                 g += [d_r - lo_r, hi_r - d_r, d_f - lo_f, hi_f - d_f, s_end - s_lead - end_slack,
-                      s_r,
-                      d_r - los, his - d_r]
-                lbg += [0.0, 0.0, 0.0, 0.0, 0.0, -0.5, 0.0, 0.0]
-                ubg += [ca.inf] * 8
+                      s_r]
+                lbg += [0.0, 0.0, 0.0, 0.0, 0.0, -0.5]
+                ubg += [ca.inf] * 6
                 g.append(X[:, k] - _step(X[:, k - 1], U[:, k - 1], dt, L))
                 lbg += [0.0] * 3
                 ubg += [0.0] * 3
-                tags += [(k, f"band.{i}") for i in range(8)] + [(k, f"dyn.{i}") for i in range(3)]
+                tags += [(k, f"band.{i}") for i in range(6)] + [(k, f"dyn.{i}") for i in range(3)]
                 h_f = field(c_h, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
                 # survival includes the cells under the car now (counted once, as the exact
                 # model does: otherwise a hazard under the car counts again as the row goes on)
@@ -764,7 +762,13 @@ class CorridorNMPC:
         # at the front row's station: the largest H back to the rear row (see _nlp)
         h_span = window(cor.h_max, np.max, ahead=3 * _KNOT_M,
                         behind=self.wheelbase + 2 * _KNOT_M)
-        return lo, hi, route - tol, route + tol, lam, h, h_span
+        # The rear axle's band is the route band inside the free band, as one profile: a
+        # spline is a convex combination of its control points, so the spline of the
+        # pointwise max (min) is above (below) both splines. Two rows and two profile
+        # evaluations a stage fewer than bounding the axle by each band, and at most a few cm
+        # more conservative where the two bands cross.
+        return (lo, hi, np.maximum(lo, route - tol), np.minimum(hi, route + tol), lam, h,
+                h_span)
 
     # -- guesses ----------------------------------------------------------------------------
     def _hazard_caps(self, cor: _Corridor, threshold_j: float) -> np.ndarray:
