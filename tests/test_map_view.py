@@ -8,6 +8,8 @@ steps and hazards, and must agree exactly.
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -96,3 +98,14 @@ def test_filled_cells_carry_an_elevation_so_a_platform_stays_flat(use_numba: boo
     out = fill_occlusion_gaps(snap, max_gap_m=0.6, use_numba=use_numba, **RULE)
     np.testing.assert_allclose(out.elevation_m[1, 3:6], 0.12)
     np.testing.assert_allclose(out.height_diff_m[1, 3:6], 0.12)  # the drop is still a hazard
+
+
+def test_warm_up_compiles_every_kernel_the_control_step_calls() -> None:
+    # a kernel left out of the warm-up is compiled inside the first control step (~1 s on a
+    # fresh install, 7 ms from numba's disk cache), which a real-time budget then rejects; a
+    # fresh interpreter, as the kernels the other tests ran are compiled in this one
+    probe = ("from testbed.control import map_view as m; m.warm_up(); k = m._kernels; "
+             "print(len(k.occlusion_gaps.signatures), len(k.small_holes.signatures))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["1", "1"]

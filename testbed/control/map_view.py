@@ -44,11 +44,14 @@ def warm_up() -> None:
     control step does not pay for it (about 1 s on a fresh install)."""
     if _kernels is None:
         return
-    known = np.ones((4, 4), bool)
-    known[1:3, 1:3] = False
-    snap = MapSnapshot.synthetic(np.zeros((4, 4)), 0.0, known=known)
+    known = np.ones((6, 6), bool)
+    known[2:4, 2:4] = False
+    snap = MapSnapshot.synthetic(np.zeros((6, 6)), 0.0, known=known)
     rule = {"h_safe_m": 0.05, "wheel_radius_m": 0.25, "lambda_max_per_m2": 1.0}
-    fill_small_holes(fill_occlusion_gaps(snap, max_gap_m=0.2, **rule), **rule)
+    fill_occlusion_gaps(snap, max_gap_m=0.2, **rule)
+    # on its own: after the gap fill there would be no hole left, the kernel would not run, and
+    # the first control step would compile it (7 ms)
+    fill_small_holes(snap, **rule)
 
 
 def _use_kernels(use_numba: bool | None) -> bool:
