@@ -54,11 +54,13 @@ import dataclasses
 import functools
 import math
 import time
+from types import ModuleType
 from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
 
+from testbed.compiled import use_kernels
 from testbed.control import map_view
 from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
@@ -74,6 +76,12 @@ from testbed.mapping.config import MapperConfig
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk.energy import WheelModel
 from testbed.risk.path import Footprint
+
+_ck: ModuleType | None
+try:  # numba is optional: without it the Python loops run
+    from testbed.control import corridor_kernels as _ck
+except ImportError:  # pragma: no cover - numba is a dependency, but keep the fallback honest
+    _ck = None
 
 _S_BEHIND_M = 1.0  # stations kept behind the rear axle (m)
 _KNOT_M = 0.2  # B-spline knot spacing of the profiles (m)
@@ -158,6 +166,9 @@ class CorridorNMPC:
             to change lanes); the NLP optimises speed and steering inside it.
         occlusion_gap_m: unobserved runs up to this long between observed cells are filled
             conservatively for the planner (:func:`~testbed.control.map_view.fill_occlusion_gaps`).
+        use_numba: the corridor's loops as compiled kernels
+            (:mod:`~testbed.control.corridor_kernels`, the same results): None when numba is
+            importable, False the Python reference, True requires them.
     """
 
     def __init__(
@@ -169,6 +180,7 @@ class CorridorNMPC:
         contact_lead_m: float = 0.2,
         route_tolerance_m: float = 0.3,
         occlusion_gap_m: float = 0.6,
+        use_numba: bool | None = None,
     ) -> None:
         self.config = config
         self.robot = robot
@@ -183,6 +195,7 @@ class CorridorNMPC:
         self.lead_m = contact_lead_m
         self.route_tolerance_m = route_tolerance_m
         self.occlusion_gap_m = occlusion_gap_m
+        self._kernels_on = use_kernels(use_numba, _ck is not None)
         self.committed: str | None = None  # the route policy of the last executed plan
         mapping = MapperConfig.for_robot(robot)  # what the mapper calls a measured hazard
         self._h_safe_m = mapping.h_safe_m
@@ -423,6 +436,9 @@ class CorridorNMPC:
         self._lbx, self._ubx = lbx, ubx
         self._n = n
         map_view.warm_up()
+        if self._kernels_on:
+            assert _ck is not None
+            _ck.warm_up()
         self.build_s = time.perf_counter() - t0
 
     def ensure_built(self) -> None:
@@ -522,9 +538,6 @@ class CorridorNMPC:
         (the free runs of each station, and corridors already built for the same band).
         """
         cache = {} if cache is None else cache
-        if "runs" not in cache:
-            cache["runs"] = _runs(ok)
-            cache["runs_hard"] = _runs(ok_hard)
         stations, lat = self._stations, self._lat
         k_lat = math.ceil(self.half_width_m / _LATERAL_M)
         S, D = ok.shape
@@ -533,34 +546,10 @@ class CorridorNMPC:
         j0 = int(np.argmin(np.abs(lat - d0)))
         # 1. the route is chosen among what is known to be passable: unobserved cells may
         #    still open up, so they end the corridor (below) but do not steer the route
-        lo_o = np.zeros(S)
-        hi_o = np.zeros(S)
-        cur: tuple[int, int] | None = None
-        s_end = float(stations[-1])
-        hard_end = False
-        for i in range(S):
-            runs = cache["runs_hard"][i]
-            if i <= i0:
-                # behind and at the rear axle: the band around the robot itself
-                pick = [r for r in runs if r[0] <= j0 <= r[1]]
-                cur = pick[0] if pick else (j0, j0)
-            else:
-                prev = cur
-                assert prev is not None
-                cand = [r for r in runs if r[0] <= prev[1] and r[1] >= prev[0]]
-                if not cand:
-                    s_end = float(stations[i]) - _STATION_M
-                    lo_o[i:], hi_o[i:] = lo_o[i - 1], hi_o[i - 1]
-                    hard_end = True
-                    break
-                if policy == "left":
-                    cur = max(cand, key=lambda r: r[1])
-                elif policy == "right":
-                    cur = min(cand, key=lambda r: r[0])
-                else:
-                    cur = min(cand, key=lambda r: 0 if r[0] <= j_ref <= r[1]
-                              else min(abs(r[0] - j_ref), abs(r[1] - j_ref)))
-            lo_o[i], hi_o[i] = lat[cur[0]], lat[cur[1]]
+        lo_j, hi_j, i_end = self._choose_band(ok_hard, i0, j0, j_ref, policy, cache)
+        lo_o, hi_o = lat[lo_j], lat[hi_j]
+        hard_end = i_end >= 0
+        s_end = float(stations[i_end]) - _STATION_M if hard_end else float(stations[-1])
         key = (s_end, hard_end, lo_o.tobytes(), hi_o.tobytes())
         if key in cache:  # another policy made the same choices: the same corridor
             return dataclasses.replace(cache[key], name=policy)
@@ -568,22 +557,13 @@ class CorridorNMPC:
         # 2. the band the NLP may use: the free run (unobserved cells blocked) around the
         #    route at each station; where there is none, or the route leaves the known-free
         #    band, the corridor ends and the plan must stop before it
-        lo = np.zeros(S)
-        hi = np.zeros(S)
         tol = 0.5 * _LATERAL_M
-        route_j = np.clip(np.rint((route - lat[0]) / _LATERAL_M), 0, D - 1).astype(int).tolist()
-        off_band = ((route < lo_o - tol) | (route > hi_o + tol)).tolist()
-        for i in range(S):
-            j = route_j[i]
-            runs = cache["runs"][i]
-            pick = [r for r in runs if r[0] - 1 <= j <= r[1] + 1]
-            if i <= i0:
-                pick = pick or [r for r in runs if r[0] <= j0 <= r[1]] or [(j0, j0)]
-            if i > i0 and (not pick or off_band[i]):
-                s_end = min(s_end, float(stations[i]) - _STATION_M)
-                lo[i:], hi[i:] = lo[i - 1], hi[i - 1]
-                break
-            lo[i], hi[i] = lat[pick[0][0]], lat[pick[0][1]]
+        route_j = np.clip(np.rint((route - lat[0]) / _LATERAL_M), 0, D - 1).astype(np.int64)
+        off_band = (route < lo_o - tol) | (route > hi_o + tol)
+        lo_j, hi_j, i_end = self._band_around_route(ok, route_j, off_band, i0, j0, cache)
+        lo, hi = lat[lo_j], lat[hi_j]
+        if i_end >= 0:
+            s_end = min(s_end, float(stations[i_end]) - _STATION_M)
         # hazard the leading row can meet: worst lateral placement near the route, in the band
         # (vectorised over the stations: for each, the cells [a, b) a row can cover)
         spread = self.route_tolerance_m + 0.15  # the front axle runs slightly off the route
@@ -615,6 +595,69 @@ class CorridorNMPC:
                         policy)
         cache[key] = cor
         return cor
+
+    def _choose_band(
+        self, ok_hard: np.ndarray, i0: int, j0: int, j_ref: int, policy: str, cache: dict
+    ) -> tuple[np.ndarray, np.ndarray, int]:
+        """The free run (over ``ok_hard``) kept at each station by ``policy``: its first and
+        last lateral index per station, and the station where no run continues the previous
+        one (-1 if none; from there on the indices repeat). Behind and at the rear axle
+        (``i <= i0``) it is the run around the robot (``j0``)."""
+        if self._kernels_on:
+            assert _ck is not None
+            return _ck.choose_band(ok_hard, i0, j0, j_ref, _ck.POLICY_CODES[policy])
+        if "runs_hard" not in cache:
+            cache["runs_hard"] = _runs(ok_hard)
+        S = ok_hard.shape[0]
+        lo_j = np.zeros(S, np.int64)
+        hi_j = np.zeros(S, np.int64)
+        cur: tuple[int, int] = (j0, j0)
+        for i in range(S):
+            runs = cache["runs_hard"][i]
+            if i <= i0:
+                pick = [r for r in runs if r[0] <= j0 <= r[1]]
+                cur = pick[0] if pick else (j0, j0)
+            else:
+                prev = cur
+                cand = [r for r in runs if r[0] <= prev[1] and r[1] >= prev[0]]
+                if not cand:
+                    lo_j[i:], hi_j[i:] = lo_j[i - 1], hi_j[i - 1]
+                    return lo_j, hi_j, i
+                if policy == "left":
+                    cur = max(cand, key=lambda r: r[1])
+                elif policy == "right":
+                    cur = min(cand, key=lambda r: r[0])
+                else:
+                    cur = min(cand, key=lambda r: 0 if r[0] <= j_ref <= r[1]
+                              else min(abs(r[0] - j_ref), abs(r[1] - j_ref)))
+            lo_j[i], hi_j[i] = cur
+        return lo_j, hi_j, -1
+
+    def _band_around_route(
+        self, ok: np.ndarray, route_j: np.ndarray, off_band: np.ndarray, i0: int, j0: int,
+        cache: dict,
+    ) -> tuple[np.ndarray, np.ndarray, int]:
+        """The free run (over ``ok``) at or next to the route's column at each station, as
+        :meth:`_choose_band` returns it; ahead of the rear axle it ends where there is none or
+        where the route is ``off_band``."""
+        if self._kernels_on:
+            assert _ck is not None
+            return _ck.band_around_route(ok, route_j, off_band, i0, j0)
+        if "runs" not in cache:
+            cache["runs"] = _runs(ok)
+        S = ok.shape[0]
+        lo_j = np.zeros(S, np.int64)
+        hi_j = np.zeros(S, np.int64)
+        for i, (j, off) in enumerate(zip(route_j.tolist(), off_band.tolist(), strict=True)):
+            runs = cache["runs"][i]
+            pick = [r for r in runs if r[0] - 1 <= j <= r[1] + 1]
+            if i <= i0:
+                pick = pick or [r for r in runs if r[0] <= j0 <= r[1]] or [(j0, j0)]
+            if i > i0 and (not pick or off):
+                lo_j[i:], hi_j[i:] = lo_j[i - 1], hi_j[i - 1]
+                return lo_j, hi_j, i
+            lo_j[i], hi_j[i] = pick[0]
+        return lo_j, hi_j, -1
 
     def _planner_view(
         self, snapshot: MapSnapshot, origin: np.ndarray, tangent: np.ndarray
@@ -701,9 +744,14 @@ class CorridorNMPC:
         target = np.clip(0.0, lo_t, hi_t)
         steer = 0.9 * self.steer_max
         ds = 0.05
+        s_stop = float(stations[-1]) + look
+        if self._kernels_on:
+            assert _ck is not None
+            s_arr, d_arr = _ck.pursuit(stations, target, s0, d0, psi0, look, steer, L, ds,
+                                       s_stop)
+            return self._route_on_stations(stations, s_arr, d_arr, s0, d0, psi0)
         s, d, psi = s0, d0, psi0
         s_path, d_path = [s], [d]
-        s_stop = float(stations[-1]) + look
         xs, ys = stations.tolist(), target.tolist()  # plain floats: np.interp per step is slow
         last = len(xs) - 1
         while s < s_stop:
@@ -722,7 +770,13 @@ class CorridorNMPC:
             psi += ds * math.tan(delta) / L
             s_path.append(s)
             d_path.append(d)
-        route = np.interp(stations, np.asarray(s_path), np.asarray(d_path))
+        return self._route_on_stations(stations, np.asarray(s_path), np.asarray(d_path), s0,
+                                       d0, psi0)
+
+    @staticmethod
+    def _route_on_stations(stations: np.ndarray, s_path: np.ndarray, d_path: np.ndarray,
+                           s0: float, d0: float, psi0: float) -> np.ndarray:
+        route = np.interp(stations, s_path, d_path)
         back = stations < s0
         route[back] = d0 + (stations[back] - s0) * math.tan(psi0)
         return route

@@ -1,0 +1,180 @@
+"""Compiled (numba) kernels of :class:`testbed.control.corridor.CorridorNMPC`'s discrete choice.
+
+Imported by :mod:`testbed.control.corridor` only when numba is importable. The Python loops
+there stay the reference and the fallback; these give the same indices and floats
+(``tests/test_corridor_kernels.py`` compares the two on seeded random masks). The Python
+versions walk lists of free runs per station and integrate the route's pursuit in ~200 small
+steps: ~1.5 ms of every control step, a few microseconds here. Compiled on first call (see
+:func:`warm_up`) and cached on disk (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+POLICY_CODES = {"reference": 0, "left": 1, "right": 2}
+
+
+@numba.njit(**_JIT)
+def _run_around(row: np.ndarray, j: int) -> tuple[int, int]:
+    """The True run of ``row`` that contains column ``j`` as (start, end), or (-1, -1)."""
+    if j < 0 or j >= row.size or not row[j]:
+        return -1, -1
+    a = j
+    while a > 0 and row[a - 1]:
+        a -= 1
+    b = j
+    while b < row.size - 1 and row[b + 1]:
+        b += 1
+    return a, b
+
+
+@numba.njit(**_JIT)
+def choose_band(
+    ok_hard: np.ndarray, i0: int, j0: int, j_ref: int, policy: int
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The free run kept at each station (the first loop of ``CorridorNMPC._corridor``).
+
+    Returns ``(lo_j, hi_j, i_end)``: the run's first and last lateral index per station and the
+    station where no run continues the previous one (-1 if the band reaches the end); from
+    ``i_end`` on the indices repeat the last station's.
+    """
+    n_s, n_d = ok_hard.shape
+    lo_j = np.zeros(n_s, np.int64)
+    hi_j = np.zeros(n_s, np.int64)
+    cur_a, cur_b = j0, j0
+    for i in range(n_s):
+        row = ok_hard[i]
+        if i <= i0:
+            a, b = _run_around(row, j0)
+            if a < 0:
+                a, b = j0, j0
+            cur_a, cur_b = a, b
+        else:
+            best_a, best_b = -1, -1
+            best_key = 0
+            j = 0
+            while j < n_d:  # the runs in order, keeping those that overlap the previous one
+                if not row[j]:
+                    j += 1
+                    continue
+                a = j
+                while j < n_d and row[j]:
+                    j += 1
+                b = j - 1
+                if a <= cur_b and b >= cur_a:
+                    if policy == 1:  # left: the largest end (runs are disjoint: unique)
+                        key = -b
+                    elif policy == 2:  # right: the smallest start
+                        key = a
+                    elif a <= j_ref <= b:  # reference: the run nearest the reference column
+                        key = 0
+                    else:
+                        key = min(abs(a - j_ref), abs(b - j_ref))
+                    if best_a < 0 or key < best_key:  # strict: the first of equals, as min()
+                        best_a, best_b, best_key = a, b, key
+            if best_a < 0:
+                lo_j[i:] = lo_j[i - 1]
+                hi_j[i:] = hi_j[i - 1]
+                return lo_j, hi_j, i
+            cur_a, cur_b = best_a, best_b
+        lo_j[i], hi_j[i] = cur_a, cur_b
+    return lo_j, hi_j, -1
+
+
+@numba.njit(**_JIT)
+def band_around_route(
+    ok: np.ndarray, route_j: np.ndarray, off_band: np.ndarray, i0: int, j0: int
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The free run around the route at each station (the second loop of ``_corridor``).
+
+    A run is taken when the route's column is in it or next to it (the first such run);
+    behind the rear axle, else the run around ``j0``, else ``j0`` alone. Returns
+    ``(lo_j, hi_j, i_end)`` like :func:`choose_band`, ``i_end`` the first station ahead of the
+    rear axle with no such run or where the route is off the known-free band.
+    """
+    n_s, n_d = ok.shape
+    lo_j = np.zeros(n_s, np.int64)
+    hi_j = np.zeros(n_s, np.int64)
+    for i in range(n_s):
+        row = ok[i]
+        j = route_j[i]
+        pa, pb = -1, -1
+        k = 0
+        while k < n_d:
+            if not row[k]:
+                k += 1
+                continue
+            a = k
+            while k < n_d and row[k]:
+                k += 1
+            b = k - 1
+            if a - 1 <= j <= b + 1:
+                pa, pb = a, b
+                break
+        if i <= i0 and pa < 0:
+            pa, pb = _run_around(row, j0)
+            if pa < 0:
+                pa, pb = j0, j0
+        if i > i0 and (pa < 0 or off_band[i]):
+            lo_j[i:] = lo_j[i - 1]
+            hi_j[i:] = hi_j[i - 1]
+            return lo_j, hi_j, i
+        lo_j[i], hi_j[i] = pa, pb
+    return lo_j, hi_j, -1
+
+
+@numba.njit(**_JIT)
+def pursuit(
+    xs: np.ndarray, ys: np.ndarray, s0: float, d0: float, psi0: float, look: float,
+    steer: float, wheelbase: float, ds: float, s_stop: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pure pursuit of the piecewise-linear target ``ys(xs)`` from (s0, d0, psi0), ``look``
+    ahead, steering clipped at ``steer``, integrated in steps of ``ds`` until ``s >= s_stop``
+    (the loop of ``CorridorNMPC._route``). Returns the path's (s, d) samples."""
+    cap = 16
+    s_path = np.empty(cap)
+    d_path = np.empty(cap)
+    s, d, psi = s0, d0, psi0
+    s_path[0], d_path[0] = s, d
+    n = 1
+    last = xs.size - 1
+    while s < s_stop:
+        s_look = s + look
+        j = np.searchsorted(xs, s_look, side="right") - 1
+        if j < 0:
+            d_look = ys[0]
+        elif j >= last:
+            d_look = ys[last]
+        else:
+            d_look = ys[j] + (ys[j + 1] - ys[j]) * (s_look - xs[j]) / (xs[j + 1] - xs[j])
+        alpha = math.atan2(d_look - d, look) - psi
+        delta = max(-steer, min(steer, math.atan2(2.0 * wheelbase * math.sin(alpha), look)))
+        s += ds * math.cos(psi)
+        d += ds * math.sin(psi)
+        psi += ds * math.tan(delta) / wheelbase
+        if n == cap:
+            cap *= 2
+            s_new = np.empty(cap)
+            d_new = np.empty(cap)
+            s_new[:n] = s_path[:n]
+            d_new[:n] = d_path[:n]
+            s_path, d_path = s_new, d_new
+        s_path[n], d_path[n] = s, d
+        n += 1
+    return s_path[:n], d_path[:n]
+
+
+def warm_up() -> None:
+    """Compile (or load from the disk cache) every kernel now, with the argument types the
+    controller passes, so that the first control step does not pay for it."""
+    ok = np.ones((3, 4), bool)
+    choose_band(ok, 0, 1, 1, 0)
+    band_around_route(ok, np.ones(3, np.int64), np.zeros(3, bool), 0, 1)
+    xs = np.arange(3.0)
+    pursuit(xs, np.zeros(3), 0.0, 0.0, 0.0, 1.5, 0.17, 0.9, 0.05, 1.0)

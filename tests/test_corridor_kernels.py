@@ -1,0 +1,119 @@
+"""The corridor NMPC's discrete choice: the compiled kernels give the Python reference's results.
+
+The behaviour itself (which side, where the corridor ends, the route's lane change) is tested in
+``test_corridor_nmpc.py`` on the default path, the kernels; here both paths run on seeded
+random free-space masks (forks, dead ends, narrow gaps) and must agree exactly.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from nmpc_scene import CAR
+
+from testbed.control import NMPCConfig, corridor
+
+pytestmark = pytest.mark.skipif(corridor._ck is None, reason="numba not importable")
+
+
+def _controllers() -> tuple[corridor.CorridorNMPC, corridor.CorridorNMPC]:
+    # the discrete choice needs no solver: nothing is built
+    return (corridor.CorridorNMPC(NMPCConfig(), CAR, use_numba=False),
+            corridor.CorridorNMPC(NMPCConfig(), CAR, use_numba=True))
+
+
+def _random_free(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    """Free space with obstacles of random size, and now and then a wall with gaps."""
+    free = np.ones(shape, bool)
+    for _ in range(rng.integers(0, 25)):
+        i, j = rng.integers(0, shape[0]), rng.integers(0, shape[1])
+        free[i : i + rng.integers(1, 15), j : j + rng.integers(1, 30)] = False
+    if rng.random() < 0.5:  # a wall across with one or two gaps: forks and dead ends
+        i = rng.integers(shape[0] // 3, shape[0])
+        free[i : i + 3] = False
+        for _ in range(rng.integers(0, 3)):
+            j = rng.integers(0, shape[1])
+            free[i : i + 3, j : j + rng.integers(3, 20)] = True
+    return free
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_band_choice_and_band_around_route_match_the_python_loops(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    py, nb = _controllers()
+    shape = (py._stations.size, py._lat.size)
+    for _ in range(6):
+        ok_hard = _random_free(rng, shape)
+        ok = ok_hard & (rng.random(shape) > 0.02)  # unobserved cells too
+        i0 = int(rng.integers(0, 15))
+        j0 = int(rng.integers(0, shape[1]))
+        j_ref = int(rng.integers(0, shape[1]))
+        for policy in ("reference", "left", "right"):
+            ref = py._choose_band(ok_hard, i0, j0, j_ref, policy, {})
+            out = nb._choose_band(ok_hard, i0, j0, j_ref, policy, {})
+            np.testing.assert_array_equal(ref[0], out[0])
+            np.testing.assert_array_equal(ref[1], out[1])
+            assert ref[2] == out[2]
+        route_j = np.clip(j0 + np.cumsum(rng.integers(-1, 2, shape[0])), 0, shape[1] - 1)
+        off_band = rng.random(shape[0]) < 0.03
+        ref = py._band_around_route(ok, route_j, off_band, i0, j0, {})
+        out = nb._band_around_route(ok, route_j, off_band, i0, j0, {})
+        np.testing.assert_array_equal(ref[0], out[0])
+        np.testing.assert_array_equal(ref[1], out[1])
+        assert ref[2] == out[2]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_route_pursuit_matches_the_python_loop(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    py, nb = _controllers()
+    st = py._stations
+    for _ in range(8):
+        # a band that moves sideways (a lane change, a swerve) and may end early
+        centre = np.cumsum(rng.normal(0.0, 0.05, st.size))
+        half = rng.uniform(0.3, 1.5)
+        s_end = float(st[-1]) if rng.random() < 0.5 else float(rng.uniform(2.0, st[-1]))
+        args = (st, centre - half, centre + half, s_end, float(rng.uniform(0.0, 0.2)),
+                float(rng.uniform(-0.5, 0.5)), float(rng.uniform(-0.15, 0.15)))
+        np.testing.assert_allclose(nb._route(*args), py._route(*args), rtol=0.0, atol=1e-12)
+
+
+def test_warm_up_compiles_every_corridor_kernel() -> None:
+    # in a fresh interpreter, as the other tests compiled them in this one
+    probe = ("from testbed.control import corridor_kernels as k; k.warm_up(); "
+             "print(*(len(f.signatures) for f in (k.choose_band, k.band_around_route, "
+             "k.pursuit)))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["1", "1", "1"]
+
+
+def test_the_route_turns_no_tighter_than_the_steering_limit() -> None:
+    # a 2 m lane change seen at once: the pursuit's heading rate keeps to 90 % of the limit
+    _, nb = _controllers()
+    st = nb._stations
+    lo, hi = np.where(st > 3.0, 1.8, -0.2), np.where(st > 3.0, 2.2, 0.2)
+    route = nb._route(st, lo, hi, float(st[-1]), 0.0, 0.0, 0.0)
+    slope = np.gradient(route, st)
+    curvature = np.gradient(slope, st) / (1.0 + slope**2) ** 1.5
+    k_max = math.tan(0.9 * nb.steer_max) / nb.wheelbase
+    assert np.max(np.abs(curvature[st > 0.5])) <= 1.05 * k_max
+    assert abs(route[-1] - 2.0) < 0.25  # and it gets there
+
+
+def test_a_fork_equidistant_from_the_reference_keeps_the_first_run_on_both_paths() -> None:
+    # min() keeps the first of equal keys: the run on the right (lower lateral index)
+    py, nb = _controllers()
+    shape = (py._stations.size, py._lat.size)
+    j_ref = shape[1] // 2
+    ok_hard = np.ones(shape, bool)
+    ok_hard[10:, :] = False
+    ok_hard[10:, j_ref - 8 : j_ref - 2] = True  # ends 3 cells right of the reference
+    ok_hard[10:, j_ref + 3 : j_ref + 9] = True  # starts 3 cells left of it
+    for ctl in (py, nb):
+        lo_j, hi_j, i_end = ctl._choose_band(ok_hard, 5, j_ref, j_ref, "reference", {})
+        assert (lo_j[10], hi_j[10], i_end) == (j_ref - 8, j_ref - 3, -1)
