@@ -98,8 +98,10 @@ _IPOPT_MONOTONE = {"ipopt.mu_strategy": "monotone", "ipopt.tol": 1e-6,
 # central path at a small barrier. A monotone barrier from mu = 1e-7 stays there; the adaptive
 # one re-centres from 1e-2 and pays a quality-function search per iteration (the bench's 149
 # warm solves, replayed: 2.8 -> 2.2 iterations on average, the slowest 47 -> 18, 19 % less time).
+# MUMPS's own matrix scaling is off there too: near the solution the KKT matrix is well scaled,
+# and computing the scaling costs 7 % of a warm solve (same iterates to 1e-6 on those problems).
 _IPOPT_WARM = {"ipopt.warm_start_init_point": "yes", "ipopt.mu_strategy": "monotone",
-               "ipopt.mu_init": 1e-7}
+               "ipopt.mu_init": 1e-7, "ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0}
 # calc_lam_p: CasADi would otherwise evaluate the constraints' Jacobian in the ~470 parameters
 # after every solve, for multipliers nobody reads (6 ms of a 10 ms solve on a free road).
 _IPOPT_OPTIONS = {
