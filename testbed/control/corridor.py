@@ -217,6 +217,7 @@ class CorridorNMPC:
         # over a distance D ahead (an S-bend back to the same heading) is D^2 / (4 R_min)
         self._r_min_m = self.wheelbase / math.tan(self.steer_max)
         self._lat = np.arange(-_HALF_WIDTH_M, _HALF_WIDTH_M + 1e-9, _LATERAL_M)
+        self._grid = np.meshgrid(self._stations, self._lat, indexing="ij")  # (s, d) per sample
         self._solver: Any = None
         self._solver_robust: Any = None
         self._last_plan: tuple[np.ndarray, np.ndarray] | None = None  # (poses, controls)
@@ -503,7 +504,7 @@ class CorridorNMPC:
         the blocked cells that are blocked by what is known (forbidden, not climbable, a hazard
         at a zero threshold, off the map), not merely by being unobserved."""
         nrm = np.array([-tangent[1], tangent[0]])
-        ss, dd = np.meshgrid(self._stations, self._lat, indexing="ij")
+        ss, dd = self._grid
         x = origin[0] + ss * tangent[0] + dd * nrm[0]
         y = origin[1] + ss * tangent[1] + dd * nrm[1]
         iy, ix = snapshot.world_to_cell(x, y)

@@ -242,12 +242,14 @@ class ClosedLoop:
                 if step % steps_control == 0:
                     t0 = time.perf_counter()
                     vs = car.state()
+                    # the map the planner gets is the mapper's work, not the planner's
                     snapshot, snapshot_step = mapper.snapshot(), step
                     if snapshot.origin_xy != forbidden_origin:  # static world: same window,
                         forbidden_origin = snapshot.origin_xy  # same mask
                         forbidden = np.asarray(
                             self.scenario.world.forbidden_mask(*snapshot.cell_centers()), bool
                         )
+                    t0 = timers.add("mapping", t0)
                     result = planner.step(
                         (vs.x_m, vs.y_m, vs.yaw_rad), snapshot, reference, self.threshold_j,
                         forbidden=forbidden,
