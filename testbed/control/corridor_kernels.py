@@ -35,6 +35,20 @@ def _run_around(row: np.ndarray, j: int) -> tuple[int, int]:
 
 
 @numba.njit(**_JIT)
+def _next_run(row: np.ndarray, start: int) -> tuple[int, int]:
+    """The first True run of ``row`` at or after ``start`` as (first, last), or (-1, -1)."""
+    a = start
+    while a < row.size and not row[a]:
+        a += 1
+    if a >= row.size:
+        return -1, -1
+    b = a
+    while b < row.size - 1 and row[b + 1]:
+        b += 1
+    return a, b
+
+
+@numba.njit(**_JIT)
 def choose_band(
     ok_hard: np.ndarray, i0: int, j0: int, j_ref: int, policy: int
 ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -44,7 +58,7 @@ def choose_band(
     station where no run continues the previous one (-1 if the band reaches the end); from
     ``i_end`` on the indices repeat the last station's.
     """
-    n_s, n_d = ok_hard.shape
+    n_s = ok_hard.shape[0]
     lo_j = np.zeros(n_s, np.int64)
     hi_j = np.zeros(n_s, np.int64)
     cur_a, cur_b = j0, j0
@@ -58,15 +72,8 @@ def choose_band(
         else:
             best_a, best_b = -1, -1
             best_key = 0
-            j = 0
-            while j < n_d:  # the runs in order, keeping those that overlap the previous one
-                if not row[j]:
-                    j += 1
-                    continue
-                a = j
-                while j < n_d and row[j]:
-                    j += 1
-                b = j - 1
+            a, b = _next_run(row, 0)
+            while a >= 0:  # the runs in order, keeping those that overlap the previous one
                 if a <= cur_b and b >= cur_a:
                     if policy == 1:  # left: the largest end (runs are disjoint: unique)
                         key = -b
@@ -78,6 +85,7 @@ def choose_band(
                         key = min(abs(a - j_ref), abs(b - j_ref))
                     if best_a < 0 or key < best_key:  # strict: the first of equals, as min()
                         best_a, best_b, best_key = a, b, key
+                a, b = _next_run(row, b + 1)
             if best_a < 0:
                 lo_j[i:] = lo_j[i - 1]
                 hi_j[i:] = hi_j[i - 1]
@@ -98,25 +106,19 @@ def band_around_route(
     ``(lo_j, hi_j, i_end)`` like :func:`choose_band`, ``i_end`` the first station ahead of the
     rear axle with no such run or where the route is off the known-free band.
     """
-    n_s, n_d = ok.shape
+    n_s = ok.shape[0]
     lo_j = np.zeros(n_s, np.int64)
     hi_j = np.zeros(n_s, np.int64)
     for i in range(n_s):
         row = ok[i]
         j = route_j[i]
         pa, pb = -1, -1
-        k = 0
-        while k < n_d:
-            if not row[k]:
-                k += 1
-                continue
-            a = k
-            while k < n_d and row[k]:
-                k += 1
-            b = k - 1
+        a, b = _next_run(row, 0)
+        while a >= 0:
             if a - 1 <= j <= b + 1:
                 pa, pb = a, b
                 break
+            a, b = _next_run(row, b + 1)
         if i <= i0 and pa < 0:
             pa, pb = _run_around(row, j0)
             if pa < 0:
