@@ -298,3 +298,37 @@ def test_three_joules_meets_the_border_square(ctl) -> None:
     assert len(before) > 20
     assert max(abs(s[1] - 4.0) for s in before) < 0.02
     assert max(abs(s[2]) for s in before) < 0.02
+
+
+def test_a_car_at_its_bands_edge_heading_out_of_it_gets_a_plan(ctl) -> None:
+    # Off the road below y = 3.3 m (forbidden). The car stands exactly on the edge of the band
+    # its rear axle may use, heading 0.09 rad out of it: it cannot turn back without drifting
+    # 2 cm further out (psi^2 / (2 kappa_max)), so with the band hard from the first stage only
+    # standing still is feasible and every solve failed. The first stages may use part of the
+    # lateral margin: a plan is found, and the exact check still finds the footprint clear.
+    snap = _map(hazard=False)
+    forbidden = np.zeros(snap.shape, bool)
+    forbidden[:33, :] = True
+    seen = []
+    orig = ctl._corridor
+
+    def corridor(*args, **kwargs):
+        cor = orig(*args, **kwargs)
+        seen.append(cor)
+        return cor
+
+    ctl._corridor = corridor
+    try:
+        ctl.reset()
+        ctl.step((5.0, 4.0, 0.0), snap, REF, 3.0, forbidden)
+        lo = seen[0].lo[np.searchsorted(seen[0].stations, 0.0)]  # the band's edge, d (m)
+        assert -0.4 < lo < 0.0  # the forbidden edge at d = -0.7 plus the half-width and margin
+        hist, _ = _run(ctl, snap, (5.0, 4.0 + lo, -0.09), 3.0, 15, forbidden=forbidden)
+    finally:
+        del ctl._corridor
+    assert all(r.fallback is None for _, r in hist), [r.fallback for _, r in hist]
+    for _, r in hist:
+        pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, _foot(ctl))
+        cells = pr.cells
+        assert not forbidden[cells[:, 0], cells[:, 1]].any()
+    assert hist[-1][0][0] > 6.5  # and it drives on

@@ -89,6 +89,8 @@ _STATION_M = 0.1  # sampling of the map along s (m)
 _LATERAL_M = 0.1  # sampling of the map across d (m)
 _HALF_WIDTH_M = 6.0  # lateral extent of the sampled corridor (m)
 _LOOKAHEAD_M = 9.5  # stations sampled ahead of the rear axle (the map reaches 10 m)
+_BAND_GRACE_SHARE = 0.5  # of the lateral margin, usable at the first stage (see _nlp)
+_BAND_RECOVERY_STEPS = 10  # stages over which that grace fades out
 # Adaptive barrier and a 1e-4 optimality tolerance: half the iterations of the defaults on
 # replayed closed-loop problems (p50 12 -> 6). Feasibility keeps IPOPT's own tolerance, the
 # solver threshold a 5 % margin, and every plan is verified exactly before it is executed.
@@ -193,6 +195,7 @@ class CorridorNMPC:
         width = float(robot.track_m) + float(
             config.wheel_width_m or getattr(robot, "wheel_width_m", 0.8 * robot.wheel_radius_m)
         )
+        self.lateral_margin_m = lateral_margin_m
         self.half_width_m = 0.5 * width + lateral_margin_m
         self.lead_m = contact_lead_m
         self.route_tolerance_m = route_tolerance_m
@@ -295,6 +298,28 @@ class CorridorNMPC:
             hc = ca.fmin(ca.fmax(h, 0.0), R)
             return 0.5 * m * v * v * (2.0 * R * hc - hc * hc) / (R * R)
 
+        # Grace at the bands' edges. The bands are conservative splines and plans run along
+        # their edges, so after the frame moves on a lattice step or the map changes, the car
+        # can stand at an edge heading out of the band (or a few mm outside it). A kinematic car
+        # cannot turn back without moving on (psi^2 / (2 kappa_max): 2 cm at 0.1 rad), so with
+        # the bands hard from the first stage on, only standing still would be feasible and
+        # IPOPT reports the problem infeasible (the 0 J lane change ended in a fallback so).
+        # The first stages may therefore use half the lateral margin, plus what
+        # the car is outside now, fading to nothing after _BAND_RECOVERY_STEPS; the exact check
+        # still requires a footprint clear of every blocked cell.
+        head0 = ca.vertcat(ca.cos(x0[2]), ca.sin(x0[2]))
+        s_r0, d_r0 = ca.dot(x0[0:2] - o, tng), ca.dot(x0[0:2] - o, nrm)
+        s_f0 = ca.dot(x0[0:2] + L * head0 - o, tng)
+        d_f0 = ca.dot(x0[0:2] + L * head0 - o, nrm)
+        reach0 = _KNOT_M + 0.1
+        grace_m = _BAND_GRACE_SHARE * self.lateral_margin_m
+        grace = (
+            ca.fmax(field(c_los, s_r0, -0.5, reach0) - d_r0, 0.0) + grace_m,
+            ca.fmax(d_r0 - field(c_his, s_r0, -0.5, reach0), 0.0) + grace_m,
+            ca.fmax(field(c_lo, s_f0, L - 0.5, L + reach0) - d_f0, 0.0) + grace_m,
+            ca.fmax(d_f0 - field(c_hi, s_f0, L - 0.5, L + reach0), 0.0) + grace_m,
+        )
+
         g, lbg, ubg = [X[:, 0] - x0], [0.0] * 3, [0.0] * 3
         # (stage, kind) of every row: how the duals of the last solve are shifted one stage on
         # to warm-start the next (see _shifted_duals)
@@ -344,8 +369,10 @@ class CorridorNMPC:
                 # (one profile: see _coefficients), the front axle to the free band
                 lo_r = field(c_los, s_r, -0.5, s_reach + 0.1)
                 hi_r = field(c_his, s_r, -0.5, s_reach + 0.1)
-                g += [d_r - lo_r, hi_r - d_r, d_f - lo_f, hi_f - d_f, s_end - s_lead - end_slack,
-                      s_r]
+                fade = max(0.0, 1.0 - (k - 1) / _BAND_RECOVERY_STEPS)
+                g += [d_r - lo_r + fade * grace[0], hi_r - d_r + fade * grace[1],
+                      d_f - lo_f + fade * grace[2], hi_f - d_f + fade * grace[3],
+                      s_end - s_lead - end_slack, s_r]
                 lbg += [0.0, 0.0, 0.0, 0.0, 0.0, -0.5]
                 ubg += [ca.inf] * 6
                 g.append(X[:, k] - _step(X[:, k - 1], U[:, k - 1], dt, L))
