@@ -21,14 +21,15 @@ plan must stop before it. Corridors are ranked: not closed by a known obstacle f
 route being driven (no dithering between sides), then the reference, then the longest reach.
 
 **The NLP.** The rear axle keeps within ``route_tolerance_m`` of the route (hard), both axles in
-the band, the front tyres short of the corridor's end. The cost's reference states are the
-scenario's reference moved sideways onto the route (where the route is the reference, they are
-the paper's): with a 3 s horizon the paper's cost alone leaves a lane change until it is too
-late for an 11 deg steering limit. ``Lam(s)`` is the cumulative ``da * lambda`` a footprint row
-sweeps up to s at the worst lateral placement near the route, ``Hd(s)`` the largest H there; a
-row's station is the rear axle's plus the wheelbase (front row), whatever the heading, so that
-yawing cannot hold a row back on a border's steep profile. The
-surrogate risk is the paper's sum over the leading (front-tyre) row's stations ``f_k``,
+the band (the first second may use half of ``lateral_margin_m``, so that a car on a band's edge
+heading out of it can turn back), the front tyres short of the corridor's end. The cost's
+reference states are the scenario's reference moved sideways onto the route (where the route is
+the reference, they are the paper's): with a 3 s horizon the paper's cost alone leaves a lane
+change until it is too late for an 11 deg steering limit. ``Lam(s)`` is the cumulative
+``da * lambda`` a footprint row sweeps up to s at the worst lateral placement near the route,
+``Hd(s)`` the largest H there; a row's station is the rear axle's plus the wheelbase (front
+row), whatever the heading, so that yawing cannot hold a row back on a border's steep profile.
+The surrogate risk is the paper's sum over the leading (front-tyre) row's stations ``f_k``,
 ``E = sum_k exp(-(Lam_now + Lam(f_k) - Lam(f_0))) (1 - exp(-(Lam(f_k+1) - Lam(f_k)))) r(v_k, Hd)``
 plus the cells under the car now. Because a spline spreads a border over two knots either side,
 each stage's own collision term is bounded by the threshold as well (E[r] <= max_i r_i, so this
