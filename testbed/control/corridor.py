@@ -305,9 +305,9 @@ class CorridorNMPC:
         # cannot turn back without moving on (psi^2 / (2 kappa_max): 2 cm at 0.1 rad), so with
         # the bands hard from the first stage on, only standing still would be feasible and
         # IPOPT reports the problem infeasible (the 0 J lane change ended in a fallback so).
-        # The first stages may therefore use half the lateral margin, plus what
-        # the car is outside now, fading to nothing after _BAND_RECOVERY_STEPS; the exact check
-        # still requires a footprint clear of every blocked cell.
+        # The first stages may therefore use half the lateral margin, plus what the car is
+        # outside now, fading to nothing after _BAND_RECOVERY_STEPS; the exact check still
+        # requires a footprint clear of every blocked cell.
         head0 = ca.vertcat(ca.cos(x0[2]), ca.sin(x0[2]))
         s_r0, d_r0 = ca.dot(x0[0:2] - o, tng), ca.dot(x0[0:2] - o, nrm)
         s_f0 = ca.dot(x0[0:2] + L * head0 - o, tng)
