@@ -98,13 +98,14 @@ _BAND_RECOVERY_STEPS = 10  # stages over which that grace fades out
 _IPOPT_MONOTONE = {"ipopt.mu_strategy": "monotone", "ipopt.tol": 1e-6,
                    "ipopt.acceptable_tol": 1e-4}
 # The warm start is the last solution shifted, multipliers included: already close to the
-# central path at a small barrier. A monotone barrier from mu = 1e-7 stays there; the adaptive
-# one re-centres from 1e-2 and pays a quality-function search per iteration (the bench's 149
-# warm solves, replayed: 2.8 -> 2.2 iterations on average, the slowest 47 -> 18, 19 % less time).
+# central path at a small barrier. A monotone barrier from mu = 1e-5 stays near it; the adaptive
+# one re-centres from 1e-2 and pays a quality-function search per iteration. On 673 warm solves
+# of three closed-loop runs (0 J, 3 J seed 1, 40 J): mean 5.2 -> 4.6 ms, 2.4 -> 2.0 iterations,
+# none failed; from 1e-7 two hit the 50-iteration limit, from 1e-4 the mean was 5.8 ms.
 # MUMPS's own matrix scaling is off there too: near the solution the KKT matrix is well scaled,
 # and computing the scaling costs 7 % of a warm solve (same iterates to 1e-6 on those problems).
 _IPOPT_WARM = {"ipopt.warm_start_init_point": "yes", "ipopt.mu_strategy": "monotone",
-               "ipopt.mu_init": 1e-7, "ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0}
+               "ipopt.mu_init": 1e-5, "ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0}
 # calc_lam_p: CasADi would otherwise evaluate the constraints' Jacobian in the ~470 parameters
 # after every solve, for multipliers nobody reads (6 ms of a 10 ms solve on a free road).
 _IPOPT_OPTIONS = {
