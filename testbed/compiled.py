@@ -1,5 +1,6 @@
-"""The one rule for optional numba kernels (lidar sensor, planner map view): ``use_numba`` None
-runs them when numba is importable, True requires them, False runs the numpy reference."""
+"""The one rule for optional numba kernels (lidar sensor, planner map view, corridor NMPC):
+``use_numba`` None runs them when numba is importable, True requires them, False runs the
+numpy/Python reference."""
 
 from __future__ import annotations
 

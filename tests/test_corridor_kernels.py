@@ -68,7 +68,8 @@ def test_band_choice_and_band_around_route_match_the_python_loops(seed: int) -> 
 
 
 @pytest.mark.parametrize("seed", range(5))
-def test_route_pursuit_matches_the_python_loop(seed: int) -> None:
+def test_the_compiled_route_matches_the_interpreted_one(seed: int) -> None:
+    # one pursuit source (route_pursuit), run by numba and by the interpreter
     rng = np.random.default_rng(seed)
     py, nb = _controllers()
     st = py._stations

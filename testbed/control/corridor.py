@@ -50,7 +50,6 @@ prefix followed by a stop, or stopping here). The planner sees the map through
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
 import functools
 import math
@@ -62,7 +61,7 @@ import casadi as ca
 import numpy as np
 
 from testbed.compiled import use_kernels
-from testbed.control import map_view
+from testbed.control import map_view, route_pursuit
 from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
 from testbed.control.reference import reference_states
@@ -451,8 +450,8 @@ class CorridorNMPC:
         # gives up after 50 iterations: a shifted plan that needs more is far from the new
         # optimum (a hazard just came into view) and the pursuit guess then converges in a
         # fraction of the 120 the warm start would still spend (replayed closed-loop 3 J run:
-        # slowest step 313 -> 211 ms, same plans; the kinematic bench's slowest warm solve
-        # takes 47 iterations)
+        # slowest step 313 -> 211 ms, same plans; on 673 warm solves of three closed-loop runs
+        # the slowest took 40 iterations)
         self._solver_warm = ca.nlpsol("corridor_nmpc_warm", "ipopt", nlp, {
             **opts, **_IPOPT_WARM, "ipopt.max_iter": min(50, opts["ipopt.max_iter"])})
         where = {tag: i for i, tag in enumerate(self._row_tags)}
@@ -777,37 +776,8 @@ class CorridorNMPC:
         steer = 0.9 * self.steer_max
         ds = 0.05
         s_stop = float(stations[-1]) + look
-        if self._kernels_on:
-            assert _ck is not None
-            s_arr, d_arr = _ck.pursuit(stations, target, s0, d0, psi0, look, steer, L, ds,
-                                       s_stop)
-            return self._route_on_stations(stations, s_arr, d_arr, s0, d0, psi0)
-        s, d, psi = s0, d0, psi0
-        s_path, d_path = [s], [d]
-        xs, ys = stations.tolist(), target.tolist()  # plain floats: np.interp per step is slow
-        last = len(xs) - 1
-        while s < s_stop:
-            s_look = s + look
-            j = bisect.bisect_right(xs, s_look) - 1
-            if j < 0:
-                d_look = ys[0]
-            elif j >= last:
-                d_look = ys[last]
-            else:
-                d_look = ys[j] + (ys[j + 1] - ys[j]) * (s_look - xs[j]) / (xs[j + 1] - xs[j])
-            alpha = math.atan2(d_look - d, look) - psi
-            delta = max(-steer, min(steer, math.atan2(2.0 * L * math.sin(alpha), look)))
-            s += ds * math.cos(psi)
-            d += ds * math.sin(psi)
-            psi += ds * math.tan(delta) / L
-            s_path.append(s)
-            d_path.append(d)
-        return self._route_on_stations(stations, np.asarray(s_path), np.asarray(d_path), s0,
-                                       d0, psi0)
-
-    @staticmethod
-    def _route_on_stations(stations: np.ndarray, s_path: np.ndarray, d_path: np.ndarray,
-                           s0: float, d0: float, psi0: float) -> np.ndarray:
+        run = _ck.pursuit if self._kernels_on and _ck is not None else route_pursuit.pursuit
+        s_path, d_path = run(stations, target, s0, d0, psi0, look, steer, L, ds, s_stop)
         route = np.interp(stations, s_path, d_path)
         back = stations < s0
         route[back] = d0 + (stations[back] - s0) * math.tan(psi0)

@@ -4,16 +4,17 @@ Imported by :mod:`testbed.control.corridor` only when numba is importable. The P
 there stay the reference and the fallback; these give the same indices and floats
 (``tests/test_corridor_kernels.py`` compares the two on seeded random masks). The Python
 versions walk lists of free runs per station and integrate the route's pursuit in ~200 small
-steps: ~1.5 ms of every control step, a few microseconds here. Compiled on first call (see
-:func:`warm_up`) and cached on disk (``cache=True``).
+steps: ~1.5 ms of every control step, a few microseconds here. The pursuit has one source,
+:func:`testbed.control.route_pursuit.pursuit`, run interpreted or compiled here. Compiled on
+first call (see :func:`warm_up`) and cached on disk (``cache=True``).
 """
 
 from __future__ import annotations
 
-import math
-
 import numba
 import numpy as np
+
+from testbed.control import route_pursuit
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
@@ -131,45 +132,8 @@ def band_around_route(
     return lo_j, hi_j, -1
 
 
-@numba.njit(**_JIT)
-def pursuit(
-    xs: np.ndarray, ys: np.ndarray, s0: float, d0: float, psi0: float, look: float,
-    steer: float, wheelbase: float, ds: float, s_stop: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Pure pursuit of the piecewise-linear target ``ys(xs)`` from (s0, d0, psi0), ``look``
-    ahead, steering clipped at ``steer``, integrated in steps of ``ds`` until ``s >= s_stop``
-    (the loop of ``CorridorNMPC._route``). Returns the path's (s, d) samples."""
-    cap = 16
-    s_path = np.empty(cap)
-    d_path = np.empty(cap)
-    s, d, psi = s0, d0, psi0
-    s_path[0], d_path[0] = s, d
-    n = 1
-    last = xs.size - 1
-    while s < s_stop:
-        s_look = s + look
-        j = np.searchsorted(xs, s_look, side="right") - 1
-        if j < 0:
-            d_look = ys[0]
-        elif j >= last:
-            d_look = ys[last]
-        else:
-            d_look = ys[j] + (ys[j + 1] - ys[j]) * (s_look - xs[j]) / (xs[j + 1] - xs[j])
-        alpha = math.atan2(d_look - d, look) - psi
-        delta = max(-steer, min(steer, math.atan2(2.0 * wheelbase * math.sin(alpha), look)))
-        s += ds * math.cos(psi)
-        d += ds * math.sin(psi)
-        psi += ds * math.tan(delta) / wheelbase
-        if n == cap:
-            cap *= 2
-            s_new = np.empty(cap)
-            d_new = np.empty(cap)
-            s_new[:n] = s_path[:n]
-            d_new[:n] = d_path[:n]
-            s_path, d_path = s_new, d_new
-        s_path[n], d_path[n] = s, d
-        n += 1
-    return s_path[:n], d_path[:n]
+# the route's pursuit: the one interpreted function, compiled (see route_pursuit)
+pursuit = numba.njit(**_JIT)(route_pursuit.pursuit)
 
 
 def warm_up() -> None:
