@@ -50,6 +50,20 @@ def _touches_hazard(c, snap, pose) -> bool:
     return touches_hazard(snap, pose, _foot(c))
 
 
+def _spy_corridors(mp: pytest.MonkeyPatch) -> list:
+    """Record every corridor the controller builds (in build order) while ``mp`` is active."""
+    seen: list = []
+    orig = CorridorNMPC._corridor
+
+    def spy(self, *args, **kwargs):
+        cor = orig(self, *args, **kwargs)
+        seen.append(cor)
+        return cor
+
+    mp.setattr(CorridorNMPC, "_corridor", spy)
+    return seen
+
+
 def test_free_road_tracks_reference_at_vmax(ctl) -> None:
     # 20 cm beside the reference at the start; after settling: lateral error < 5 cm, v_max
     snap = _map(hazard=False)
@@ -267,16 +281,8 @@ def test_corridor_sees_a_one_cell_border_from_every_offset_on_the_lattice(ctl) -
     lam[:, 150] = LAMBDA_ONE = 1000.0  # x in [15.0, 15.1)
     snap = MapSnapshot.synthetic(lam, np.where(lam > 0, 0.05, 0.0), resolution_m=0.1)
     seen = []
-    captured: list = []
-    orig = CorridorNMPC._corridor
-
-    def spy(self, *a, **k):
-        cor = orig(self, *a, **k)
-        captured.append(cor)
-        return cor
-
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(CorridorNMPC, "_corridor", spy)
+        captured = _spy_corridors(mp)
         for x in np.arange(10.0, 10.4, 0.05):
             captured.clear()
             ctl.reset()
@@ -309,23 +315,13 @@ def test_a_car_at_its_bands_edge_heading_out_of_it_gets_a_plan(ctl) -> None:
     snap = _map(hazard=False)
     forbidden = np.zeros(snap.shape, bool)
     forbidden[:33, :] = True
-    seen = []
-    orig = ctl._corridor
-
-    def corridor(*args, **kwargs):
-        cor = orig(*args, **kwargs)
-        seen.append(cor)
-        return cor
-
-    ctl._corridor = corridor
-    try:
+    with pytest.MonkeyPatch.context() as mp:
+        seen = _spy_corridors(mp)
         ctl.reset()
         ctl.step((5.0, 4.0, 0.0), snap, REF, 3.0, forbidden)
-        lo = seen[0].lo[np.searchsorted(seen[0].stations, 0.0)]  # the band's edge, d (m)
-        assert -0.4 < lo < 0.0  # the forbidden edge at d = -0.7 plus the half-width and margin
-        hist, _ = _run(ctl, snap, (5.0, 4.0 + lo, -0.09), 3.0, 15, forbidden=forbidden)
-    finally:
-        del ctl._corridor
+    lo = seen[0].lo[np.searchsorted(seen[0].stations, 0.0)]  # the band's edge, d (m)
+    assert -0.4 < lo < 0.0  # the forbidden edge at d = -0.7 plus the half-width and margin
+    hist, _ = _run(ctl, snap, (5.0, 4.0 + lo, -0.09), 3.0, 15, forbidden=forbidden)
     assert all(r.fallback is None for _, r in hist), [r.fallback for _, r in hist]
     for _, r in hist:
         pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, _foot(ctl))
