@@ -21,11 +21,13 @@ In none of them does any part of the car touch a curb, cone, pole or wall.
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from testbed.logs.reader import read_log
 from testbed.loop.config import RunOptions
@@ -180,25 +182,36 @@ def test_curb_at_three_joules_climbs_or_stalls_within_the_threshold(run_curb_3j)
     assert result.collision is None
 
 
-def test_same_seed_gives_identical_state_and_control_logs(tmp_path) -> None:
-    def payloads(path: Path) -> tuple[list, list]:
-        log = read_log(path)
-        states = [(m.time_s, m.data) for m in log.topic("/vehicle/state")]
-        controls = []
-        for m in log.topic("/control"):
-            data = dict(m.data)
-            data.pop("solve_ms")  # wall-clock times: the only fields allowed to differ
-            data.pop("solver_ms")
-            controls.append((m.time_s, data))
-        return states, controls
+def _messages(path: Path) -> dict[str, list]:
+    """Every message of a log as (log time, payload bytes) per topic, in file order; /control
+    without its wall-clock times (the only fields allowed to differ between two runs)."""
+    with path.open("rb") as fh:
+        per_topic: dict[str, list] = {}
+        for _, channel, message in make_reader(fh).iter_messages(log_time_order=False):
+            data = message.data
+            if channel.topic == "/control":
+                payload = json.loads(data)
+                del payload["solve_ms"], payload["solver_ms"]
+                data = payload
+            per_topic.setdefault(channel.topic, []).append((message.log_time, data))
+    return per_topic
 
-    runs = []
-    for k in range(2):
+
+def test_same_seed_gives_identical_logs_whether_recorded_in_a_process_or_inline(
+    tmp_path,
+) -> None:
+    # 9 s: past the four wheels' impacts on the bump (6.5 and 8.6 s), so /impacts is compared
+    logs = []
+    for k, recorder in enumerate(("process", "inline")):
         out = tmp_path / f"det{k}.mcap"
-        ClosedLoop(RunOptions(scenario_path=WORLDS / "speed_bump.toml", out_path=out,
-                              risk_threshold_j=3.0, seed=11, duration_s=6.0)).run()
-        runs.append(payloads(out))
-    assert len(runs[0][0]) == 301 and len(runs[0][1]) == 61
-    assert runs[0] == runs[1]
-    # and the seed is recorded in the log
+        result = ClosedLoop(RunOptions(
+            scenario_path=WORLDS / "speed_bump.toml", out_path=out, risk_threshold_j=3.0,
+            seed=11, duration_s=9.0, recorder=recorder,
+        )).run()
+        logs.append(_messages(out))
+    assert len(logs[0]["/vehicle/state"]) == 451 and len(logs[0]["/control"]) == 91
+    assert len(logs[0]["/impacts"]) == len(result.impacts) == 4
+    assert sorted(logs[0]) == sorted(logs[1])
+    for topic in logs[0]:
+        assert logs[0][topic] == logs[1][topic], topic
     assert read_log(tmp_path / "det0.mcap").metadata_json("run")["seed"] == 11

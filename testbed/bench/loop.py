@@ -7,6 +7,13 @@ time over the loop's wall time (from the first physics step to the end); ``setup
 meshes, lidar scene, solver build: once per run) is reported apart, and
 ``real_time_factor_with_setup`` counts it too. The headline figures are the default (Embree)
 backend's.
+
+Parts of the loop (``breakdown_s``): ``physics`` (the engine's steps), ``contacts`` (each step's
+raw contact query, handed to the recorder), ``lidar``, ``mapping`` (the mapper's update and the
+snapshot the planner gets), ``nmpc`` (the planner's step) and ``logging`` (handing messages to
+the recorder). The recorder (:mod:`testbed.loop.recorder`: log writing, contact decoding,
+impact detection) runs in its own process: its busy time is ``recorder_process_s``, outside the
+loop's time.
 """
 
 from __future__ import annotations
@@ -58,6 +65,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "outcome": result.outcome,
                 "breakdown_s": breakdown,
                 "share": {k: v / wall for k, v in breakdown.items()},
+                "recorder_process_s": result.recorder_busy_s,
                 "log_bytes": (Path(tmp) / f"bench-{backend}.mcap").stat().st_size,
             }
     first = next(iter(per_backend.values()))

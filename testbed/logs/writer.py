@@ -121,6 +121,19 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def _open_for_writing(path: Path) -> Any:
+    try:
+        return open(path, "wb")  # the caller closes it
+    except OSError as exc:
+        raise LogError(f"cannot write log file {path}: {exc.strerror}") from None
+
+
+def check_writable(path: str | Path) -> None:
+    """Raise :class:`LogError` (as :class:`McapLogger` would) unless ``path`` can be written;
+    leaves an empty file there."""
+    _open_for_writing(Path(path)).close()
+
+
 class McapLogger:
     """Writes one run's MCAP file. Use as a context manager, or call :meth:`close`.
 
@@ -138,10 +151,7 @@ class McapLogger:
         flush_interval_s: float = 1.0,
     ) -> None:
         self.path = Path(path)
-        try:
-            self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        except OSError as exc:
-            raise LogError(f"cannot write log file {self.path}: {exc.strerror}") from None
+        self._stream = _open_for_writing(self.path)
         self._writer = Writer(
             self._stream, chunk_size=chunk_size_bytes, compression=CompressionType.ZSTD
         )

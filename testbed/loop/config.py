@@ -53,6 +53,9 @@ class RunOptions:
         controller: ``"corridor"`` (default: :class:`~testbed.control.corridor.CorridorNMPC`,
             the map as 1-D corridor profiles) or ``"patch"`` (:class:`~testbed.control.RiskNMPC`,
             2-D spline patches of the map; slower).
+        recorder: where the log is written and the wheel contacts analysed
+            (:mod:`testbed.loop.recorder`): ``"process"`` (default) in a worker process beside
+            the loop, ``"inline"`` in the loop's process. Same messages either way.
     """
 
     scenario_path: Path
@@ -66,6 +69,7 @@ class RunOptions:
     log_point_clouds: bool = True
     nmpc_time_budget_ms: float = param(5000.0, gt=0.0)
     controller: Literal["corridor", "patch"] = "corridor"
+    recorder: Literal["process", "inline"] = "process"
     rates: LogRates = dataclasses.field(default_factory=LogRates)
 
     def __post_init__(self) -> None:

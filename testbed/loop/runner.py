@@ -1,10 +1,11 @@
 """The closed loop: lidar -> Lambda-Field mapper -> NMPC -> car in PyBullet, logged to MCAP.
 
 This module is the only place where the simulator, the sensor, the mapper, the planner and the
-logger meet. Per physics step the wheel contacts are measured (and their interval peaks kept for
-``/wheels/contact``) and the impact detector runs; the lidar and mapper run every
-``lidar_period_s``, the NMPC every ``control_period_s`` (its command is held in between, applied
-through the car's joints with true Ackermann steering).
+recorder meet. Per physics step the wheel contacts are measured and handed to the recorder
+(:mod:`testbed.loop.recorder`: ``/wheels/contact`` interval peaks, impact detection, the MCAP
+log; in a worker process by default); the lidar and mapper run every ``lidar_period_s``, the
+NMPC every ``control_period_s`` (its command is held in between, applied through the car's
+joints with true Ackermann steering).
 
 The run ends with one of these outcomes:
 
@@ -37,8 +38,9 @@ from testbed import __version__
 from testbed.config import to_mapping
 from testbed.control.corridor import CorridorNMPC
 from testbed.control.nmpc import NMPCConfig, RiskNMPC
-from testbed.logs.writer import BASE_FRAME, LIDAR_FRAME, WORLD_FRAME, McapLogger, SceneMesh
+from testbed.logs.writer import BASE_FRAME, LIDAR_FRAME, WORLD_FRAME, SceneMesh
 from testbed.loop.config import RunOptions
+from testbed.loop.recorder import ContactSpec, InlineRecorder, ObjectInfo, ProcessRecorder
 from testbed.mapping import LambdaFieldMapper, MapperConfig
 from testbed.robot.config import load_robot
 from testbed.robot.urdf import BASE_LINK
@@ -76,6 +78,9 @@ class RunResult:
     breakdown_s: dict[str, float] = field(default_factory=dict)
     stop_reason: str | None = None  # why "stopped": the planner stopped, or the car stalled
     setup_s: float = 0.0  # wall time before the first physics step (world, solver build, ...)
+    # wall time inside the recorder (log writing, contact analysis); in its own process by
+    # default, so not part of the loop's time (breakdown_s has what the loop spends handing off)
+    recorder_busy_s: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -147,7 +152,10 @@ class ClosedLoop:
         rng = np.random.default_rng(self.seed)
         static_objects = build_static_objects(self.scenario.world)
 
-        logger = McapLogger(opts.out_path)
+        recorder = (
+            ProcessRecorder(opts.out_path) if opts.recorder == "process"
+            else InlineRecorder(opts.out_path)
+        )
         sim = None
         state = _RunState()
         # SIGINT/SIGTERM only set a flag, checked between physics steps: raising from the
@@ -164,7 +172,7 @@ class ClosedLoop:
             except ValueError:  # not in the main thread: signals stay the caller's business
                 break
         try:
-            logger.add_metadata("run", self._metadata())
+            recorder.add_metadata("run", self._metadata())
             sim = Simulation(self.scenario, self.robot, gui=opts.gui)
             car = sim.car
             dt = sim.dt_s
@@ -199,7 +207,12 @@ class ClosedLoop:
                 planner.ensure_built()
             else:
                 planner.ensure_built(mapper_config.resolution_m)
-            detector = sim.impact_detector()
+            recorder.start_contacts(ContactSpec(
+                robot=self.robot, world=self.scenario.world,
+                objects=tuple(ObjectInfo(o.name, o.kind, float(o.height_m), bool(o.traversable))
+                              for o in sim.static_objects.values()),
+                decoder=car.contact_decoder(), dt_s=dt, steps_per_wheel_log=steps_wheels,
+            ))
             # The lidar never sees the disk around itself (VLP-16 at 1 m: 3.7 m radius), and the
             # planner refuses unknown cells: state the prior that the car was placed on free flat
             # ground at the height its own pose gives (observed cells are never overwritten).
@@ -212,17 +225,15 @@ class ClosedLoop:
             reference = np.asarray(self.scenario.reference_path_xy, dtype=float)
             goal = np.asarray(self.scenario.goal_xy, dtype=float)
 
-            logger.log_scene(
+            recorder.log_scene(
                 0.0,
                 [SceneMesh(o.name, o.kind, o.mesh.vertices, o.mesh.faces) for o in static_objects],
             )
-            ground_names = {o.name for o in static_objects if o.kind == "ground"}
-            last_contacts = None
-            wheel_peaks: dict[str, dict[str, Any]] = {}
             lidar_offset = None
             last_speed_cmd = 0.0
             snapshot, snapshot_step = None, -1
             forbidden, forbidden_origin = None, None
+            raw_contacts, record_contacts = car.raw_contacts, recorder.contacts  # per step
             state.setup_s = time.perf_counter() - wall_start
             for step in range(max_steps + 1):
                 if stop_signal:
@@ -237,7 +248,7 @@ class ClosedLoop:
                     mapper.update(cloud.points_world, cloud.origin, robot_xy=(vs.x_m, vs.y_m))
                     t0 = timers.add("mapping", t0)
                     if opts.log_point_clouds:
-                        logger.log_point_cloud(t, cloud.points_world)
+                        recorder.log_point_cloud(t, cloud.points_world)
                     timers.add("logging", t0)
                 if step % steps_control == 0:
                     t0 = time.perf_counter()
@@ -258,7 +269,7 @@ class ClosedLoop:
                     car.command(result.speed_mps, result.steer_rad)
                     last_speed_cmd = result.speed_mps
                     state.record_control(result)
-                    logger.log_json("/control", t, {
+                    recorder.log_json("/control", t, {
                         "time_s": t,
                         "speed_cmd_mps": result.speed_mps,
                         "steer_cmd_rad": result.steer_rad,
@@ -272,37 +283,34 @@ class ClosedLoop:
                         "predicted_risk_j": result.exact_risk_j,
                         "risk_threshold_j": self.threshold_j,
                     })
-                    logger.log_plan(t, result.plan_xy_yaw)
+                    recorder.log_plan(t, result.plan_xy_yaw)
                     timers.add("logging", t0)
                 if step % steps_grid == 0:
                     t0 = time.perf_counter()
                     # the control step's snapshot when it was taken at this very step
                     snap = snapshot if snapshot_step == step else mapper.snapshot()
                     origin = tuple(float(v) for v in snap.origin_xy)
-                    logger.log_grid("/map/lambda", t, origin, snap.resolution_m, snap.lambda_,
-                                    "lambda")
+                    recorder.log_grid("/map/lambda", t, origin, snap.resolution_m, snap.lambda_,
+                                      "lambda")
                     elevation = np.where(snap.known, snap.elevation_m, np.nan)
-                    logger.log_grid("/map/elevation", t, origin, snap.resolution_m, elevation,
-                                    "elevation")
+                    recorder.log_grid("/map/elevation", t, origin, snap.resolution_m, elevation,
+                                      "elevation")
                     timers.add("logging", t0)
                 if step % steps_state == 0:
                     t0 = time.perf_counter()
                     vs = car.state()
-                    logger.log_json("/vehicle/state", t, {
+                    recorder.log_json("/vehicle/state", t, {
                         "time_s": t, "x_m": vs.x_m, "y_m": vs.y_m, "z_m": vs.z_m,
                         "yaw_rad": vs.yaw_rad, "roll_rad": vs.roll_rad, "pitch_rad": vs.pitch_rad,
                         "speed_mps": vs.speed_mps, "steer_rad": vs.steer_rad,
                     })
                     base_pos, base_quat = car.link_pose(BASE_LINK)
-                    logger.log_transform(t, WORLD_FRAME, BASE_FRAME, base_pos, base_quat)
+                    recorder.log_transform(t, WORLD_FRAME, BASE_FRAME, base_pos, base_quat)
                     if lidar_offset is None:
                         lidar_offset = _relative_pose(base_pos, base_quat, *car.lidar_pose())
-                        logger.log_transform(t, BASE_FRAME, LIDAR_FRAME, *lidar_offset)
+                        recorder.log_transform(t, BASE_FRAME, LIDAR_FRAME, *lidar_offset)
+                    recorder.vehicle_speed(abs(vs.speed_mps))
                     timers.add("logging", t0)
-                    for w in last_contacts.wheels if last_contacts is not None else ():
-                        for obj in w.objects:
-                            if obj.name not in ground_names:
-                                state.obstacle_speed(obj.name, abs(vs.speed_mps))
                     outcome = self._check_end(vs, goal, t, last_speed_cmd, state)
                     if outcome is not None:
                         state.outcome = outcome
@@ -314,50 +322,29 @@ class ClosedLoop:
                 t0 = time.perf_counter()
                 sim.step()
                 t0 = timers.add("physics", t0)
-                contacts = car.wheel_contacts()
-                for impact in detector.update(sim.time_s, contacts):
-                    state.record_impact(impact)
-                    logger.log_json("/impacts", sim.time_s, state.impacts[-1])
-                for w in contacts.wheels:
-                    peak = wheel_peaks.get(w.name)
-                    if peak is None or w.energy_j > peak["energy_j"]:
-                        wheel_peaks[w.name] = {
-                            "normal_force_n": w.normal_force_n,
-                            "compression_m": w.compression_m,
-                            "energy_j": w.energy_j,
-                            "touching": w.touching or "",
-                        }
-                    elif w.touching and not peak["touching"]:
-                        peak["touching"] = w.touching
-                    state.max_wheel_energy_j = max(state.max_wheel_energy_j, w.energy_j)
-                last_contacts = contacts
-                timers.add("impacts", t0)
-                if (step + 1) % steps_wheels == 0:
-                    t0 = time.perf_counter()
-                    logger.log_json("/wheels/contact", sim.time_s, {
-                        "time_s": sim.time_s, "interval_s": steps_wheels * dt,
-                        "wheels": wheel_peaks,
-                    })
-                    wheel_peaks = {}
-                    timers.add("logging", t0)
+                # measured here, analysed by the recorder (/wheels/contact peaks, /impacts)
+                points, wheel_states = raw_contacts()
+                record_contacts(step + 1, points, wheel_states)
+                timers.add("contacts", t0)
                 collision = sim.collision() if (step + 1) % steps_wheels == 0 else None
                 if collision is not None:
                     state.outcome = "collision"
                     state.collision = collision
-                    logger.log_json("/run/events", sim.time_s, {
+                    recorder.log_json("/run/events", sim.time_s, {
                         "time_s": sim.time_s, "kind": "collision", "message": collision})
                     break
                 if self.progress is not None and step % (steps_control * 5) == 0:
-                    self.progress(sim.time_s, self.duration_s, state.status_text())
+                    self.progress(sim.time_s, self.duration_s,
+                                  state.status_text(recorder.impact_count))
             state.sim_time_s = sim.time_s
         except (KeyboardInterrupt, _InterruptedError) as exc:
             state.outcome = "interrupted"
             state.error = f"interrupted ({exc or 'SIGINT'})"
-            _safe_event(logger, state.sim_time_s, "interrupted", state.error)
+            _safe_event(recorder, state.sim_time_s, "interrupted", state.error)
         except Exception as exc:
             state.outcome = "error"
             state.error = f"{type(exc).__name__}: {exc}"
-            _safe_event(logger, state.sim_time_s, "error", state.error)
+            _safe_event(recorder, state.sim_time_s, "error", state.error)
             raise
         finally:
             if sim is not None:
@@ -365,30 +352,34 @@ class ClosedLoop:
                 sim.close()
             for sig, handler in previous_handlers.items():
                 signal.signal(sig, handler)
+            measured = recorder.summary()  # waits for the recorder to catch up
+            if measured.error is not None and state.error is None:
+                state.outcome, state.error = "error", measured.error
             result = RunResult(
                 outcome=state.outcome or "error",
                 reached_goal=state.outcome == "goal",
                 sim_time_s=state.sim_time_s,
                 wall_time_s=time.perf_counter() - wall_start,
                 max_predicted_risk_j=state.max_predicted_risk_j,
-                max_wheel_energy_j=state.max_wheel_energy_j,
-                impacts=state.impacts,
+                max_wheel_energy_j=measured.max_wheel_energy_j,
+                impacts=measured.impacts,
                 log_path=str(opts.out_path),
                 risk_threshold_j=self.threshold_j,
                 seed=self.seed,
                 scenario=self.scenario.name,
-                obstacle_speeds_mps=state.obstacle_speeds,
+                obstacle_speeds_mps=measured.obstacle_speeds_mps,
                 collision=state.collision,
                 error=state.error,
                 fallbacks=state.fallbacks,
                 breakdown_s=dict(timers.totals),
                 stop_reason=state.stop_reason if state.outcome == "stopped" else None,
                 setup_s=state.setup_s,
+                recorder_busy_s=measured.busy_s,
             )
             try:
-                logger.add_metadata("result", result.to_json())
+                recorder.add_metadata("result", result.to_json())
             finally:
-                logger.close()
+                recorder.close()
         return result
 
     def _check_end(
@@ -426,9 +417,6 @@ class _RunState:
     outcome: str | None = None
     sim_time_s: float = 0.0
     max_predicted_risk_j: float = 0.0
-    max_wheel_energy_j: float = 0.0
-    impacts: list[dict[str, Any]] = field(default_factory=list)
-    obstacle_speeds: dict[str, float] = field(default_factory=dict)
     fallbacks: dict[str, int] = field(default_factory=dict)
     collision: str | None = None
     error: str | None = None
@@ -446,30 +434,14 @@ class _RunState:
             self.fallbacks[kind] = self.fallbacks.get(kind, 0) + 1
         self.last_status = result.status
 
-    def record_impact(self, impact: Any) -> None:
-        self.impacts.append({
-            "time_s": impact.time_s,
-            "wheel": impact.wheel,
-            "obstacle": impact.obstacle,
-            "speed_mps": impact.speed_mps,
-            "height_m": impact.height_m,
-            "psi_rad": impact.psi_rad,
-            "peak_compression_m": impact.peak_compression_m,
-            "predicted_j": impact.predicted_j,
-            "measured_j": impact.peak_energy_j,
-        })
-
-    def obstacle_speed(self, name: str, speed: float) -> None:
-        self.obstacle_speeds[name] = max(self.obstacle_speeds.get(name, 0.0), speed)
-
-    def status_text(self) -> str:
-        return f"max risk {self.max_predicted_risk_j:.2f} J  impacts {len(self.impacts)}"
+    def status_text(self, impact_count: int) -> str:
+        return f"max risk {self.max_predicted_risk_j:.2f} J  impacts {impact_count}"
 
 
-def _safe_event(logger: McapLogger, t: float, kind: str, message: str) -> None:
+def _safe_event(recorder: Any, t: float, kind: str, message: str) -> None:
     # The log must still be finished; the original error matters more than this event.
     with contextlib.suppress(Exception):
-        logger.log_json("/run/events", t, {"time_s": t, "kind": kind, "message": message})
+        recorder.event(t, kind, message)
 
 
 def _relative_pose(p0, q0, p1, q1):

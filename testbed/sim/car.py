@@ -133,7 +133,6 @@ class Car:
             self._link[info[12].decode()] = j
         self.wheel_links = tuple(self._link[n] for n in WHEEL_NAMES)
         self._wheel_list = list(self.wheel_links)
-        self._wheel_name = dict(zip(self.wheel_links, WHEEL_NAMES, strict=True))
         self._steer = tuple(self._joint[n] for n in STEER_JOINT_NAMES)
         self._spin = tuple(self._joint[n] for n in WHEEL_JOINT_NAMES)
         self._steer_list = list(self._steer)
@@ -143,6 +142,7 @@ class Car:
         # Bound once: BulletClient creates a functools.partial per attribute access.
         self._contact_fn = client.getContactPoints
         self._cached_points: tuple[float, tuple] = (-1.0, ())
+        self._decoder: WheelContactDecoder | None = None
         self._link_states_fn = client.getLinkStates
         self._pose_fn = client.getBasePositionAndOrientation
         self._vel_fn = client.getBaseVelocity
@@ -265,6 +265,35 @@ class Car:
         return points
 
     # --- tyres ------------------------------------------------------------------------------
+    def contact_decoder(self) -> WheelContactDecoder:
+        """The pure-Python decoder of this car's raw contact points (picklable: a worker
+        process can decode what :meth:`raw_contacts` measured)."""
+        return WheelContactDecoder(
+            self.wheel_links, WHEEL_NAMES, self.ground_body_ids, dict(self._names), self._k_point
+        )
+
+    def raw_contacts(self, kinematics: bool | None = None) -> tuple[tuple, tuple | None]:
+        """This step's raw measurement: (contact points, wheel link states or None).
+
+        The points are ``getContactPoints(bodyA=car)``; the link states (with velocities) are
+        queried when ``kinematics`` is True, or when None (default) on steps where some wheel
+        penetrates a body that is not the ground (what the impact detector needs).
+        """
+        points = self._contact_fn(bodyA=self.body_id)
+        self._cached_points = (self._clock(), points)
+        if kinematics is None:
+            ground = self.ground_body_ids
+            kinematics = False
+            for cp in points:
+                if cp[8] < 0.0 and cp[2] not in ground:
+                    kinematics = True
+                    break
+        if kinematics:
+            return points, self._link_states_fn(
+                self.body_id, self._wheel_list, computeLinkVelocity=1
+            )
+        return points, None
+
     def wheel_contacts(self, kinematics: bool | None = None) -> WheelContacts:
         """Per-wheel normal force, compression, stored energy and touched objects (this step).
 
@@ -272,17 +301,41 @@ class Car:
         fills them only on steps where some wheel touches a body that is not the ground (what
         the impact detector needs), which saves a quarter of the measurement's cost.
         """
-        # One query for the whole car, grouped by (wheel link, body); named tuples because this
-        # runs every physics step (frozen dataclasses cost ~1 us per field).
+        if self._decoder is None or self._decoder.ground_body_ids != self.ground_body_ids:
+            self._decoder = self.contact_decoder()
+        points, states = self.raw_contacts(kinematics)
+        return self._decoder.decode(self._clock(), points, states)
+
+
+class WheelContactDecoder:
+    """Raw Bullet contact points of the car -> :class:`WheelContacts` (pure Python).
+
+    Args:
+        wheel_links: link indices of the wheels, in the order of ``wheel_names``.
+        wheel_names: their names.
+        ground_body_ids: bodies that are the ground.
+        body_names: body id -> object name.
+        k_point_n_per_m: stiffness of one contact point's spring (N/m), for the stored energy.
+    """
+
+    def __init__(
+        self, wheel_links: tuple[int, ...], wheel_names: tuple[str, ...],
+        ground_body_ids: frozenset[int], body_names: dict[int, str], k_point_n_per_m: float,
+    ) -> None:
+        self.wheel_links = tuple(wheel_links)
+        self.wheel_names = tuple(wheel_names)
+        self.ground_body_ids = frozenset(ground_body_ids)
+        self.body_names = dict(body_names)
+        self.k_point_n_per_m = float(k_point_n_per_m)
+
+    def decode(self, time_s: float, points: tuple, states: tuple | None) -> WheelContacts:
+        """The wheels' measurement at ``time_s`` from ``getContactPoints`` tuples and (optional)
+        ``getLinkStates(..., computeLinkVelocity=1)`` of the wheel links."""
+        # Grouped by (wheel link, body); named tuples because this runs every physics step
+        # (frozen dataclasses cost ~1 us per field).
         per: dict[int, dict[int, list]] = {link: {} for link in self.wheel_links}
-        ground = self.ground_body_ids
-        off_ground = False
-        points = self._contact_fn(bodyA=self.body_id)
-        self._cached_points = (self._clock(), points)
         for cp in points:
             if cp[8] < 0.0:
-                if cp[2] not in ground:
-                    off_ground = True
                 group = per.get(cp[3])
                 if group is not None:
                     pts = group.get(cp[2])
@@ -290,14 +343,12 @@ class Car:
                         group[cp[2]] = [cp]
                     else:
                         pts.append(cp)
-        if kinematics or (kinematics is None and off_ground):
-            states = self._link_states_fn(self.body_id, self._wheel_list, computeLinkVelocity=1)
-        else:
+        if states is None:
             states = _NO_KINEMATICS
-        half_k = 0.5 * self._k_point
-        names = self._names
+        half_k = 0.5 * self.k_point_n_per_m
+        names = self.body_names
         wheels = []
-        for link, ls in zip(self.wheel_links, states, strict=True):
+        for link, wheel_name, ls in zip(self.wheel_links, self.wheel_names, states, strict=True):
             objs = []
             force = 0.0
             comp = 0.0
@@ -322,12 +373,9 @@ class Car:
                 if f > best:
                     best, touching = f, name
             wheels.append(
-                WheelContact(
-                    self._wheel_name[link], force, comp, energy, touching, tuple(objs),
-                    ls[0], ls[6],
-                )
+                WheelContact(wheel_name, force, comp, energy, touching, tuple(objs), ls[0], ls[6])
             )
-        return WheelContacts(time_s=self._clock(), wheels=tuple(wheels))
+        return WheelContacts(time_s=time_s, wheels=tuple(wheels))
 
 
 _NO_KINEMATICS = ((None,) * 8,) * 4
