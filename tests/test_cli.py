@@ -35,7 +35,9 @@ def test_run_rejects_bad_risk(capsys, risk: str, fragment: str) -> None:
     [("--seed", "-3", "--seed: must be >= 0"), ("--seed", "1.5", "must be an integer"),
      ("--duration", "0", "--duration: must be >="), ("--duration", "nan", "must be finite"),
      ("--nmpc-budget-ms", "-5", "--nmpc-budget-ms: must be >="),
-     ("--nmpc-budget-ms", "fast", "must be a number")],
+     ("--nmpc-budget-ms", "fast", "must be a number"),
+     ("--map-latency", "-1", "--map-latency: must be >= 0"),
+     ("--map-latency", "0.5", "must be an integer")],
 )
 def test_run_rejects_bad_numbers(capsys, flag: str, value: str, fragment: str) -> None:
     _fails_cleanly(capsys, ["run", SCENARIO, flag, value], fragment)

@@ -202,11 +202,11 @@ def test_same_seed_gives_identical_logs_whether_recorded_in_a_process_or_inline(
 ) -> None:
     # 9 s: past the four wheels' impacts on the bump (6.5 and 8.6 s), so /impacts is compared
     logs = []
-    for k, recorder in enumerate(("process", "inline")):
+    for k, worker in enumerate(("process", "inline")):
         out = tmp_path / f"det{k}.mcap"
         result = ClosedLoop(RunOptions(
             scenario_path=WORLDS / "speed_bump.toml", out_path=out, risk_threshold_j=3.0,
-            seed=11, duration_s=9.0, recorder=recorder,
+            seed=11, duration_s=9.0, worker=worker,
         )).run()
         logs.append(_messages(out))
     assert len(logs[0]["/vehicle/state"]) == 451 and len(logs[0]["/control"]) == 91
@@ -215,3 +215,19 @@ def test_same_seed_gives_identical_logs_whether_recorded_in_a_process_or_inline(
     for topic in logs[0]:
         assert logs[0][topic] == logs[1][topic], topic
     assert read_log(tmp_path / "det0.mcap").metadata_json("run")["seed"] == 11
+
+
+def test_pybullet_lidar_scans_are_cast_in_the_loop_and_mapped_by_the_worker(tmp_path) -> None:
+    # the PyBullet backend needs the physics client: the loop casts, the worker maps and logs
+    out = tmp_path / "pybullet.mcap"
+    result = ClosedLoop(RunOptions(
+        scenario_path=WORLDS / "speed_bump.toml", out_path=out, risk_threshold_j=3.0,
+        duration_s=1.0, lidar_backend="pybullet",
+    )).run()
+    assert result.outcome == "timeout" and result.error is None
+    log = read_log(out)
+    assert log.counts["/lidar/points"] == 11 and log.counts["/control"] == 11  # t = 0 ... 1 s
+    assert log.counts["/map/lambda"] == 3  # t = 0, 0.5 and 1 s
+    # the car drives off: the planner had maps to plan on
+    assert log.topic("/vehicle/state")[-1].data["speed_mps"] > 0.3
+    assert set(result.worker_busy_s) == {"recorder", "mapping", "logging", "lidar"}

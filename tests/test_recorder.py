@@ -16,7 +16,8 @@ import pytest
 
 from testbed.errors import LogError
 from testbed.logs.reader import read_log
-from testbed.loop.recorder import ProcessRecorder, pack_contacts, unpack_contacts
+from testbed.loop.recorder import pack_contacts, unpack_contacts
+from testbed.loop.worker import LoopWorker
 from testbed.robot.config import load_robot
 from testbed.sim.car import WheelContactDecoder
 from testbed.sim.simulation import Simulation
@@ -90,7 +91,7 @@ def test_packed_contacts_of_a_car_on_a_speed_bump_decode_as_the_car_measures() -
 
 def test_a_failure_in_the_worker_is_reported_and_the_log_still_finished(tmp_path) -> None:
     out = tmp_path / "fail.mcap"
-    recorder = ProcessRecorder(out)
+    recorder = LoopWorker(out)
     recorder.log_json("/run/events", 0.5, {"time_s": 0.5, "kind": "note", "message": "before"})
     recorder.log_json("/run/events", -1.0, {"time_s": -1.0, "kind": "note", "message": "bad"})
     summary = recorder.summary()
@@ -105,7 +106,7 @@ def test_a_failure_in_the_worker_is_reported_and_the_log_still_finished(tmp_path
 
 def test_an_unwritable_log_path_is_a_log_error_at_once(tmp_path) -> None:
     with pytest.raises(LogError, match="cannot write log file"):
-        ProcessRecorder(tmp_path / "missing" / "x.mcap")
+        LoopWorker(tmp_path / "missing" / "x.mcap")
 
 
 @pytest.mark.parametrize("how", ["sigkill", "exit"])
@@ -113,8 +114,8 @@ def test_the_worker_finishes_the_log_when_the_loop_process_dies(tmp_path, how) -
     out = tmp_path / f"{how}.mcap"
     script = textwrap.dedent(f"""
         import os, signal
-        from testbed.loop.recorder import ProcessRecorder
-        rec = ProcessRecorder({str(out)!r})
+        from testbed.loop.worker import LoopWorker
+        rec = LoopWorker({str(out)!r})
         for k in range(40):
             t = k * 0.02
             rec.log_json("/run/events", t, {{"time_s": t, "kind": "note", "message": str(k)}})

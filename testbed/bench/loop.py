@@ -8,12 +8,18 @@ meshes, lidar scene, solver build: once per run) is reported apart, and
 ``real_time_factor_with_setup`` counts it too. The headline figures are the default (Embree)
 backend's.
 
-Parts of the loop (``breakdown_s``): ``physics`` (the engine's steps), ``contacts`` (each step's
-raw contact query, handed to the recorder), ``lidar``, ``mapping`` (the mapper's update and the
-snapshot the planner gets), ``nmpc`` (the planner's step) and ``logging`` (handing messages to
-the recorder). The recorder (:mod:`testbed.loop.recorder`: log writing, contact decoding,
-impact detection) runs in its own process: its busy time is ``recorder_process_s``, outside the
-loop's time.
+Parts of the loop (``breakdown_s``, the loop's own process): ``physics`` (the engine's steps),
+``contacts`` (each step's raw contact query, handed to the recorder), ``perception`` (handing
+each scan's pose to the worker and waiting for the map the planner needs), ``mapping`` (the
+forbidden mask of the map's window), ``nmpc`` (the planner's step), ``logging`` (handing
+messages to the recorder), and ``lidar`` for the PyBullet backend (its rays need the physics
+client). The worker process (:mod:`testbed.loop.worker`) runs beside the loop; its busy time
+per part is ``worker_busy_s``: ``recorder`` (log writing, contact decoding, impact detection),
+``lidar`` (Embree), ``mapping``, ``logging`` (clouds and grids).
+
+``--map-latency 0`` benchmarks the loop whose planner waits for the map of the scan taken at
+the same instant; ``--no-worker`` the loop with everything in one process (then the breakdown
+has ``lidar``, ``mapping`` and ``logging`` in full).
 """
 
 from __future__ import annotations
@@ -34,6 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--backends", default="embree,pybullet", help="comma-separated lidar backends to run"
     )
+    parser.add_argument("--map-latency", type=int, default=1,
+                        help="scans the planner's map lags behind (see testbed run)")
+    parser.add_argument("--no-worker", action="store_true",
+                        help="everything in the loop's process (no worker process)")
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -51,6 +61,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 risk_threshold_j=args.risk,
                 duration_s=args.duration,
                 lidar_backend=backend,
+                map_latency_scans=args.map_latency,
+                worker="inline" if args.no_worker else "process",
             )
             result = ClosedLoop(options).run()
             wall = result.wall_time_s - result.setup_s  # the loop itself
@@ -65,7 +77,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "outcome": result.outcome,
                 "breakdown_s": breakdown,
                 "share": {k: v / wall for k, v in breakdown.items()},
-                "recorder_process_s": result.recorder_busy_s,
+                "worker_busy_s": result.worker_busy_s,
                 "log_bytes": (Path(tmp) / f"bench-{backend}.mcap").stat().st_size,
             }
     first = next(iter(per_backend.values()))
@@ -75,6 +87,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "real_time_factor": first["real_time_factor"],
         "real_time_factor_with_setup": first["real_time_factor_with_setup"],
         "setup_s": first["setup_s"],
+        "map_latency_scans": args.map_latency,
+        "worker": "inline" if args.no_worker else "process",
         "breakdown_s": first["breakdown_s"],
         "target_real_time_factor": 5.0,
         "backends": per_backend,

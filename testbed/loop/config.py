@@ -53,9 +53,15 @@ class RunOptions:
         controller: ``"corridor"`` (default: :class:`~testbed.control.corridor.CorridorNMPC`,
             the map as 1-D corridor profiles) or ``"patch"`` (:class:`~testbed.control.RiskNMPC`,
             2-D spline patches of the map; slower).
-        recorder: where the log is written and the wheel contacts analysed
-            (:mod:`testbed.loop.recorder`): ``"process"`` (default) in a worker process beside
-            the loop, ``"inline"`` in the loop's process. Same messages either way.
+        worker: where the recorder (log writing, wheel-contact analysis) and the perception
+            (lidar, mapper) run: ``"process"`` (default) in a worker process beside the loop
+            (:mod:`testbed.loop.worker`), ``"inline"`` in the loop's process. Same messages
+            either way.
+        map_latency_scans: the planner at time t plans on the map of the scan taken this many
+            lidar periods before t (:class:`~testbed.loop.perception.MapLatency`). 1 (default):
+            the mapper runs beside the planner, as on a robot, and the worker process can do it
+            while the planner solves; 0: on the map of the scan taken at t (the mapper and the
+            planner take turns).
     """
 
     scenario_path: Path
@@ -69,7 +75,8 @@ class RunOptions:
     log_point_clouds: bool = True
     nmpc_time_budget_ms: float = param(5000.0, gt=0.0)
     controller: Literal["corridor", "patch"] = "corridor"
-    recorder: Literal["process", "inline"] = "process"
+    worker: Literal["process", "inline"] = "process"
+    map_latency_scans: int = param(1, ge=0)
     rates: LogRates = dataclasses.field(default_factory=LogRates)
 
     def __post_init__(self) -> None:

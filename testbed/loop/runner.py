@@ -3,9 +3,15 @@
 This module is the only place where the simulator, the sensor, the mapper, the planner and the
 recorder meet. Per physics step the wheel contacts are measured and handed to the recorder
 (:mod:`testbed.loop.recorder`: ``/wheels/contact`` interval peaks, impact detection, the MCAP
-log; in a worker process by default); the lidar and mapper run every ``lidar_period_s``, the
-NMPC every ``control_period_s`` (its command is held in between, applied through the car's
-joints with true Ackermann steering).
+log). Every ``lidar_period_s`` the lidar's pose goes to the perception
+(:mod:`testbed.loop.perception`: the scan, the Lambda-Field mapper, ``/lidar/points`` and the
+map grids); every ``control_period_s`` the NMPC plans on the map of the scan taken
+``map_latency_scans`` lidar periods earlier, and its command is held until the next control
+step, applied through the car's joints with true Ackermann steering.
+
+By default the recorder and the perception run in a worker process
+(:mod:`testbed.loop.worker`), on the second core, while this process steps the physics and
+solves the NMPC; with ``worker="inline"`` they run here, and the log is the same.
 
 The run ends with one of these outcomes:
 
@@ -40,11 +46,13 @@ from testbed.control.corridor import CorridorNMPC
 from testbed.control.nmpc import NMPCConfig, RiskNMPC
 from testbed.logs.writer import BASE_FRAME, LIDAR_FRAME, WORLD_FRAME, SceneMesh
 from testbed.loop.config import RunOptions
-from testbed.loop.recorder import ContactSpec, InlineRecorder, ObjectInfo, ProcessRecorder
-from testbed.mapping import LambdaFieldMapper, MapperConfig
+from testbed.loop.perception import InlinePerception, MapLatency, PerceptionSpec, make_sensor
+from testbed.loop.recorder import ContactSpec, InlineRecorder, ObjectInfo
+from testbed.loop.worker import LoopWorker
+from testbed.mapping import MapperConfig
 from testbed.robot.config import load_robot
 from testbed.robot.urdf import BASE_LINK
-from testbed.sensors import EmbreeRayBackend, LidarSensor, PyBulletRayBackend, load_pattern
+from testbed.sensors import PyBulletRayBackend
 from testbed.sim.simulation import Simulation
 from testbed.world import build_static_objects, load_scenario
 
@@ -78,9 +86,10 @@ class RunResult:
     breakdown_s: dict[str, float] = field(default_factory=dict)
     stop_reason: str | None = None  # why "stopped": the planner stopped, or the car stalled
     setup_s: float = 0.0  # wall time before the first physics step (world, solver build, ...)
-    # wall time inside the recorder (log writing, contact analysis); in its own process by
-    # default, so not part of the loop's time (breakdown_s has what the loop spends handing off)
-    recorder_busy_s: float = 0.0
+    # wall time of the worker process per part (recorder, lidar, mapping, logging), beside the
+    # loop; breakdown_s has what the loop itself spends (with a worker: handing work over and
+    # waiting for maps under "perception"). Empty without a worker.
+    worker_busy_s: dict[str, float] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -149,14 +158,13 @@ class ClosedLoop:
         rates = opts.rates
         wall_start = time.perf_counter()
         timers = _Timers()
-        rng = np.random.default_rng(self.seed)
         static_objects = build_static_objects(self.scenario.world)
 
-        recorder = (
-            ProcessRecorder(opts.out_path) if opts.recorder == "process"
-            else InlineRecorder(opts.out_path)
-        )
+        # the worker process starts first: it imports and builds its part meanwhile
+        worker = LoopWorker(opts.out_path) if opts.worker == "process" else None
+        recorder = worker if worker is not None else InlineRecorder(opts.out_path)
         sim = None
+        perception: Any = None
         state = _RunState()
         # SIGINT/SIGTERM only set a flag, checked between physics steps: raising from the
         # handler could land inside a C extension (CasADi, PyBullet) and corrupt its state.
@@ -184,18 +192,34 @@ class ClosedLoop:
             steps_grid = sim.steps_per_period(rates.grid_log_period_s)
             max_steps = math.ceil(self.duration_s / dt - 1e-9)
 
-            if opts.lidar_backend == "embree":
-                backend = EmbreeRayBackend(static_objects)
-            else:
-                backend = PyBulletRayBackend(sim.client, ignore_body_ids=[car.body_id])
-            pattern = load_pattern(self.scenario.lidar_pattern_path or run_cfg.lidar_pattern)
-            sensor = LidarSensor(
-                pattern, backend, range_noise_std_m=run_cfg.range_noise_std_m,
-                dropout_prob=run_cfg.dropout_prob, rng=rng,
-            )
             start = self.scenario.start
             mapper_config = MapperConfig.for_robot(self.robot)
-            mapper = LambdaFieldMapper(mapper_config, (start.x_m, start.y_m))
+            # The lidar never sees the disk around itself (VLP-16 at 1 m: 3.7 m radius), and the
+            # planner refuses unknown cells: state the prior that the car was placed on free flat
+            # ground at the height its own pose gives (observed cells are never overwritten).
+            vs0 = car.state()
+            lidar_xy = car.lidar_pose()[0][:2]
+            perception_spec = PerceptionSpec(
+                world=self.scenario.world, cast_rays=opts.lidar_backend == "embree",
+                lidar_pattern=str(self.scenario.lidar_pattern_path or run_cfg.lidar_pattern),
+                range_noise_std_m=run_cfg.range_noise_std_m, dropout_prob=run_cfg.dropout_prob,
+                seed=self.seed, mapper=mapper_config, map_center_xy=(start.x_m, start.y_m),
+                prior_center_xy=(float(lidar_xy[0]), float(lidar_xy[1])),
+                prior_radius_m=self.start_clear_radius_m,
+                prior_elevation_m=vs0.z_m - self.robot.wheel_radius_m,
+                dt_s=dt, steps_per_grid_log=steps_grid, log_point_clouds=opts.log_point_clouds,
+            )
+            latency = MapLatency(opts.map_latency_scans, steps_lidar)
+            if worker is not None:
+                worker.start_perception(perception_spec, latency)
+                perception: Any = worker
+            else:
+                perception = InlinePerception(perception_spec, recorder, latency)
+            # PyBullet rays need the physics client: that scan is cast here, mapped there
+            sensor = None
+            if not perception_spec.cast_rays:
+                sensor = make_sensor(perception_spec, PyBulletRayBackend(
+                    sim.client, ignore_body_ids=[car.body_id]))
             nmpc_config = NMPCConfig(time_budget_ms=opts.nmpc_time_budget_ms)
             planner = (
                 CorridorNMPC(nmpc_config, self.robot)
@@ -213,15 +237,6 @@ class ClosedLoop:
                               for o in sim.static_objects.values()),
                 decoder=car.contact_decoder(), dt_s=dt, steps_per_wheel_log=steps_wheels,
             ))
-            # The lidar never sees the disk around itself (VLP-16 at 1 m: 3.7 m radius), and the
-            # planner refuses unknown cells: state the prior that the car was placed on free flat
-            # ground at the height its own pose gives (observed cells are never overwritten).
-            vs0 = car.state()
-            lidar_xy = car.lidar_pose()[0][:2]
-            mapper.seed_flat_ground(
-                (float(lidar_xy[0]), float(lidar_xy[1])), self.start_clear_radius_m,
-                elevation_m=vs0.z_m - self.robot.wheel_radius_m,
-            )
             reference = np.asarray(self.scenario.reference_path_xy, dtype=float)
             goal = np.asarray(self.scenario.goal_xy, dtype=float)
 
@@ -231,7 +246,6 @@ class ClosedLoop:
             )
             lidar_offset = None
             last_speed_cmd = 0.0
-            snapshot, snapshot_step = None, -1
             forbidden, forbidden_origin = None, None
             raw_contacts, record_contacts = car.raw_contacts, recorder.contacts  # per step
             state.setup_s = time.perf_counter() - wall_start
@@ -242,19 +256,20 @@ class ClosedLoop:
                 if step % steps_lidar == 0:
                     t0 = time.perf_counter()
                     pos, quat = car.lidar_pose()
-                    cloud = sensor.scan(pos, quat, t)
-                    t0 = timers.add("lidar", t0)
+                    cloud = None
+                    if sensor is not None:
+                        scan = sensor.scan(pos, quat, t)
+                        cloud = (scan.points_world, scan.origin)
+                        t0 = timers.add("lidar", t0)
                     vs = car.state()
-                    mapper.update(cloud.points_world, cloud.origin, robot_xy=(vs.x_m, vs.y_m))
-                    t0 = timers.add("mapping", t0)
-                    if opts.log_point_clouds:
-                        recorder.log_point_cloud(t, cloud.points_world)
-                    timers.add("logging", t0)
+                    perception.submit(step, pos, quat, (vs.x_m, vs.y_m), cloud)
+                    timers.add("perception", t0)
                 if step % steps_control == 0:
                     t0 = time.perf_counter()
                     vs = car.state()
-                    # the map the planner gets is the mapper's work, not the planner's
-                    snapshot, snapshot_step = mapper.snapshot(), step
+                    snapshot = perception.map_for(step)
+                    t0 = timers.add("perception", t0)
+                    # the forbidden mask of the map's window is the mapper's side too
                     if snapshot.origin_xy != forbidden_origin:  # static world: same window,
                         forbidden_origin = snapshot.origin_xy  # same mask
                         forbidden = np.asarray(
@@ -284,17 +299,6 @@ class ClosedLoop:
                         "risk_threshold_j": self.threshold_j,
                     })
                     recorder.log_plan(t, result.plan_xy_yaw)
-                    timers.add("logging", t0)
-                if step % steps_grid == 0:
-                    t0 = time.perf_counter()
-                    # the control step's snapshot when it was taken at this very step
-                    snap = snapshot if snapshot_step == step else mapper.snapshot()
-                    origin = tuple(float(v) for v in snap.origin_xy)
-                    recorder.log_grid("/map/lambda", t, origin, snap.resolution_m, snap.lambda_,
-                                      "lambda")
-                    elevation = np.where(snap.known, snap.elevation_m, np.nan)
-                    recorder.log_grid("/map/elevation", t, origin, snap.resolution_m, elevation,
-                                      "elevation")
                     timers.add("logging", t0)
                 if step % steps_state == 0:
                     t0 = time.perf_counter()
@@ -355,6 +359,13 @@ class ClosedLoop:
             measured = recorder.summary()  # waits for the recorder to catch up
             if measured.error is not None and state.error is None:
                 state.outcome, state.error = "error", measured.error
+            breakdown, worker_busy = dict(timers.totals), {}
+            if isinstance(perception, InlinePerception):  # its parts, named as the loop's
+                breakdown.pop("perception", None)
+                for part, seconds in perception.perception.timings.items():
+                    breakdown[part] = breakdown.get(part, 0.0) + seconds
+            elif worker is not None:
+                worker_busy = {"recorder": measured.busy_s, **measured.perception_timings}
             result = RunResult(
                 outcome=state.outcome or "error",
                 reached_goal=state.outcome == "goal",
@@ -371,10 +382,10 @@ class ClosedLoop:
                 collision=state.collision,
                 error=state.error,
                 fallbacks=state.fallbacks,
-                breakdown_s=dict(timers.totals),
+                breakdown_s=breakdown,
                 stop_reason=state.stop_reason if state.outcome == "stopped" else None,
                 setup_s=state.setup_s,
-                recorder_busy_s=measured.busy_s,
+                worker_busy_s=worker_busy,
             )
             try:
                 recorder.add_metadata("result", result.to_json())

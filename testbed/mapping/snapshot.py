@@ -62,6 +62,11 @@ class MapSnapshot:
             arr.flags.writeable = False
             object.__setattr__(self, name, arr)
 
+    def __reduce__(self) -> tuple:
+        # through the constructor, so that an unpickled snapshot is read-only too
+        return (MapSnapshot, (self.origin_xy, self.resolution_m,
+                              *(getattr(self, name) for name in _ARRAYS), self.scan_count))
+
     @classmethod
     def synthetic(
         cls,

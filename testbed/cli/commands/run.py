@@ -74,6 +74,7 @@ def _handle(args: argparse.Namespace) -> int:
     seed = _number("--seed", args.seed, minimum=0, integer=True)
     duration = _number("--duration", args.duration, minimum=1e-9)
     budget = _number("--nmpc-budget-ms", args.nmpc_budget_ms, minimum=1e-9)
+    latency = _number("--map-latency", args.map_latency, minimum=0, integer=True)
     if args.out:
         out = Path(args.out)
     else:
@@ -96,7 +97,9 @@ def _handle(args: argparse.Namespace) -> int:
         lidar_backend=args.lidar_backend,
         controller=args.controller,
         gui=args.gui,
+        worker="inline" if args.no_worker else "process",
         **({} if budget is None else {"nmpc_time_budget_ms": budget}),
+        **({} if latency is None else {"map_latency_scans": latency}),
     )
     if args.json:
         loop = ClosedLoop(options)
@@ -157,6 +160,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--nmpc-budget-ms", metavar="MS",
         help="wall-clock budget of one NMPC step; later plans fall back (default 5000: runs "
         "reproducible on any machine; 80 emulates the real-time deadline of the 100 ms period)",
+    )
+    p.add_argument(
+        "--map-latency", metavar="SCANS",
+        help="the planner plans on the map of the scan taken this many lidar periods earlier "
+        "(default 1: the mapper runs beside the planner, in the worker process; 0: the map of "
+        "the scan taken at the same instant, the mapper and the planner take turns)",
+    )
+    p.add_argument(
+        "--no-worker", action="store_true",
+        help="record and map in the loop's process instead of a worker process (same log)",
     )
     p.add_argument("--gui", action="store_true", help="open the PyBullet GUI (needs a display)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")

@@ -1,0 +1,378 @@
+"""The loop's worker process: the recorder and the perception, beside the loop.
+
+:class:`LoopWorker` has the methods of an :class:`~testbed.loop.recorder.InlineRecorder` and of
+an :class:`~testbed.loop.perception.InlinePerception`, and does their work in a second process
+(the machine's second core): the loop's process keeps only the physics, the planner and the
+raw measurements. Every call goes into one ordered stream, so the worker sees the calls in the
+order the loop made them, and writes the same messages as the inline classes would.
+
+- Calls return at once: they are appended to a batch, pickled into the pipe to the worker every
+  ``batch_items`` calls, at each scan (:meth:`LoopWorker.submit`), and at
+  :meth:`~LoopWorker.summary` / :meth:`~LoopWorker.close`. The pipes' buffers are enlarged
+  (1 MiB) so that a send returns at once while the worker keeps up, and blocks (back-pressure,
+  nothing dropped) when it does not.
+- The worker answers on a second pipe, which a reader thread of this process drains at once
+  (so neither side can block the other): the map of each scan, the answers to requests, its
+  impact count, and a failure (raised as :class:`~testbed.errors.LogError` by the next call
+  that sends).
+- The worker is a fresh ``python -c`` interpreter: unlike ``multiprocessing``'s spawn it never
+  re-runs the caller's ``__main__`` script, and unlike a fork it does not copy a process that
+  holds solver and compiler threads.
+- The worker ignores SIGINT and SIGTERM (the loop's process handles them and closes the
+  worker, which finishes the file); if the loop's process dies, the worker sees its pipe close
+  and finishes the file itself.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import math
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from array import array
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from testbed.errors import LogError
+from testbed.logs.writer import check_writable
+from testbed.loop.perception import MapLatency, Perception, PerceptionSpec
+from testbed.loop.recorder import InlineRecorder, RecorderSummary, pack_contacts
+from testbed.mapping import MapSnapshot
+
+_F_SETPIPE_SZ = 1031  # fcntl.F_SETPIPE_SZ
+_PIPE_BYTES = 1 << 20  # the default /proc/sys/fs/pipe-max-size
+
+#: Recorder calls forwarded to the worker's :class:`InlineRecorder` as they are.
+_FORWARDED = frozenset({
+    "log_json", "log_transform", "log_point_cloud", "log_grid", "log_plan", "log_scene",
+    "add_metadata", "start_contacts", "vehicle_speed", "event", "flush",
+})
+
+
+class LoopWorker:
+    """The recorder and the perception in a worker process (see the module docstring).
+
+    Args:
+        path: the MCAP file; checked to be writable here (:class:`LogError` otherwise).
+        batch_items: calls per batch.
+    """
+
+    def __init__(self, path: str | Path, *, batch_items: int = 512) -> None:
+        self.path = Path(path)
+        check_writable(self.path)
+        to_worker_r, to_worker_w = os.pipe()
+        from_worker_r, from_worker_w = os.pipe()
+        package_root = str(Path(__file__).resolve().parents[2])
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(
+            [package_root, *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])]
+        )
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", "from testbed.loop.worker import _worker_entry; "
+                 f"_worker_entry({to_worker_r}, {from_worker_w})", str(self.path)],
+                pass_fds=(to_worker_r, from_worker_w), stdin=subprocess.DEVNULL, env=env,
+            )
+        finally:
+            # Only the worker may hold these ends: its reads see EOF when this process dies.
+            os.close(to_worker_r)
+            os.close(from_worker_w)
+        for fd in (to_worker_w, from_worker_r):
+            with contextlib.suppress(OSError):  # Linux only; elsewhere the default buffer
+                fcntl.fcntl(fd, _F_SETPIPE_SZ, _PIPE_BYTES)
+        self._to_worker = Connection(to_worker_w, readable=False)
+        self._from_worker = Connection(from_worker_r, writable=False)
+        self._answers: queue.SimpleQueue = queue.SimpleQueue()
+        self._reader = threading.Thread(target=self._read_loop, name="worker-reader",
+                                        daemon=True)
+        self._reader.start()
+        self._batch: list[tuple[str, tuple]] = []
+        self._batch_items = batch_items
+        self._contacts = array("d")  # packed steps not yet in the batch
+        self._contact_steps = 0
+        self._closed = False
+        self._ready = False
+        self._summary: RecorderSummary | None = None
+        self._failure: str | None = None
+        self._impact_count = 0
+        self._latency: MapLatency | None = None
+        self._maps: dict[int, MapSnapshot] = {}
+        self.perception_wait_s = 0.0  # time the loop waited for a map
+
+    # -- recorder calls ---------------------------------------------------------------------
+    def __getattr__(self, name: str) -> Any:
+        if name not in _FORWARDED:
+            raise AttributeError(name)
+
+        def forward(*args: Any) -> None:
+            self._append(name, args)
+            if len(self._batch) >= self._batch_items:
+                self._hand_off()
+
+        return forward
+
+    def contacts(self, step: int, points: tuple, states: tuple | None) -> None:
+        """As :meth:`InlineRecorder.contacts`; packed (:func:`pack_contacts`): it is called
+        every physics step, and pickling the raw tuples would cost more than decoding them."""
+        pack_contacts(self._contacts, step, points, states)
+        self._contact_steps += 1
+        if self._contact_steps + len(self._batch) >= self._batch_items:
+            self._close_contacts()
+            self._hand_off()
+
+    @property
+    def impact_count(self) -> int:
+        """Impacts the worker had found at its last report (it lags the loop by a batch)."""
+        self._drain(wait_for=None)
+        return self._impact_count
+
+    # -- perception calls -------------------------------------------------------------------
+    def start_perception(self, spec: PerceptionSpec, latency: MapLatency) -> None:
+        """Build the worker's :class:`Perception` (its lidar scene and mapper)."""
+        self._latency = latency
+        self._append("start_perception", (spec,))
+        self._hand_off()
+
+    def submit(self, step: int, lidar_position: Any, lidar_quat: Any,
+               robot_xy: tuple[float, float], cloud: Any = None) -> None:
+        """Take the scan at ``step`` (see :meth:`Perception.perceive`); its map comes back
+        while the loop goes on."""
+        if self._latency is None:
+            raise LogError("submit() before start_perception()")
+        self._append("perceive", (step, tuple(float(v) for v in lidar_position),
+                                  tuple(float(v) for v in lidar_quat),
+                                  (float(robot_xy[0]), float(robot_xy[1])), cloud))
+        self._latency.taken(step)
+        self._hand_off()
+
+    def map_for(self, step: int) -> MapSnapshot:
+        """The map the planner uses at physics step ``step`` (see :class:`MapLatency`); waits
+        for the worker if it is not there yet."""
+        if self._latency is None:
+            raise LogError("map_for() before start_perception()")
+        chosen = self._latency.scan_for(step)
+        t0 = time.perf_counter()
+        while chosen not in self._maps:
+            self._check(self._drain(wait_for="map"))
+        self.perception_wait_s += time.perf_counter() - t0
+        for s in [s for s in self._maps if s < chosen]:
+            del self._maps[s]
+        return self._maps[chosen]
+
+    # -- plumbing ---------------------------------------------------------------------------
+    def _append(self, name: str, args: tuple) -> None:
+        if self._closed:
+            raise LogError(f"log {self.path} is already closed")
+        if self._contact_steps:  # keep the calls in order
+            self._close_contacts()
+        self._batch.append((name, args))
+
+    def _close_contacts(self) -> None:
+        self._batch.append(("packed_contacts", (self._contacts,)))
+        self._contacts = array("d")
+        self._contact_steps = 0
+
+    def _read_loop(self) -> None:
+        while True:
+            try:
+                message = self._from_worker.recv()  # unpickled here, as soon as it arrives
+            except (EOFError, OSError):
+                code = self._proc.poll()
+                self._answers.put(
+                    ("gone", f"the worker process ended unexpectedly (exit code {code})"))
+                return
+            self._answers.put(message)
+
+    def _drain(self, wait_for: str | None, timeout_s: float = 300.0) -> tuple[str, Any]:
+        """Handle the worker's messages; with ``wait_for`` until one that answers (a map, an
+        answer or an error), else only those already there. Returns the answer's (kind, value)
+        (("none", None) when not waiting)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                if wait_for is None:
+                    kind, value = self._answers.get_nowait()
+                else:
+                    kind, value = self._answers.get(timeout=max(deadline - time.monotonic(), 0))
+            except queue.Empty:
+                if wait_for is None:
+                    return ("none", None)
+                raise LogError(f"the worker process did not answer ({wait_for}) in "
+                               f"{timeout_s:g} s") from None
+            if kind == "impacts":
+                self._impact_count = value
+            elif kind == "map":
+                step, snapshot = value
+                self._maps[step] = snapshot
+                if wait_for == "map":
+                    return (kind, None)
+            elif kind == "failed":
+                self._failure = value
+                return (kind, value)
+            else:  # "ready", "ok", "error", "gone"
+                if kind == "gone":
+                    self._failure = self._failure or value
+                return (kind, value)
+
+    @staticmethod
+    def _check(answer: tuple[str, Any]) -> Any:
+        kind, value = answer
+        if kind in ("error", "failed", "gone"):
+            raise LogError(value)
+        return value
+
+    def wait_ready(self, timeout_s: float = 120.0) -> None:
+        """Block until the worker has opened the log (raises :class:`LogError` otherwise)."""
+        if not self._ready:
+            self._check(self._drain(wait_for="ready", timeout_s=timeout_s))
+            self._ready = True
+
+    def _hand_off(self) -> None:
+        self.wait_ready()
+        if self._failure is None:
+            self._check(self._drain(wait_for=None))
+        elif self._failure:
+            raise LogError(self._failure)
+        if self._batch:
+            batch, self._batch = self._batch, []
+            try:
+                self._to_worker.send(batch)
+            except (OSError, ValueError) as exc:
+                raise LogError(f"the worker process is gone: {exc}") from None
+
+    def _request(self, name: str, timeout_s: float = 300.0) -> Any:
+        if self._contact_steps:
+            self._close_contacts()
+        self._batch.append((name, ()))
+        with contextlib.suppress(LogError):  # a failure is reported, the request still runs
+            self._hand_off()
+        if self._batch:  # the hand-off raised before sending
+            batch, self._batch = self._batch, []
+            try:
+                self._to_worker.send(batch)
+            except (OSError, ValueError) as exc:
+                raise LogError(f"the worker process is gone: {exc}") from None
+        while True:
+            kind, value = self._drain(wait_for=name, timeout_s=timeout_s)
+            if kind in ("ok", "error", "gone"):
+                return self._check((kind, value))
+
+    # -- end --------------------------------------------------------------------------------
+    def summary(self) -> RecorderSummary:
+        """Wait until the worker has processed every call so far; what it recorded. Never
+        raises: a failed worker gives a summary whose ``error`` says why."""
+        if self._summary is None:
+            try:
+                self._summary = self._request("summary")
+            except LogError as exc:  # the worker is gone: nothing it measured is known
+                return RecorderSummary(error=str(exc))
+        return self._summary
+
+    def close(self) -> None:
+        """Finish the log (summary and index) and stop the worker; idempotent."""
+        if self._closed:
+            return
+        try:
+            self._request("close")
+        finally:
+            self._closed = True
+            self._to_worker.close()
+            try:
+                self._proc.wait(timeout=30.0)
+            except subprocess.TimeoutExpired:  # pragma: no cover - a wedged worker
+                self._proc.kill()
+            self._reader.join(timeout=30.0)
+            self._from_worker.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+
+def _worker_entry(inbox_fd: int, outbox_fd: int) -> None:
+    """``python -c`` entry of the worker: the log path is ``sys.argv[1]``."""
+    _worker_main(sys.argv[1], Connection(inbox_fd, writable=False),
+                 Connection(outbox_fd, readable=False))
+
+
+def _worker_main(path: str, inbox: Connection, outbox: Connection) -> None:
+    """The worker process: an :class:`InlineRecorder` (and, once started, a
+    :class:`Perception`) fed by the batches in ``inbox``."""
+    # The loop's process decides when the run ends; Ctrl-C in a terminal signals the whole group.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        recorder = InlineRecorder(path)
+    except LogError as exc:
+        outbox.send(("error", str(exc)))
+        return
+    outbox.send(("ready", None))
+    perception: Perception | None = None
+    error: str | None = None
+    impacts = 0
+    try:
+        while True:
+            try:
+                batch = inbox.recv()
+            except (EOFError, OSError):  # the loop's process is gone: finish the file
+                break
+            t0 = time.perf_counter()
+            perception_s = 0.0
+            # The loop waits for maps, not for the log: the batch's scans go first. Each role's
+            # calls keep their order, so every topic's messages do too.
+            batch.sort(key=_perception_first)
+            for name, args in batch:
+                if name == "summary":
+                    summary = recorder.summary()
+                    summary.error = error
+                    if perception is not None:
+                        summary.perception_timings = dict(perception.timings)
+                    outbox.send(("ok", summary))
+                    continue
+                if name == "close":
+                    recorder.close()
+                    outbox.send(("error", error) if error else ("ok", None))
+                    return
+                if error is not None:
+                    continue  # after a failure only the file's end matters
+                try:
+                    if name == "start_perception":
+                        perception = Perception(args[0], recorder)
+                    elif name == "perceive":
+                        if perception is None:
+                            raise LogError("perceive before start_perception")
+                        t1 = time.perf_counter()
+                        snapshot = perception.perceive(*args)
+                        outbox.send(("map", (args[0], snapshot)))
+                        perception_s += time.perf_counter() - t1
+                    else:
+                        getattr(recorder, name)(*args)
+                except Exception as exc:
+                    error = f"worker {name}: {type(exc).__name__}: {exc}"
+                    outbox.send(("failed", error))
+                    with contextlib.suppress(Exception):
+                        recorder.event(_first_time(args), "error", error)
+            if recorder.impact_count != impacts:
+                impacts = recorder.impact_count
+                outbox.send(("impacts", impacts))
+            recorder.busy_s += time.perf_counter() - t0 - perception_s
+    finally:
+        recorder.close()
+
+
+def _perception_first(call: tuple[str, tuple]) -> int:
+    return 0 if call[0] in ("start_perception", "perceive") else 1
+
+
+def _first_time(args: tuple) -> float:
+    for a in args:
+        if isinstance(a, float) and math.isfinite(a) and a >= 0:
+            return a
+    return 0.0
