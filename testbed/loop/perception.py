@@ -90,17 +90,36 @@ class Perception:
 
             self.sensor = make_sensor(spec, EmbreeRayBackend(build_static_objects(spec.world)))
         self.mapper = LambdaFieldMapper(spec.mapper, spec.map_center_xy)
+        self._warm_up()
         self.mapper.seed_flat_ground(spec.prior_center_xy, spec.prior_radius_m,
                                      elevation_m=spec.prior_elevation_m)
         self._last_grid_period = -1
+        self._unlogged: tuple[int, np.ndarray, MapSnapshot] | None = None
         # wall time per part (s), named as the loop's breakdown
         self.timings: dict[str, float] = {"lidar": 0.0, "mapping": 0.0, "logging": 0.0}
+
+    def _warm_up(self) -> None:
+        """One throw-away scan and map update, so that the first real one does not pay for
+        loading the compiled kernels and first-touch caches (0.1-0.3 s): a separate sensor
+        and mapper, so the run's random draws and map are untouched."""
+        spec = self.spec
+        cx, cy = spec.prior_center_xy
+        pose = ((cx, cy, spec.prior_elevation_m + 1.0), (0.0, 0.0, 0.0, 1.0))
+        if self.sensor is not None:
+            scan = make_sensor(spec, self.sensor.backend).scan(*pose, 0.0)
+            points, origin = scan.points_world, scan.origin
+        else:
+            points = np.array([[cx + 2.0, cy, spec.prior_elevation_m]], np.float32)
+            origin = np.asarray(pose[0])
+        scratch = LambdaFieldMapper(spec.mapper, spec.map_center_xy)
+        scratch.update(points, origin, robot_xy=(cx, cy))
+        scratch.snapshot()
 
     def perceive(
         self, step: int, lidar_position: Any, lidar_quat: Any, robot_xy: tuple[float, float],
         cloud: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> MapSnapshot:
-        """The scan at physics step ``step``: its map snapshot.
+        """The scan at physics step ``step``: its map snapshot (log it with :meth:`log_scan`).
 
         Args:
             step: physics step of the scan (time ``step * dt_s``).
@@ -124,8 +143,20 @@ class Perception:
             points, origin = cloud
         self.mapper.update(points, origin, robot_xy=robot_xy)
         snapshot = self.mapper.snapshot()
-        t1 = time.perf_counter()
-        timings["mapping"] += t1 - t0
+        timings["mapping"] += time.perf_counter() - t0
+        self._unlogged = (step, points, snapshot)
+        return snapshot
+
+    def log_scan(self) -> None:
+        """Log the last scan's cloud and, once per grid period, the map grids. Apart from
+        :meth:`perceive` so that the worker hands the map over first: the loop waits for the
+        map, not for the log (whose chunks are compressed as they fill)."""
+        if self._unlogged is None:
+            return
+        step, points, snapshot = self._unlogged
+        self._unlogged = None
+        spec, t0 = self.spec, time.perf_counter()
+        t = step * spec.dt_s
         if spec.log_point_clouds:
             self.logger.log_point_cloud(t, points)
         period = step // spec.steps_per_grid_log
@@ -136,8 +167,7 @@ class Perception:
             self.logger.log_grid("/map/lambda", t, origin_xy, res, snapshot.lambda_, "lambda")
             elevation = np.where(snapshot.known, snapshot.elevation_m, np.nan)
             self.logger.log_grid("/map/elevation", t, origin_xy, res, elevation, "elevation")
-        timings["logging"] += time.perf_counter() - t1
-        return snapshot
+        self.timings["logging"] += time.perf_counter() - t0
 
 
 class MapLatency:
@@ -155,6 +185,7 @@ class MapLatency:
     def __init__(self, latency_scans: int, steps_per_scan: int) -> None:
         if latency_scans < 0:
             raise ConfigError("", "map_latency_scans", "must be >= 0", latency_scans)
+        self.latency_scans, self.steps_per_scan = latency_scans, steps_per_scan
         self.lag_steps = latency_scans * steps_per_scan
         self.scans: list[int] = []  # steps of the scans taken so far (increasing)
 
@@ -197,6 +228,7 @@ class InlinePerception:
         """Take the scan at ``step`` (see :meth:`Perception.perceive`)."""
         self._maps[step] = self.perception.perceive(step, lidar_position, lidar_quat, robot_xy,
                                                     cloud)
+        self.perception.log_scan()
         self.latency.taken(step)
 
     def map_for(self, step: int) -> MapSnapshot:

@@ -211,7 +211,8 @@ class ClosedLoop:
             )
             latency = MapLatency(opts.map_latency_scans, steps_lidar)
             if worker is not None:
-                worker.start_perception(perception_spec, latency)
+                worker.start_perception(perception_spec, latency,
+                                        scans_per_control=-(-steps_control // steps_lidar))
                 perception: Any = worker
             else:
                 perception = InlinePerception(perception_spec, recorder, latency)
@@ -248,6 +249,8 @@ class ClosedLoop:
             last_speed_cmd = 0.0
             forbidden, forbidden_origin = None, None
             raw_contacts, record_contacts = car.raw_contacts, recorder.contacts  # per step
+            if worker is not None:
+                worker.wait_perception()  # built meanwhile; setup, not the first step's time
             state.setup_s = time.perf_counter() - wall_start
             for step in range(max_steps + 1):
                 if stop_signal:

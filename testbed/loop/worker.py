@@ -11,10 +11,10 @@ order the loop made them, and writes the same messages as the inline classes wou
   :meth:`~LoopWorker.summary` / :meth:`~LoopWorker.close`. The pipes' buffers are enlarged
   (1 MiB) so that a send returns at once while the worker keeps up, and blocks (back-pressure,
   nothing dropped) when it does not.
-- The worker answers on a second pipe, which a reader thread of this process drains at once
-  (so neither side can block the other): the map of each scan, the answers to requests, its
-  impact count, and a failure (raised as :class:`~testbed.errors.LogError` by the next call
-  that sends).
+- The worker answers on a second pipe with small messages only (so it never blocks on them):
+  where the map of each scan is (the maps themselves go through shared memory,
+  :class:`MapSlots`), the answers to requests, its impact count, and a failure (raised as
+  :class:`~testbed.errors.LogError` by the next call that sends).
 - The worker is a fresh ``python -c`` interpreter: unlike ``multiprocessing``'s spawn it never
   re-runs the caller's ``__main__`` script, and unlike a fork it does not copy a process that
   holds solver and compiler threads.
@@ -29,16 +29,17 @@ import contextlib
 import fcntl
 import math
 import os
-import queue
 import signal
 import subprocess
 import sys
-import threading
+import tempfile
 import time
 from array import array
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from testbed.errors import LogError
 from testbed.logs.writer import check_writable
@@ -56,6 +57,92 @@ _FORWARDED = frozenset({
 })
 
 
+class MapSlots:
+    """Maps handed from the worker to the loop through shared memory: ``count`` slots of one
+    snapshot each in a file under /dev/shm (or the temp directory), so that a 1.6 MB map is
+    copied once, instead of pickled through a pipe.
+
+    A slot's header holds the step of its map twice, written before and after the arrays: a
+    reader copies the arrays and checks that both still name the step it expects (a map being
+    overwritten while it is copied is an error, never a silent mix). The loop needs at most the
+    maps of ``latency + scans per control period`` scans at once, and the slots are used in
+    turn, so a slot is never rewritten while it can still be read (see
+    :meth:`LoopWorker.start_perception`).
+    """
+
+    _HEADER = 6  # int64: step (begin), scan_count, step (end); float64: origin x, y; spare
+    _FIELDS = (("lambda_", np.float64), ("height_diff_m", np.float64),
+               ("elevation_m", np.float64), ("safe_count", np.int64),
+               ("hazard_count", np.int64), ("known", np.bool_))
+
+    def __init__(self, path: str, shape: tuple[int, int], count: int, resolution_m: float,
+                 create: bool) -> None:
+        self.path, self.shape, self.count, self.resolution_m = path, shape, count, resolution_m
+        cells = shape[0] * shape[1]
+        self._offsets = []
+        offset = 8 * self._HEADER
+        for _name, dtype in self._FIELDS:
+            self._offsets.append(offset)
+            offset += -(-cells * np.dtype(dtype).itemsize // 8) * 8  # 8-byte aligned
+        self.slot_bytes = offset
+        size = self.slot_bytes * count
+        if create:
+            with open(path, "wb") as fh:
+                fh.truncate(size)
+        self._buf = np.memmap(path, dtype=np.uint8, mode="r+", shape=(size,))
+
+    @classmethod
+    def create(cls, shape: tuple[int, int], count: int, resolution_m: float) -> MapSlots:
+        directory = "/dev/shm" if os.path.isdir("/dev/shm") else None
+        fd, path = tempfile.mkstemp(prefix="testbed-maps-", dir=directory)
+        os.close(fd)
+        return cls(path, shape, count, resolution_m, create=True)
+
+    def _views(self, slot: int) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        base = slot * self.slot_bytes
+        ints = self._buf[base:base + 8 * self._HEADER].view(np.int64)
+        floats = self._buf[base:base + 8 * self._HEADER].view(np.float64)
+        cells = self.shape[0] * self.shape[1]
+        arrays = []
+        for (_name, dtype), off in zip(self._FIELDS, self._offsets, strict=True):
+            n = cells * np.dtype(dtype).itemsize
+            arrays.append(self._buf[base + off:base + off + n].view(dtype).reshape(self.shape))
+        return ints, floats, arrays
+
+    def write(self, slot: int, step: int, snapshot: MapSnapshot) -> None:
+        """Store ``snapshot`` (the map of the scan at ``step``) in ``slot``."""
+        if snapshot.shape != self.shape:
+            raise LogError(f"map of shape {snapshot.shape}, slots hold {self.shape}")
+        ints, floats, arrays = self._views(slot)
+        ints[0] = step
+        for (name, _dtype), dst in zip(self._FIELDS, arrays, strict=True):
+            dst[...] = getattr(snapshot, name)
+        ints[1] = snapshot.scan_count
+        floats[3], floats[4] = snapshot.origin_xy
+        ints[2] = step
+
+    def read(self, slot: int, step: int) -> MapSnapshot:
+        """The map of the scan at ``step`` from ``slot`` (a copy; raises LogError if the slot
+        does not hold that map from start to end of the copy)."""
+        ints, floats, arrays = self._views(slot)
+        if not ints[0] == ints[2] == step:
+            raise LogError(f"map slot {slot} holds step {ints[2]}, not {step}")
+        snapshot = MapSnapshot(
+            origin_xy=(float(floats[3]), float(floats[4])), resolution_m=self.resolution_m,
+            **{name: arr for (name, _dtype), arr in zip(self._FIELDS, arrays, strict=True)},
+            scan_count=int(ints[1]),
+        )  # the constructor copies every array
+        if not ints[0] == ints[2] == step:
+            raise LogError(f"map slot {slot} was overwritten while it was read (step {step})")
+        return snapshot
+
+    def close(self, unlink: bool) -> None:
+        self._buf = None  # type: ignore[assignment]
+        if unlink:
+            with contextlib.suppress(OSError):
+                os.unlink(self.path)
+
+
 class LoopWorker:
     """The recorder and the perception in a worker process (see the module docstring).
 
@@ -64,7 +151,7 @@ class LoopWorker:
         batch_items: calls per batch.
     """
 
-    def __init__(self, path: str | Path, *, batch_items: int = 512) -> None:
+    def __init__(self, path: str | Path, *, batch_items: int = 2048) -> None:
         self.path = Path(path)
         check_writable(self.path)
         to_worker_r, to_worker_w = os.pipe()
@@ -89,10 +176,6 @@ class LoopWorker:
                 fcntl.fcntl(fd, _F_SETPIPE_SZ, _PIPE_BYTES)
         self._to_worker = Connection(to_worker_w, readable=False)
         self._from_worker = Connection(from_worker_r, writable=False)
-        self._answers: queue.SimpleQueue = queue.SimpleQueue()
-        self._reader = threading.Thread(target=self._read_loop, name="worker-reader",
-                                        daemon=True)
-        self._reader.start()
         self._batch: list[tuple[str, tuple]] = []
         self._batch_items = batch_items
         self._contacts = array("d")  # packed steps not yet in the batch
@@ -103,7 +186,9 @@ class LoopWorker:
         self._failure: str | None = None
         self._impact_count = 0
         self._latency: MapLatency | None = None
-        self._maps: dict[int, MapSnapshot] = {}
+        self._slots: MapSlots | None = None
+        self._maps: dict[int, int] = {}  # step of a scan -> the slot its map is in
+        self._perception_ready = False
         self.perception_wait_s = 0.0  # time the loop waited for a map
 
     # -- recorder calls ---------------------------------------------------------------------
@@ -134,11 +219,25 @@ class LoopWorker:
         return self._impact_count
 
     # -- perception calls -------------------------------------------------------------------
-    def start_perception(self, spec: PerceptionSpec, latency: MapLatency) -> None:
-        """Build the worker's :class:`Perception` (its lidar scene and mapper)."""
+    def start_perception(self, spec: PerceptionSpec, latency: MapLatency,
+                         scans_per_control: int = 1) -> None:
+        """Build the worker's :class:`Perception` (its lidar scene and mapper).
+
+        ``scans_per_control``: lidar periods per control period (rounded up); with the latency
+        it sizes the :class:`MapSlots` (the maps the loop may still need, plus two).
+        """
         self._latency = latency
-        self._append("start_perception", (spec,))
+        count = latency.latency_scans + scans_per_control + 2
+        shape = (spec.mapper.size_y_cells, spec.mapper.size_x_cells)
+        self._slots = MapSlots.create(shape, count, spec.mapper.resolution_m)
+        self._append("start_perception", (spec, self._slots.path, shape, count))
         self._hand_off()
+
+    def wait_perception(self, timeout_s: float = 300.0) -> None:
+        """Block until the worker has built its perception (lidar scene, mapper): the loop
+        calls it before its clock starts, so that the first map is not waited for."""
+        while not self._perception_ready:
+            self._check(self._drain(wait_for="perception", timeout_s=timeout_s))
 
     def submit(self, step: int, lidar_position: Any, lidar_quat: Any,
                robot_xy: tuple[float, float], cloud: Any = None) -> None:
@@ -164,7 +263,8 @@ class LoopWorker:
         self.perception_wait_s += time.perf_counter() - t0
         for s in [s for s in self._maps if s < chosen]:
             del self._maps[s]
-        return self._maps[chosen]
+        assert self._slots is not None
+        return self._slots.read(self._maps[chosen], chosen)
 
     # -- plumbing ---------------------------------------------------------------------------
     def _append(self, name: str, args: tuple) -> None:
@@ -179,39 +279,35 @@ class LoopWorker:
         self._contacts = array("d")
         self._contact_steps = 0
 
-    def _read_loop(self) -> None:
-        while True:
-            try:
-                message = self._from_worker.recv()  # unpickled here, as soon as it arrives
-            except (EOFError, OSError):
-                code = self._proc.poll()
-                self._answers.put(
-                    ("gone", f"the worker process ended unexpectedly (exit code {code})"))
-                return
-            self._answers.put(message)
-
     def _drain(self, wait_for: str | None, timeout_s: float = 300.0) -> tuple[str, Any]:
         """Handle the worker's messages; with ``wait_for`` until one that answers (a map, an
         answer or an error), else only those already there. Returns the answer's (kind, value)
-        (("none", None) when not waiting)."""
+        (("none", None) when not waiting). The worker's messages are all small (maps go
+        through :class:`MapSlots`), so it never blocks on them and they can wait here."""
         deadline = time.monotonic() + timeout_s
+        conn = self._from_worker
         while True:
-            try:
-                if wait_for is None:
-                    kind, value = self._answers.get_nowait()
-                else:
-                    kind, value = self._answers.get(timeout=max(deadline - time.monotonic(), 0))
-            except queue.Empty:
-                if wait_for is None:
+            if wait_for is None:
+                if not conn.poll():
                     return ("none", None)
+            elif not conn.poll(max(deadline - time.monotonic(), 0.0)):
                 raise LogError(f"the worker process did not answer ({wait_for}) in "
-                               f"{timeout_s:g} s") from None
+                               f"{timeout_s:g} s")
+            try:
+                kind, value = conn.recv()
+            except (EOFError, OSError):
+                code = self._proc.poll()
+                kind, value = "gone", f"the worker process ended unexpectedly (exit code {code})"
             if kind == "impacts":
                 self._impact_count = value
             elif kind == "map":
-                step, snapshot = value
-                self._maps[step] = snapshot
+                step, slot = value
+                self._maps[step] = slot
                 if wait_for == "map":
+                    return (kind, None)
+            elif kind == "perception_ready":
+                self._perception_ready = True
+                if wait_for == "perception":
                     return (kind, None)
             elif kind == "failed":
                 self._failure = value
@@ -288,8 +384,9 @@ class LoopWorker:
                 self._proc.wait(timeout=30.0)
             except subprocess.TimeoutExpired:  # pragma: no cover - a wedged worker
                 self._proc.kill()
-            self._reader.join(timeout=30.0)
             self._from_worker.close()
+            if self._slots is not None:
+                self._slots.close(unlink=True)
 
     @property
     def closed(self) -> bool:
@@ -315,6 +412,8 @@ def _worker_main(path: str, inbox: Connection, outbox: Connection) -> None:
         return
     outbox.send(("ready", None))
     perception: Perception | None = None
+    slots: MapSlots | None = None
+    scans = 0
     error: str | None = None
     impacts = 0
     try:
@@ -344,13 +443,21 @@ def _worker_main(path: str, inbox: Connection, outbox: Connection) -> None:
                     continue  # after a failure only the file's end matters
                 try:
                     if name == "start_perception":
-                        perception = Perception(args[0], recorder)
+                        spec, path, shape, count = args
+                        slots = MapSlots(path, shape, count, spec.mapper.resolution_m,
+                                         create=False)
+                        perception = Perception(spec, recorder)
+                        outbox.send(("perception_ready", None))
                     elif name == "perceive":
-                        if perception is None:
+                        if perception is None or slots is None:
                             raise LogError("perceive before start_perception")
                         t1 = time.perf_counter()
                         snapshot = perception.perceive(*args)
-                        outbox.send(("map", (args[0], snapshot)))
+                        slot = scans % slots.count  # in turn: see MapSlots
+                        slots.write(slot, args[0], snapshot)
+                        scans += 1
+                        outbox.send(("map", (args[0], slot)))
+                        perception.log_scan()
                         perception_s += time.perf_counter() - t1
                     else:
                         getattr(recorder, name)(*args)
@@ -365,6 +472,8 @@ def _worker_main(path: str, inbox: Connection, outbox: Connection) -> None:
             recorder.busy_s += time.perf_counter() - t0 - perception_s
     finally:
         recorder.close()
+        if slots is not None:  # the loop's process may be gone: do not leave the file behind
+            slots.close(unlink=True)
 
 
 def _perception_first(call: tuple[str, tuple]) -> int:
