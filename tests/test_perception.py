@@ -82,15 +82,20 @@ def test_the_worker_makes_the_maps_the_loop_would_make_itself(tmp_path) -> None:
                 worker_maps.append(worker.map_for(200 * k))
     finally:
         worker.close()
-    for a, b in zip(inline_maps, worker_maps, strict=True):
+    world = spec.world
+    for (a, forbidden_a), (b, forbidden_b) in zip(inline_maps, worker_maps, strict=True):
+        # the forbidden cells come with the map, those of its window
+        np.testing.assert_array_equal(forbidden_a, forbidden_b)
+        np.testing.assert_array_equal(forbidden_b, world.forbidden_mask(*b.cell_centers()))
+        assert forbidden_b.any() and not forbidden_b.all()
         assert a.scan_count == b.scan_count
         assert a.origin_xy == b.origin_xy
         for name in ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count",
                      "known"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
             assert not getattr(b, name).flags.writeable  # read-only after the pipe too
-    assert [m.scan_count for m in worker_maps] == [1, 2]  # one scan behind
-    assert worker_maps[1].known.sum() > worker_maps[0].known.sum()  # the maps do grow
+    assert [m.scan_count for m, _ in worker_maps] == [1, 2]  # one scan behind
+    assert worker_maps[1][0].known.sum() > worker_maps[0][0].known.sum()  # the maps do grow
 
 
 def test_a_perception_failure_in_the_worker_is_a_log_error_for_the_loop(tmp_path) -> None:

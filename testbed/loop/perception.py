@@ -95,6 +95,7 @@ class Perception:
                                      elevation_m=spec.prior_elevation_m)
         self._last_grid_period = -1
         self._unlogged: tuple[int, np.ndarray, MapSnapshot] | None = None
+        self._forbidden: tuple[tuple[float, float], np.ndarray] | None = None
         # wall time per part (s), named as the loop's breakdown
         self.timings: dict[str, float] = {"lidar": 0.0, "mapping": 0.0, "logging": 0.0}
 
@@ -143,9 +144,18 @@ class Perception:
             points, origin = cloud
         self.mapper.update(points, origin, robot_xy=robot_xy)
         snapshot = self.mapper.snapshot()
+        self.forbidden(snapshot)  # for the planner, with the map
         timings["mapping"] += time.perf_counter() - t0
         self._unlogged = (step, points, snapshot)
         return snapshot
+
+    def forbidden(self, snapshot: MapSnapshot) -> np.ndarray:
+        """The world's forbidden cells (closed lanes, off the road) in the map's window, (ny,
+        nx) bool; computed once per window position (the world is static)."""
+        if self._forbidden is None or self._forbidden[0] != snapshot.origin_xy:
+            mask = np.asarray(self.spec.world.forbidden_mask(*snapshot.cell_centers()), bool)
+            self._forbidden = (snapshot.origin_xy, mask)
+        return self._forbidden[1]
 
     def log_scan(self) -> None:
         """Log the last scan's cloud and, once per grid period, the map grids. Apart from
@@ -220,19 +230,20 @@ class InlinePerception:
     def __init__(self, spec: PerceptionSpec, logger: Any, latency: MapLatency) -> None:
         self.perception = Perception(spec, logger)
         self.latency = latency
-        self._maps: dict[int, MapSnapshot] = {}
+        self._maps: dict[int, tuple[MapSnapshot, np.ndarray]] = {}
 
     def submit(self, step: int, lidar_position: Any, lidar_quat: Any,
                robot_xy: tuple[float, float],
                cloud: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Take the scan at ``step`` (see :meth:`Perception.perceive`)."""
-        self._maps[step] = self.perception.perceive(step, lidar_position, lidar_quat, robot_xy,
-                                                    cloud)
+        snapshot = self.perception.perceive(step, lidar_position, lidar_quat, robot_xy, cloud)
+        self._maps[step] = (snapshot, self.perception.forbidden(snapshot))
         self.perception.log_scan()
         self.latency.taken(step)
 
-    def map_for(self, step: int) -> MapSnapshot:
-        """The map the planner uses at physics step ``step`` (see :class:`MapLatency`)."""
+    def map_for(self, step: int) -> tuple[MapSnapshot, np.ndarray]:
+        """The map the planner uses at physics step ``step`` (see :class:`MapLatency`), and
+        the forbidden cells of its window (:meth:`Perception.forbidden`)."""
         chosen = self.latency.scan_for(step)
         for s in [s for s in self._maps if s < chosen]:
             del self._maps[s]

@@ -247,7 +247,6 @@ class ClosedLoop:
             )
             lidar_offset = None
             last_speed_cmd = 0.0
-            forbidden, forbidden_origin = None, None
             raw_contacts, record_contacts = car.raw_contacts, recorder.contacts  # per step
             if worker is not None:
                 worker.wait_perception()  # built meanwhile; setup, not the first step's time
@@ -270,15 +269,8 @@ class ClosedLoop:
                 if step % steps_control == 0:
                     t0 = time.perf_counter()
                     vs = car.state()
-                    snapshot = perception.map_for(step)
+                    snapshot, forbidden = perception.map_for(step)
                     t0 = timers.add("perception", t0)
-                    # the forbidden mask of the map's window is the mapper's side too
-                    if snapshot.origin_xy != forbidden_origin:  # static world: same window,
-                        forbidden_origin = snapshot.origin_xy  # same mask
-                        forbidden = np.asarray(
-                            self.scenario.world.forbidden_mask(*snapshot.cell_centers()), bool
-                        )
-                    t0 = timers.add("mapping", t0)
                     result = planner.step(
                         (vs.x_m, vs.y_m, vs.yaw_rad), snapshot, reference, self.threshold_j,
                         forbidden=forbidden,

@@ -73,7 +73,7 @@ class MapSlots:
     _HEADER = 6  # int64: step (begin), scan_count, step (end); float64: origin x, y; spare
     _FIELDS = (("lambda_", np.float64), ("height_diff_m", np.float64),
                ("elevation_m", np.float64), ("safe_count", np.int64),
-               ("hazard_count", np.int64), ("known", np.bool_))
+               ("hazard_count", np.int64), ("known", np.bool_), ("forbidden", np.bool_))
 
     def __init__(self, path: str, shape: tuple[int, int], count: int, resolution_m: float,
                  create: bool) -> None:
@@ -109,32 +109,34 @@ class MapSlots:
             arrays.append(self._buf[base + off:base + off + n].view(dtype).reshape(self.shape))
         return ints, floats, arrays
 
-    def write(self, slot: int, step: int, snapshot: MapSnapshot) -> None:
-        """Store ``snapshot`` (the map of the scan at ``step``) in ``slot``."""
+    def write(self, slot: int, step: int, snapshot: MapSnapshot, forbidden: np.ndarray) -> None:
+        """Store ``snapshot`` (the map of the scan at ``step``) and the forbidden cells of its
+        window in ``slot``."""
         if snapshot.shape != self.shape:
             raise LogError(f"map of shape {snapshot.shape}, slots hold {self.shape}")
         ints, floats, arrays = self._views(slot)
         ints[0] = step
         for (name, _dtype), dst in zip(self._FIELDS, arrays, strict=True):
-            dst[...] = getattr(snapshot, name)
+            dst[...] = forbidden if name == "forbidden" else getattr(snapshot, name)
         ints[1] = snapshot.scan_count
         floats[3], floats[4] = snapshot.origin_xy
         ints[2] = step
 
-    def read(self, slot: int, step: int) -> MapSnapshot:
-        """The map of the scan at ``step`` from ``slot`` (a copy; raises LogError if the slot
-        does not hold that map from start to end of the copy)."""
+    def read(self, slot: int, step: int) -> tuple[MapSnapshot, np.ndarray]:
+        """The map of the scan at ``step`` from ``slot`` and its forbidden cells (copies;
+        raises LogError if the slot does not hold that map from start to end of the copy)."""
         ints, floats, arrays = self._views(slot)
         if not ints[0] == ints[2] == step:
             raise LogError(f"map slot {slot} holds step {ints[2]}, not {step}")
+        fields = {name: arr for (name, _dtype), arr in zip(self._FIELDS, arrays, strict=True)}
+        forbidden = fields.pop("forbidden").copy()
         snapshot = MapSnapshot(
             origin_xy=(float(floats[3]), float(floats[4])), resolution_m=self.resolution_m,
-            **{name: arr for (name, _dtype), arr in zip(self._FIELDS, arrays, strict=True)},
-            scan_count=int(ints[1]),
+            **fields, scan_count=int(ints[1]),
         )  # the constructor copies every array
         if not ints[0] == ints[2] == step:
             raise LogError(f"map slot {slot} was overwritten while it was read (step {step})")
-        return snapshot
+        return snapshot, forbidden
 
     def close(self, unlink: bool) -> None:
         self._buf = None  # type: ignore[assignment]
@@ -251,9 +253,9 @@ class LoopWorker:
         self._latency.taken(step)
         self._hand_off()
 
-    def map_for(self, step: int) -> MapSnapshot:
-        """The map the planner uses at physics step ``step`` (see :class:`MapLatency`); waits
-        for the worker if it is not there yet."""
+    def map_for(self, step: int) -> tuple[MapSnapshot, np.ndarray]:
+        """The map the planner uses at physics step ``step`` (see :class:`MapLatency`) and the
+        forbidden cells of its window; waits for the worker if it is not there yet."""
         if self._latency is None:
             raise LogError("map_for() before start_perception()")
         chosen = self._latency.scan_for(step)
@@ -454,7 +456,7 @@ def _worker_main(path: str, inbox: Connection, outbox: Connection) -> None:
                         t1 = time.perf_counter()
                         snapshot = perception.perceive(*args)
                         slot = scans % slots.count  # in turn: see MapSlots
-                        slots.write(slot, args[0], snapshot)
+                        slots.write(slot, args[0], snapshot, perception.forbidden(snapshot))
                         scans += 1
                         outbox.send(("map", (args[0], slot)))
                         perception.log_scan()
