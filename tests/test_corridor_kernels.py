@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 import subprocess
 import sys
+import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -83,14 +85,59 @@ def test_the_compiled_route_matches_the_interpreted_one(seed: int) -> None:
         np.testing.assert_allclose(nb._route(*args), py._route(*args), rtol=0.0, atol=1e-12)
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_the_compiled_map_sampling_and_box_sums_match_numpy(seed: int) -> None:
+    from testbed.control.verify import cell_keys
+    from testbed.mapping import MapSnapshot
+
+    rng = np.random.default_rng(seed)
+    py, nb = _controllers()
+    for trial in range(5):
+        ny, nx = 80, 120
+        lam = np.where(rng.random((ny, nx)) < 0.1, rng.uniform(0, 20, (ny, nx)), 0.0)
+        hgt = np.where(rng.random((ny, nx)) < 0.15, rng.uniform(0, 0.4, (ny, nx)), 0.0)
+        known = rng.random((ny, nx)) > 0.2
+        snap = MapSnapshot.synthetic(lam, hgt, resolution_m=0.1,
+                                     origin_xy=(rng.uniform(-5, 0), rng.uniform(-5, 0)),
+                                     known=known)
+        forbidden = rng.random((ny, nx)) < 0.05 if trial % 2 else None
+        heading = rng.uniform(-np.pi, np.pi)
+        tangent = np.array([np.cos(heading), np.sin(heading)])
+        origin = np.array(snap.cell_center(ny // 2, nx // 2)) + rng.normal(0, 0.3, 2)
+        # the cells under the car: some inside, some off the map
+        exempt = cell_keys(rng.integers(-5, ny + 5, 30), rng.integers(-5, nx + 5, 30))
+        threshold = 0.0 if trial % 3 == 0 else 3.0
+        ref = py._sample(snap, forbidden, origin, tangent, exempt, threshold)
+        out = nb._sample(snap, forbidden, origin, tangent, exempt, threshold)
+        for a, b in zip(ref, out, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert ref[0].any() and not ref[0].all()  # the grid does cross the map's edges
+        for free in (~ref[0], ~ref[1], _random_free(rng, ref[0].shape)):
+            np.testing.assert_array_equal(py._footprint_free(free), nb._footprint_free(free))
+
+
 def test_warm_up_compiles_every_corridor_kernel() -> None:
     # in a fresh interpreter, as the other tests compiled them in this one
-    probe = ("from testbed.control import corridor_kernels as k; k.warm_up(); "
-             "print(*(len(f.signatures) for f in (k.choose_band, k.band_around_route, "
-             "k.pursuit)))")
+    # and the controller's calls use those signatures (no compile in the first step)
+    probe = textwrap.dedent("""
+        import numpy as np
+        from nmpc_scene import CAR
+        from testbed.control import NMPCConfig, corridor
+        from testbed.control import corridor_kernels as k
+        from testbed.mapping import MapSnapshot
+        k.warm_up()
+        ctl = corridor.CorridorNMPC(NMPCConfig(), CAR, use_numba=True)
+        snap = MapSnapshot.synthetic(np.zeros((50, 60)), 0.0, origin_xy=(-1.0, -2.5))
+        for forbidden in (None, np.zeros((50, 60), bool)):
+            blocked, hard, _, _ = ctl._sample(snap, forbidden, np.zeros(2), np.array([1.0, 0]),
+                                              np.zeros(1, np.int64), 3.0)
+            ctl._footprint_free(~blocked)
+        print(*(len(f.signatures) for f in (k.choose_band, k.band_around_route, k.pursuit,
+                                            k.sample_grid, k.footprint_free)))
+    """)
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
-                         check=True).stdout.split()
-    assert out == ["1", "1", "1"]
+                         check=True, cwd=Path(__file__).parent).stdout.split()
+    assert out == ["1"] * 5
 
 
 def test_the_route_turns_no_tighter_than_the_steering_limit() -> None:

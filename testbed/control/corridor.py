@@ -531,6 +531,18 @@ class CorridorNMPC:
         """(blocked, hard, da*lambda, H) on the station x lateral grid (S, D); ``hard`` marks
         the blocked cells that are blocked by what is known (forbidden, not climbable, a hazard
         at a zero threshold, off the map), not merely by being unobserved."""
+        zero_hazards_block = threshold_j <= self.config.zero_threshold_j
+        if self._kernels_on and _ck is not None:
+            known = _readonly(snapshot.known, bool)
+            return _ck.sample_grid(
+                *self._grid, float(origin[0]), float(origin[1]), float(tangent[0]),
+                float(tangent[1]), float(snapshot.origin_xy[0]), float(snapshot.origin_xy[1]),
+                float(snapshot.resolution_m), _readonly(snapshot.lambda_, float),
+                _readonly(snapshot.height_diff_m, float), known,
+                known if forbidden is None else _readonly(forbidden, bool),
+                forbidden is not None, np.unique(np.asarray(exempt, np.int64)),
+                float(self.wheel.wheel_radius_m), zero_hazards_block,
+                float(snapshot.cell_area_m2))
         nrm = np.array([-tangent[1], tangent[0]])
         ss, dd = self._grid
         x = origin[0] + ss * tangent[0] + dd * nrm[0]
@@ -545,7 +557,7 @@ class CorridorNMPC:
         hard = known & (hgt >= self.wheel.wheel_radius_m)  # walls, poles, cones
         if forbidden is not None:
             hard |= inside & np.asarray(forbidden, bool)[iyc, ixc]
-        if threshold_j <= self.config.zero_threshold_j:
+        if zero_hazards_block:
             hard |= known & (lam > 0.0)
         blocked = hard | ~known
         # the robot stands on the cells under it now: a roof lidar cannot see them
@@ -736,6 +748,8 @@ class CorridorNMPC:
         the station x lateral cell covers only ``free`` cells: a box sum of the blocked ones."""
         k_lat = math.ceil(self.half_width_m / _LATERAL_M)
         k_s = math.ceil(self.wheel.wheel_radius_m / _STATION_M)
+        if self._kernels_on and _ck is not None:
+            return _ck.footprint_free(np.ascontiguousarray(free, bool), k_s, k_lat)
         bad = np.pad((~free).astype(np.int32), ((k_s + 1, k_s), (k_lat + 1, k_lat)),
                      constant_values=1)
         c = bad.cumsum(axis=0).cumsum(axis=1)
@@ -1132,6 +1146,14 @@ def _runs(mask: np.ndarray) -> list[list[tuple[int, int]]]:
     for r, a, b in zip(r_start.tolist(), c_start.tolist(), c_end.tolist(), strict=True):
         out[r].append((a, b))
     return out
+
+
+def _readonly(a: Any, dtype: Any) -> np.ndarray:
+    """A read-only C-contiguous view (a copy only if needed): the kernels are compiled for the
+    snapshot's read-only arrays, and numba types writable arrays apart."""
+    v = np.ascontiguousarray(a, dtype).view()
+    v.flags.writeable = False
+    return v
 
 
 def _frame(

@@ -4,7 +4,9 @@ Imported by :mod:`testbed.control.corridor` only when numba is importable. The P
 there stay the reference and the fallback; these give the same indices and floats
 (``tests/test_corridor_kernels.py`` compares the two on seeded random masks). The Python
 versions walk lists of free runs per station and integrate the route's pursuit in ~200 small
-steps: ~1.5 ms of every control step, a few microseconds here. The pursuit has one source,
+steps: ~1.5 ms of every control step, a few microseconds here. The map's sampling onto the
+station x lateral grid and the footprint's box sums (numpy, ~0.8 ms a step) are fused loops
+here. The pursuit has one source,
 :func:`testbed.control.route_pursuit.pursuit`, run interpreted or compiled here. Compiled on
 first call (see :func:`warm_up`) and cached on disk (``cache=True``).
 """
@@ -132,6 +134,80 @@ def band_around_route(
     return lo_j, hi_j, -1
 
 
+@numba.njit(**_JIT)
+def sample_grid(
+    ss: np.ndarray, dd: np.ndarray, ox: float, oy: float, tx: float, ty: float,
+    x0: float, y0: float, res: float, lam_map: np.ndarray, hgt_map: np.ndarray,
+    known_map: np.ndarray, forbidden: np.ndarray, has_forbidden: bool,
+    exempt_sorted: np.ndarray, wheel_radius_m: float, zero_hazards_block: bool,
+    cell_area_m2: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``CorridorNMPC._sample`` in one pass: (blocked, hard, da*lambda, H) on the station x
+    lateral grid ``(ss, dd)``, with the same arithmetic in the same order (so the same floats
+    and cells). ``exempt_sorted``: the exempt cell keys, sorted."""
+    S, D = ss.shape
+    ny, nx = lam_map.shape
+    blocked = np.empty((S, D), np.bool_)
+    hard = np.empty((S, D), np.bool_)
+    lam_da = np.empty((S, D))
+    hgt = np.empty((S, D))
+    nrm_x, nrm_y = -ty, tx
+    n_ex = exempt_sorted.size
+    for i in range(S):
+        for j in range(D):
+            x = ox + ss[i, j] * tx + dd[i, j] * nrm_x
+            y = oy + ss[i, j] * ty + dd[i, j] * nrm_y
+            ix = np.int64(np.floor((x - x0) / res))
+            iy = np.int64(np.floor((y - y0) / res))
+            inside = 0 <= iy < ny and 0 <= ix < nx
+            lam = 0.0
+            h = 0.0
+            kn = False
+            hd = False
+            if inside:
+                lam = lam_map[iy, ix]
+                h = hgt_map[iy, ix]
+                kn = known_map[iy, ix]
+                hd = kn and h >= wheel_radius_m
+                if has_forbidden and forbidden[iy, ix]:
+                    hd = True
+                if zero_hazards_block and kn and lam > 0.0:
+                    hd = True
+            bl = hd or not kn
+            key = (iy + (1 << 20)) * (1 << 21) + ix + (1 << 20)
+            k = np.searchsorted(exempt_sorted, key)
+            if k < n_ex and exempt_sorted[k] == key:  # under the car now
+                bl = False
+                hd = False
+            blocked[i, j] = bl
+            hard[i, j] = hd
+            lam_da[i, j] = lam * cell_area_m2
+            hgt[i, j] = h
+    return blocked, hard, lam_da, hgt
+
+
+@numba.njit(**_JIT)
+def footprint_free(free: np.ndarray, k_s: int, k_lat: int) -> np.ndarray:
+    """``CorridorNMPC._footprint_free``: True where the (2 k_s + 1) x (2 k_lat + 1) box centred
+    on the cell holds only ``free`` cells (cells off the grid count as blocked)."""
+    S, D = free.shape
+    # prefix sums of the blocked cells over the grid padded with blocked cells
+    P, Q = S + 2 * k_s + 1, D + 2 * k_lat + 1
+    c = np.zeros((P + 1, Q + 1), np.int64)
+    for a in range(P):
+        for b in range(Q):
+            i, j = a - k_s, b - k_lat
+            bad = 1 if (i < 0 or i >= S or j < 0 or j >= D or not free[i, j]) else 0
+            c[a + 1, b + 1] = bad + c[a, b + 1] + c[a + 1, b] - c[a, b]
+    out = np.empty((S, D), np.bool_)
+    hs, hd = 2 * k_s + 1, 2 * k_lat + 1
+    for i in range(S):
+        for j in range(D):
+            box = c[i + hs, j + hd] - c[i, j + hd] - c[i + hs, j] + c[i, j]
+            out[i, j] = box == 0
+    return out
+
+
 # the route's pursuit: the one interpreted function, compiled (see route_pursuit)
 pursuit = numba.njit(**_JIT)(route_pursuit.pursuit)
 
@@ -144,3 +220,9 @@ def warm_up() -> None:
     band_around_route(ok, np.ones(3, np.int64), np.zeros(3, bool), 0, 1)
     xs = np.arange(3.0)
     pursuit(xs, np.zeros(3), 0.0, 0.0, 0.0, 1.5, 0.17, 0.9, 0.05, 1.0)
+    grid = np.zeros((3, 4))
+    fixed, fixed_mask = grid.copy(), ok.copy()  # the map's arrays are read-only
+    fixed.flags.writeable = fixed_mask.flags.writeable = False
+    sample_grid(grid, grid, 0.0, 0.0, 1.0, 0.0, -1.0, -1.0, 0.1, fixed, fixed, fixed_mask,
+                fixed_mask, False, np.zeros(1, np.int64), 0.25, False, 0.01)
+    footprint_free(ok, 1, 1)
