@@ -8,7 +8,6 @@ import subprocess
 import sys
 import textwrap
 import time
-from array import array
 from pathlib import Path
 
 import numpy as np
@@ -34,10 +33,11 @@ def _decoder() -> WheelContactDecoder:
 
 
 def _random_point(rng: np.random.Generator) -> tuple:
-    """A getContactPoints tuple with random values (the decoder reads 2, 3 and 6-9)."""
+    """A getContactPoints tuple with random values (the decoder reads 2, 3 and 6-9), of
+    Python ints and floats as PyBullet returns them."""
     return (
         0, 99, int(rng.integers(0, 4)), int(rng.choice([-1, 0, *WHEEL_LINKS])), -1,
-        tuple(rng.normal(size=3)), tuple(rng.normal(size=3)), tuple(rng.normal(size=3)),
+        *(tuple(rng.normal(size=3).tolist()) for _ in range(3)),
         float(rng.normal(scale=0.01)), float(rng.uniform(0, 500)), 0.1, (1.0, 0.0, 0.0),
         0.2, (0.0, 1.0, 0.0),
     )
@@ -51,19 +51,21 @@ def test_packed_random_contacts_decode_exactly_as_the_raw_ones() -> None:
         points = tuple(_random_point(rng) for _ in range(int(rng.integers(0, 9))))
         states = None
         if step % 3 == 0:
-            states = tuple((tuple(rng.normal(size=3)), (0, 0, 0, 1), None, None, None, None,
-                            tuple(rng.normal(size=3)), (0.0, 0.0, 0.0)) for _ in WHEELS)
+            states = tuple((tuple(rng.normal(size=3).tolist()), (0, 0, 0, 1), None, None, None,
+                            None, tuple(rng.normal(size=3).tolist()), (0.0, 0.0, 0.0))
+                           for _ in WHEELS)
         steps.append((step, points, states))
-    buffer = array("d")
-    for step, points, states in steps:
-        pack_contacts(buffer, step, points, states)
-    unpacked = unpack_contacts(buffer)
+    unpacked = [unpack_contacts(pack_contacts(*step)) for step in steps]
     assert [s for s, _, _ in unpacked] == [s for s, _, _ in steps]
     for (step, points, states), (_, points2, states2) in zip(steps, unpacked, strict=True):
         assert decoder.decode(step * 5e-4, points, states) == decoder.decode(
             step * 5e-4, points2, states2)
     # the random draws did exercise several points per wheel and the kinematics
     assert any(len(p) > 4 for _, p, _ in steps)
+    # numpy ids would be stored as raw bytes by marshal: refused, not silently unmatched
+    numpy_ids = tuple((*p[:3], np.int64(p[3]), *p[4:]) for p in steps[5][1])
+    with pytest.raises(LogError, match="Python ints"):
+        unpack_contacts(pack_contacts(1, numpy_ids, None))
 
 
 def test_packed_contacts_of_a_car_on_a_speed_bump_decode_as_the_car_measures() -> None:
@@ -80,9 +82,7 @@ def test_packed_contacts_of_a_car_on_a_speed_bump_decode_as_the_car_measures() -
         for _ in range(1500):
             sim.step()
             points, states = car.raw_contacts()
-            buffer = array("d")
-            pack_contacts(buffer, sim.steps, points, states)
-            ((step, points2, states2),) = unpack_contacts(buffer)
+            step, points2, states2 = unpack_contacts(pack_contacts(sim.steps, points, states))
             assert step == sim.steps
             assert decoder.decode(sim.time_s, points2, states2) == car.wheel_contacts()
             checked_off_ground += states is not None

@@ -10,7 +10,7 @@ in a worker process, fed with the raw contacts packed by :func:`pack_contacts`.
 
 from __future__ import annotations
 
-from array import array
+import marshal
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -143,46 +143,26 @@ class ContactMonitor:
                     speeds[obj.name] = max(speeds.get(obj.name, 0.0), speed_mps)
 
 
-def pack_contacts(buffer: array, step: int, points: tuple, states: tuple | None) -> None:
-    """Append one step's raw measurement to ``buffer`` as doubles (cheap to pickle, and no
-    Python objects kept alive): ``step, n_points, has_states``, then per point ``body, link,
-    distance, normal force, normal (3), position on the body (3)``, then with states per wheel
-    ``position (3), velocity (3)``. Only the fields :class:`WheelContactDecoder` reads."""
-    ext = buffer.extend
-    ext((step, len(points), 0.0 if states is None else 1.0))
-    for cp in points:
-        ext((cp[2], cp[3], cp[8], cp[9], *cp[7], *cp[6]))
-    if states is not None:
-        for ls in states:
-            ext(ls[0])
-            ext(ls[6])
+def pack_contacts(step: int, points: tuple, states: tuple | None) -> bytes:
+    """One step's raw measurement as bytes (``marshal``: the tuples of Python floats and ints
+    that ``getContactPoints`` and ``getLinkStates`` return, exactly, in ~2 us; pickling them
+    costs more than decoding them). Both ends run the same interpreter, as marshal requires."""
+    return marshal.dumps((step, points, states))
 
 
-def unpack_contacts(buffer: array) -> list[tuple[int, tuple, tuple | None]]:
-    """The ``(step, points, states)`` of :func:`pack_contacts`; the points and states are
-    tuples with the fields the decoder reads at their ``getContactPoints`` / ``getLinkStates``
-    indices (the others None)."""
-    out = []
-    i, n = 0, len(buffer)
-    while i < n:
-        step, n_points, has_states = int(buffer[i]), int(buffer[i + 1]), buffer[i + 2]
-        i += 3
-        points = []
-        for _ in range(n_points):
-            b, link, dist, force, nx, ny, nz, px, py, pz = buffer[i:i + 10]
-            points.append((None, None, int(b), int(link), None, None, (px, py, pz),
-                           (nx, ny, nz), dist, force))
-            i += 10
-        states = None
-        if has_states:
-            states = []
-            for _ in range(4):
-                x, y, z, vx, vy, vz = buffer[i:i + 6]
-                states.append(((x, y, z), None, None, None, None, None, (vx, vy, vz)))
-                i += 6
-            states = tuple(states)
-        out.append((step, tuple(points), states))
-    return out
+def unpack_contacts(packed: bytes) -> tuple[int, tuple, tuple | None]:
+    """The ``(step, points, states)`` of :func:`pack_contacts`.
+
+    Raises:
+        LogError: if the ids were not Python ints (marshal stores numpy scalars as raw
+            bytes, which the decoder would silently not match).
+    """
+    step, points, states = marshal.loads(packed)
+    if type(step) is not int or any(type(cp[2]) is not int or type(cp[3]) is not int
+                                    for cp in points):
+        raise LogError("contact points must hold Python ints and floats, as PyBullet "
+                       "returns them")
+    return step, points, states
 
 
 class InlineRecorder(McapLogger):
@@ -207,10 +187,10 @@ class InlineRecorder(McapLogger):
             raise LogError("contacts recorded before start_contacts()")
         self.monitor.step(step, points, states)
 
-    def packed_contacts(self, buffer: array) -> None:
+    def packed_contacts(self, steps: list[bytes]) -> None:
         """Several steps' measurements packed by :func:`pack_contacts`, in order."""
-        for step, points, states in unpack_contacts(buffer):
-            self.contacts(step, points, states)
+        for packed in steps:
+            self.contacts(*unpack_contacts(packed))
 
     def vehicle_speed(self, speed_mps: float) -> None:
         if self.monitor is not None:

@@ -34,7 +34,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from array import array
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -180,8 +179,7 @@ class LoopWorker:
         self._from_worker = Connection(from_worker_r, writable=False)
         self._batch: list[tuple[str, tuple]] = []
         self._batch_items = batch_items
-        self._contacts = array("d")  # packed steps not yet in the batch
-        self._contact_steps = 0
+        self._contacts: list[bytes] = []  # packed steps not yet in the batch
         self._closed = False
         self._ready = False
         self._summary: RecorderSummary | None = None
@@ -208,9 +206,8 @@ class LoopWorker:
     def contacts(self, step: int, points: tuple, states: tuple | None) -> None:
         """As :meth:`InlineRecorder.contacts`; packed (:func:`pack_contacts`): it is called
         every physics step, and pickling the raw tuples would cost more than decoding them."""
-        pack_contacts(self._contacts, step, points, states)
-        self._contact_steps += 1
-        if self._contact_steps + len(self._batch) >= self._batch_items:
+        self._contacts.append(pack_contacts(step, points, states))
+        if len(self._contacts) + len(self._batch) >= self._batch_items:
             self._close_contacts()
             self._hand_off()
 
@@ -272,14 +269,13 @@ class LoopWorker:
     def _append(self, name: str, args: tuple) -> None:
         if self._closed:
             raise LogError(f"log {self.path} is already closed")
-        if self._contact_steps:  # keep the calls in order
+        if self._contacts:  # keep the calls in order
             self._close_contacts()
         self._batch.append((name, args))
 
     def _close_contacts(self) -> None:
         self._batch.append(("packed_contacts", (self._contacts,)))
-        self._contacts = array("d")
-        self._contact_steps = 0
+        self._contacts = []
 
     def _drain(self, wait_for: str | None, timeout_s: float = 300.0) -> tuple[str, Any]:
         """Handle the worker's messages; with ``wait_for`` until one that answers (a map, an
@@ -346,7 +342,7 @@ class LoopWorker:
                 raise LogError(f"the worker process is gone: {exc}") from None
 
     def _request(self, name: str, timeout_s: float = 300.0) -> Any:
-        if self._contact_steps:
+        if self._contacts:
             self._close_contacts()
         self._batch.append((name, ()))
         with contextlib.suppress(LogError):  # a failure is reported, the request still runs
