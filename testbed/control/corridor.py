@@ -465,6 +465,9 @@ class CorridorNMPC:
         lbx[nu0::2], ubx[nu0::2] = 0.0, self.v_max
         lbx[nu0 + 1 :: 2], ubx[nu0 + 1 :: 2] = -self.steer_max, self.steer_max
         self._lbx, self._ubx = lbx, ubx
+        # the bounds never change: converted to DM once, not in every solver call (~0.15 ms)
+        self._bounds = {name: ca.DM(value) for name, value in
+                        (("lbx", lbx), ("ubx", ubx), ("lbg", self._lbg), ("ubg", self._ubg))}
         self._n = n
         map_view.warm_up()
         if self._kernels_on:
@@ -993,8 +996,7 @@ class CorridorNMPC:
                 w0 = make_guess()
                 t0 = time.perf_counter()
                 try:
-                    sol = solver(x0=w0, p=pvec, lbx=self._lbx, ubx=self._ubx,
-                                 lbg=self._lbg, ubg=self._ubg, **duals)
+                    sol = solver(x0=w0, p=pvec, **self._bounds, **duals)
                     stats = solver.stats()
                     status = stats.get("return_status", "?")
                     success = bool(stats.get("success", False)) or status in (
