@@ -265,3 +265,40 @@ def test_property_bounds_and_monotone_in_lambda(seed: int, factor: float, speed:
     b = path_risk(snap(lam * factor, hgt), poses, v, WHEEL, fp)
     assert b.expected_j >= a.expected_j - 1e-9
     assert b.probability >= a.probability - 1e-12
+
+
+def test_the_compiled_cells_give_the_numpy_model_field_by_field() -> None:
+    from testbed.risk import path as path_module
+
+    if path_module._kernels is None:
+        pytest.skip("numba not importable")
+    rng = np.random.default_rng(2)
+    fp = Footprint(width_m=1.1, row_offsets_m=(1.2, 0.0))
+    fields = ("expected_j", "probability", "cells", "k", "r_j", "lambdas", "max_height_m",
+              "max_energy_j", "enters_unknown", "unknown_from_pose", "pose_heights_m",
+              "sample_count")
+    seen = set()
+    for trial in range(48):
+        ny, nx = 60, 80
+        lam = np.where(rng.random((ny, nx)) < 0.2, rng.uniform(0, 300, (ny, nx)), 0.0)
+        hgt = np.where(rng.random((ny, nx)) < 0.2, rng.uniform(0, 0.3, (ny, nx)), 0.0)
+        known = None if trial % 4 == 0 else rng.random((ny, nx)) > 0.1
+        m = MapSnapshot.synthetic(lam, hgt, resolution_m=RES, origin_xy=(-1.0, -2.0),
+                                  known=known)
+        n = int(rng.integers(1, 25))
+        start = rng.uniform([-2.0, -3.0, -np.pi], [6.0, 4.0, np.pi])  # some start off the map
+        steps = rng.normal([0.25, 0.0, 0.0], [0.1, 0.15, 0.2], (n - 1, 3))
+        poses = np.vstack([start, start + np.cumsum(steps, axis=0)])
+        speeds = rng.uniform(0, 1.5, n if trial % 2 else max(n - 1, 1))
+        if n == 1:
+            speeds = speeds[:1]
+        kw = {"sample_step_m": [None, 0.03, 0.08][trial % 3]}
+        if trial % 3 == 2:
+            kw.update(unknown_lambda_per_m2=50.0, unknown_height_m=0.1)
+        ref = path_risk(m, poses, speeds, WHEEL, fp, use_numba=False, **kw)
+        out = path_risk(m, poses, speeds, WHEEL, fp, use_numba=True, **kw)
+        for name in fields:
+            np.testing.assert_array_equal(getattr(out, name), getattr(ref, name), err_msg=name)
+        off_window = ~m.inside(ref.cells[:, 0], ref.cells[:, 1])
+        seen.update({("off window", bool(off_window.any())), ("unknown", ref.enters_unknown)})
+    assert len(seen) == 4  # paths with and without off-window cells and unknown cells

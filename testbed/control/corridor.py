@@ -74,6 +74,7 @@ from testbed.control.verify import (
 )
 from testbed.mapping.config import MapperConfig
 from testbed.mapping.snapshot import MapSnapshot
+from testbed.risk import path as risk_path
 from testbed.risk.energy import WheelModel
 from testbed.risk.path import Footprint
 
@@ -470,6 +471,7 @@ class CorridorNMPC:
                         (("lbx", lbx), ("ubx", ubx), ("lbg", self._lbg), ("ubg", self._ubg))}
         self._n = n
         map_view.warm_up()
+        risk_path.warm_up()
         if self._kernels_on:
             assert _ck is not None
             _ck.warm_up()

@@ -36,6 +36,7 @@ from testbed.control.reference import reference_states
 from testbed.control.verify import check_step_inputs, sanitize, start_cells, verify_plan
 from testbed.errors import ConfigError
 from testbed.mapping.snapshot import MapSnapshot
+from testbed.risk import path as risk_path
 from testbed.risk.energy import WheelModel
 from testbed.risk.path import Footprint, path_risk
 
@@ -227,6 +228,7 @@ class RiskNMPC:
             if self._baseline_wanted:
                 self.baseline = OptiBaseline(self.spec, self.config.max_iter)
             self._res = resolution_m
+            risk_path.warm_up()  # the exact check's kernel, before the first step
         return self._ocp
 
     def reset(self) -> None:

@@ -33,15 +33,30 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from types import ModuleType
 from typing import Any
 
 import numpy as np
 
+from testbed.compiled import use_kernels
 from testbed.config import param, validate_fields
 from testbed.errors import ConfigError
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk.energy import WheelModel, wheel_energy_j
 from testbed.risk.field import cvar_of_atoms
+
+_kernels: ModuleType | None
+try:  # numba is optional: without it the numpy code runs
+    from testbed.risk import path_kernels as _kernels
+except ImportError:  # pragma: no cover - numba is a dependency, but keep the fallback honest
+    _kernels = None
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the kernel now, so that the first path does not
+    pay for it (about 1 s on a fresh install)."""
+    if _kernels is not None:
+        _kernels.warm_up()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,6 +159,7 @@ def path_risk(
     sample_step_m: float | None = None,
     unknown_lambda_per_m2: float = 0.0,
     unknown_height_m: float = 0.0,
+    use_numba: bool | None = None,
 ) -> PathRisk:
     """Expected wheel energy and collision probability of a path (see the module docstring).
 
@@ -156,6 +172,8 @@ def path_risk(
         footprint: the transverse rows swept by the wheels.
         sample_step_m: sampling distance along and across the path [m]; default half a cell.
         unknown_lambda_per_m2, unknown_height_m: values used for unknown/off-window cells.
+        use_numba: find the cells with the compiled kernel (:mod:`testbed.risk.path_kernels`;
+            default when numba is importable) or with numpy (False); same results.
 
     Raises:
         ValueError: on bad shapes, non-finite poses or speeds, or a non-positive step.
@@ -204,6 +222,18 @@ def path_risk(
     n_lat = math.ceil(footprint.width_m / step) + 1
     lat = np.linspace(-half_w, half_w, n_lat)
     c, s = np.cos(syaw), np.sin(syaw)
+    if use_kernels(use_numba, _kernels is not None):
+        assert _kernels is not None
+        x0, y0 = snapshot.origin_xy
+        cells, row_of, lam_c, row_h, unknown_any, _ = _kernels.footprint_cells(
+            sx, sy, c, s, offsets, lat, float(x0), float(y0), float(res),
+            _readonly(snapshot.known, bool), _readonly(snapshot.lambda_, float),
+            _readonly(snapshot.height_diff_m, float), float(unknown_lambda_per_m2),
+            float(unknown_height_m))
+        row_r = wheel_energy_j(sv[:, None], row_h, stiffness_n_per_m=wheel.stiffness_n_per_m,
+                               mass_kg=wheel.mass_kg, wheel_radius_m=wheel.wheel_radius_m)
+        return _path_risk(snapshot, cells, lam_c, row_r.reshape(-1)[row_of], row_h, row_r,
+                          unknown_any, spose, is_end, n_s)
     px = sx[:, None, None] + offsets[None, :, None] * c[:, None, None] - lat * s[:, None, None]
     py = sy[:, None, None] + offsets[None, :, None] * s[:, None, None] + lat * c[:, None, None]
     iy, ix = snapshot.world_to_cell(px, py)
@@ -234,17 +264,26 @@ def path_risk(
     row_of = first // n_lat  # flat (sample, row) index
     lam_c = lam.reshape(-1)[first]
     r_c = row_r.reshape(-1)[row_of]
+    unknown_any = ~known.reshape(n_s, n_lat_rows).all(axis=1)
+    cells = np.stack((iy.reshape(-1)[first], ix.reshape(-1)[first]), axis=1)
+    return _path_risk(snapshot, cells, lam_c, r_c, row_h, row_r, unknown_any, spose, is_end,
+                      n_s)
+
+
+def _path_risk(
+    snapshot: MapSnapshot, cells: np.ndarray, lam_c: np.ndarray, r_c: np.ndarray,
+    row_h: np.ndarray, row_r: np.ndarray, unknown_any: np.ndarray, spose: np.ndarray,
+    is_end: np.ndarray, n_s: int,
+) -> PathRisk:
+    """Step 5: P, K_i and E[r] from the first-visit cells (both paths; numpy reductions)."""
     mu = snapshot.cell_area_m2 * lam_c
     before = np.cumsum(mu) - mu
     k = np.exp(-before) * -np.expm1(-mu)
     total = float(mu.sum())
-
-    unknown_any = ~known.reshape(n_s, n_lat_rows).all(axis=1)
     enters_unknown = bool(unknown_any.any())
     unknown_from = int(spose[np.argmax(unknown_any)]) if enters_unknown else -1
     row_max = row_h.max(axis=1)
     pose_idx = np.concatenate(([0], np.flatnonzero(is_end) + 1))
-    cells = np.stack((iy.reshape(-1)[first], ix.reshape(-1)[first]), axis=1)
     return PathRisk(
         expected_j=float(np.dot(k, r_c)),
         probability=float(-np.expm1(-total)),
@@ -259,3 +298,11 @@ def path_risk(
         pose_heights_m=row_max[pose_idx],
         sample_count=n_s,
     )
+
+
+def _readonly(a: Any, dtype: Any) -> np.ndarray:
+    """A read-only C-contiguous view (a copy only if needed): the kernel is compiled for the
+    snapshot's read-only arrays, and numba types writable arrays apart."""
+    v = np.ascontiguousarray(a, dtype).view()
+    v.flags.writeable = False
+    return v

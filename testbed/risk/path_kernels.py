@@ -1,0 +1,100 @@
+"""Compiled (numba) core of :func:`testbed.risk.path.path_risk`: footprint cells and first visits.
+
+Imported by :mod:`testbed.risk.path` only when numba is importable; the numpy code there stays
+the reference (``tests/test_risk_path.py`` compares the two on random maps and paths, field by
+field, exactly). The numpy version builds (samples x rows x lateral) arrays of points, cells and
+keys and sorts the keys to find each cell's first visit; here one loop over the same points, in
+the same order and with the same arithmetic, marks visited cells. The densification before and
+the reductions after (cumulative sums, the dot product, the energies) stay numpy, so the
+results are the same floats. Compiled on first call and cached on disk (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@numba.njit(**_JIT)
+def footprint_cells(
+    sx: np.ndarray, sy: np.ndarray, cos_yaw: np.ndarray, sin_yaw: np.ndarray,
+    offsets: np.ndarray, lat: np.ndarray,
+    x0: float, y0: float, res: float, known_map: np.ndarray, lam_map: np.ndarray,
+    hgt_map: np.ndarray, unknown_lambda: float, unknown_height: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The cells of the footprint rows along the samples, each at its first visit.
+
+    ``cos_yaw``/``sin_yaw`` come from numpy (its vectorised cos and sin may differ from the
+    scalar ones in the last bit, and a cell on an edge would then differ).
+
+    Returns ``(cells (n, 2), row_of (n,), lam_c (n,), row_h (n_s, n_rows), unknown_any
+    (n_s,))`` and the count ``n`` in a 1-element array: the first-visit cells in path order,
+    the flat (sample, row) index that first visited each, its lambda (unknown value where
+    unknown), the row heights, and which samples touch an unknown or off-window cell.
+    """
+    n_s, n_rows, n_lat = sx.size, offsets.size, lat.size
+    ny, nx = lam_map.shape
+    seen = np.zeros(ny * nx, np.bool_)
+    outside_seen = dict()  # off-window cells (rare): their keys, as in the numpy code
+    outside_seen[np.int64(-1)] = True  # types the dict; keys of real cells are >= 0
+    max_cells = n_s * n_rows * n_lat
+    cells = np.empty((max_cells, 2), np.int64)
+    row_of = np.empty(max_cells, np.int64)
+    lam_c = np.empty(max_cells)
+    row_h = np.empty((n_s, n_rows))
+    unknown_any = np.zeros(n_s, np.bool_)
+    n = 0
+    off = np.int64(1) << np.int64(31)
+    for i in range(n_s):
+        c = cos_yaw[i]
+        s = sin_yaw[i]
+        for r in range(n_rows):
+            h_max = -np.inf
+            for j in range(n_lat):
+                px = sx[i] + offsets[r] * c - lat[j] * s
+                py = sy[i] + offsets[r] * s + lat[j] * c
+                ix = np.int64(np.floor((px - x0) / res))
+                iy = np.int64(np.floor((py - y0) / res))
+                inside = 0 <= iy < ny and 0 <= ix < nx
+                kn = inside and known_map[iy, ix]
+                if kn:
+                    lam = lam_map[iy, ix]
+                    h = hgt_map[iy, ix]
+                else:
+                    lam = unknown_lambda
+                    h = unknown_height
+                    unknown_any[i] = True
+                if h > h_max:
+                    h_max = h
+                first = False
+                if inside:
+                    flat = iy * nx + ix
+                    if not seen[flat]:
+                        seen[flat] = True
+                        first = True
+                else:
+                    key = ((iy + off) << np.int64(32)) | (ix + off)
+                    if key not in outside_seen:
+                        outside_seen[key] = True
+                        first = True
+                if first:
+                    cells[n, 0] = iy
+                    cells[n, 1] = ix
+                    row_of[n] = i * n_rows + r
+                    lam_c[n] = lam
+                    n += 1
+            row_h[i, r] = h_max
+    return cells[:n], row_of[:n], lam_c[:n], row_h, unknown_any, np.array([n])
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's disk cache) the kernel with the argument types
+    ``path_risk`` passes (the snapshot's read-only arrays)."""
+    one = np.zeros(1)
+    fixed = np.zeros((2, 2))
+    fixed_mask = np.ones((2, 2), bool)
+    fixed.flags.writeable = fixed_mask.flags.writeable = False
+    footprint_cells(one, one, one, one, one, one, 0.0, 0.0, 0.1, fixed_mask, fixed, fixed, 0.0,
+                    0.0)
