@@ -4,6 +4,10 @@ numpy/Python reference."""
 
 from __future__ import annotations
 
+from typing import Any
+
+import numpy as np
+
 
 def use_kernels(use_numba: bool | None, available: bool) -> bool:
     """Whether to run the compiled kernels; ImportError when they are required but
@@ -11,3 +15,12 @@ def use_kernels(use_numba: bool | None, available: bool) -> bool:
     if use_numba and not available:
         raise ImportError("use_numba=True but numba is not importable")
     return available if use_numba is None else bool(use_numba)
+
+
+def readonly(a: Any, dtype: Any) -> np.ndarray:
+    """A read-only C-contiguous view of ``a`` (a copy only if needed): kernels that take a map
+    snapshot's arrays are compiled for read-only arrays, and numba types writable ones apart
+    (a writable argument would compile a second version in the middle of a run)."""
+    v = np.ascontiguousarray(a, dtype).view()
+    v.flags.writeable = False
+    return v

@@ -137,3 +137,17 @@ def test_the_worker_finishes_the_log_when_the_loop_process_dies(tmp_path, how) -
     assert log.finished and log.error is None
     messages = [m.data["message"] for m in log.topic("/run/events")]
     assert messages == [str(k) for k in range(40)]  # the unsent batch is all that is lost
+
+
+def test_a_killed_worker_is_a_log_error_at_the_next_hand_off(tmp_path) -> None:
+    worker = LoopWorker(tmp_path / "killed.mcap", batch_items=4)
+    worker.wait_ready()
+    worker._proc.kill()
+    worker._proc.wait(timeout=30)
+    with pytest.raises(LogError, match="worker process"):
+        for k in range(50):  # a hand-off every 4 calls
+            worker.log_json("/run/events", 0.1 * k, {"time_s": 0.1 * k, "kind": "note",
+                                                    "message": str(k)})
+    assert "worker process" in (worker.summary().error or "")
+    with pytest.raises(LogError):
+        worker.close()

@@ -60,7 +60,7 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 
-from testbed.compiled import use_kernels
+from testbed.compiled import readonly, use_kernels
 from testbed.control import map_view, route_pursuit
 from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
@@ -538,13 +538,13 @@ class CorridorNMPC:
         at a zero threshold, off the map), not merely by being unobserved."""
         zero_hazards_block = threshold_j <= self.config.zero_threshold_j
         if self._kernels_on and _ck is not None:
-            known = _readonly(snapshot.known, bool)
+            known = readonly(snapshot.known, bool)
             return _ck.sample_grid(
                 *self._grid, float(origin[0]), float(origin[1]), float(tangent[0]),
                 float(tangent[1]), float(snapshot.origin_xy[0]), float(snapshot.origin_xy[1]),
-                float(snapshot.resolution_m), _readonly(snapshot.lambda_, float),
-                _readonly(snapshot.height_diff_m, float), known,
-                known if forbidden is None else _readonly(forbidden, bool),
+                float(snapshot.resolution_m), readonly(snapshot.lambda_, float),
+                readonly(snapshot.height_diff_m, float), known,
+                known if forbidden is None else readonly(forbidden, bool),
                 forbidden is not None, np.unique(np.asarray(exempt, np.int64)),
                 float(self.wheel.wheel_radius_m), zero_hazards_block,
                 float(snapshot.cell_area_m2))
@@ -1150,14 +1150,6 @@ def _runs(mask: np.ndarray) -> list[list[tuple[int, int]]]:
     for r, a, b in zip(r_start.tolist(), c_start.tolist(), c_end.tolist(), strict=True):
         out[r].append((a, b))
     return out
-
-
-def _readonly(a: Any, dtype: Any) -> np.ndarray:
-    """A read-only C-contiguous view (a copy only if needed): the kernels are compiled for the
-    snapshot's read-only arrays, and numba types writable arrays apart."""
-    v = np.ascontiguousarray(a, dtype).view()
-    v.flags.writeable = False
-    return v
 
 
 def _frame(

@@ -294,7 +294,10 @@ class LoopWorker:
             try:
                 kind, value = conn.recv()
             except (EOFError, OSError):
-                code = self._proc.poll()
+                try:
+                    code: int | None = self._proc.wait(timeout=5.0)
+                except subprocess.TimeoutExpired:
+                    code = None
                 kind, value = "gone", f"the worker process ended unexpectedly (exit code {code})"
             if kind == "impacts":
                 self._impact_count = value

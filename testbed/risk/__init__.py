@@ -1,4 +1,5 @@
-"""Joule risk of wheel impacts over a Lambda-Field (pure numpy; never imports pybullet).
+"""Joule risk of wheel impacts over a Lambda-Field (numpy, and one optional numba kernel for the
+exact path model's cells; never imports pybullet).
 
 - :mod:`testbed.risk.energy`: ``r(v, H)``, its inverse in ``v``, tyre compression.
 - :mod:`testbed.risk.field`: ``P(coll)``, ``K_i``, ``E[r]``, CVaR over ordered cells.

@@ -27,6 +27,11 @@ larger of the two).
 Unknown cells (``known = False``, or outside the window) take ``unknown_lambda_per_m2`` and
 ``unknown_height_m`` (defaults 0: the snapshot's finite fill values) and are always reported by
 ``enters_unknown`` / ``unknown_from_pose``.
+
+With numba importable, steps 2-4's walk over the footprint's points runs as one compiled loop
+(:mod:`testbed.risk.path_kernels`); the densification and every reduction stay numpy, so the
+result is the same, float for float (``use_numba=False`` runs the numpy code; the tests
+compare the two field by field).
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from testbed.compiled import use_kernels
+from testbed.compiled import readonly, use_kernels
 from testbed.config import param, validate_fields
 from testbed.errors import ConfigError
 from testbed.mapping.snapshot import MapSnapshot
@@ -227,8 +232,8 @@ def path_risk(
         x0, y0 = snapshot.origin_xy
         cells, row_of, lam_c, row_h, unknown_any, _ = _kernels.footprint_cells(
             sx, sy, c, s, offsets, lat, float(x0), float(y0), float(res),
-            _readonly(snapshot.known, bool), _readonly(snapshot.lambda_, float),
-            _readonly(snapshot.height_diff_m, float), float(unknown_lambda_per_m2),
+            readonly(snapshot.known, bool), readonly(snapshot.lambda_, float),
+            readonly(snapshot.height_diff_m, float), float(unknown_lambda_per_m2),
             float(unknown_height_m))
         row_r = wheel_energy_j(sv[:, None], row_h, stiffness_n_per_m=wheel.stiffness_n_per_m,
                                mass_kg=wheel.mass_kg, wheel_radius_m=wheel.wheel_radius_m)
@@ -300,9 +305,3 @@ def _path_risk(
     )
 
 
-def _readonly(a: Any, dtype: Any) -> np.ndarray:
-    """A read-only C-contiguous view (a copy only if needed): the kernel is compiled for the
-    snapshot's read-only arrays, and numba types writable arrays apart."""
-    v = np.ascontiguousarray(a, dtype).view()
-    v.flags.writeable = False
-    return v
