@@ -199,6 +199,7 @@ class CorridorNMPC:
         )
         self.lateral_margin_m = lateral_margin_m
         self.half_width_m = 0.5 * width + lateral_margin_m
+        self._margin_cells = math.ceil(lateral_margin_m / _LATERAL_M)  # see _choose_band
         self.lead_m = contact_lead_m
         self.route_tolerance_m = route_tolerance_m
         self.occlusion_gap_m = occlusion_gap_m
@@ -605,7 +606,13 @@ class CorridorNMPC:
         # 2. the band the NLP may use: the free run (unobserved cells blocked) around the
         #    route at each station; where there is none, or the route leaves the known-free
         #    band, the corridor ends and the plan must stop before it
-        tol = 0.5 * _LATERAL_M
+        # A robot inside the band's margin heading out of it cannot turn back without drifting
+        # a little further out: near it the route may use the NLP's band grace (_nlp), the
+        # share of the margin plus how far outside it is now, fading over the grace's reach.
+        excess = max(float(lo_o[i0]) - d0, d0 - float(hi_o[i0]), 0.0)
+        reach_m = self.v_max * _BAND_RECOVERY_STEPS * self.config.dt_s
+        fade = np.clip(1.0 - (stations - s0) / reach_m, 0.0, 1.0)
+        tol = 0.5 * _LATERAL_M + fade * (_BAND_GRACE_SHARE * self.lateral_margin_m + excess)
         route_j = np.clip(np.rint((route - lat[0]) / _LATERAL_M), 0, D - 1).astype(np.int64)
         off_band = (route < lo_o - tol) | (route > hi_o + tol)
         lo_j, hi_j, i_end = self._band_around_route(ok, route_j, off_band, i0, j0, cache)
@@ -650,10 +657,14 @@ class CorridorNMPC:
         """The free run (over ``ok_hard``) kept at each station by ``policy``: its first and
         last lateral index per station, and the station where no run continues the previous
         one (-1 if none; from there on the indices repeat). Behind and at the rear axle
-        (``i <= i0``) it is the run around the robot (``j0``)."""
+        (``i <= i0``) it is the run around the robot (``j0``), or, when the robot stands inside
+        an obstacle's lateral margin (its own cell in no run), the nearest run within the
+        margin. Without that the corridor ended at the robot, and only a stop in place was
+        feasible; the NLP's band grace lets the first stages return into the band."""
+        reach = self._margin_cells
         if self._kernels_on:
             assert _ck is not None
-            return _ck.choose_band(ok_hard, i0, j0, j_ref, _ck.POLICY_CODES[policy])
+            return _ck.choose_band(ok_hard, i0, j0, j_ref, _ck.POLICY_CODES[policy], reach)
         if "runs_hard" not in cache:
             cache["runs_hard"] = _runs(ok_hard)
         S = ok_hard.shape[0]
@@ -664,6 +675,10 @@ class CorridorNMPC:
             runs = cache["runs_hard"][i]
             if i <= i0:
                 pick = [r for r in runs if r[0] <= j0 <= r[1]]
+                if not pick:  # the robot stands inside a margin: the nearest run in reach
+                    near = [(r[0] - j0 if j0 < r[0] else j0 - r[1], r) for r in runs]
+                    near = [(d, r) for d, r in near if d <= reach]
+                    pick = [min(near, key=lambda dr: dr[0])[1]] if near else []
                 cur = pick[0] if pick else (j0, j0)
             else:
                 prev = cur

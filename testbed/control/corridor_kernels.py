@@ -52,11 +52,27 @@ def _next_run(row: np.ndarray, start: int) -> tuple[int, int]:
 
 
 @numba.njit(**_JIT)
+def _nearest_run(row: np.ndarray, j: int, reach: int) -> tuple[int, int]:
+    """The True run of ``row`` nearest column ``j`` (not in one) within ``reach`` columns, the
+    first of two equally near; or (-1, -1)."""
+    best_a, best_b, best_d = -1, -1, reach + 1
+    a, b = _next_run(row, 0)
+    while a >= 0:
+        d = a - j if j < a else j - b
+        if d < best_d:
+            best_a, best_b, best_d = a, b, d
+        a, b = _next_run(row, b + 1)
+    return best_a, best_b
+
+
+@numba.njit(**_JIT)
 def choose_band(
-    ok_hard: np.ndarray, i0: int, j0: int, j_ref: int, policy: int
+    ok_hard: np.ndarray, i0: int, j0: int, j_ref: int, policy: int, reach: int
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """The free run kept at each station (the first loop of ``CorridorNMPC._corridor``).
 
+    Behind and at the rear axle it is the run around ``j0``, or the nearest within ``reach``
+    columns when the robot's own cell is in none (it stands inside an obstacle's margin).
     Returns ``(lo_j, hi_j, i_end)``: the run's first and last lateral index per station and the
     station where no run continues the previous one (-1 if the band reaches the end); from
     ``i_end`` on the indices repeat the last station's.
@@ -69,6 +85,8 @@ def choose_band(
         row = ok_hard[i]
         if i <= i0:
             a, b = _run_around(row, j0)
+            if a < 0:
+                a, b = _nearest_run(row, j0, reach)
             if a < 0:
                 a, b = j0, j0
             cur_a, cur_b = a, b
@@ -216,7 +234,7 @@ def warm_up() -> None:
     """Compile (or load from the disk cache) every kernel now, with the argument types the
     controller passes, so that the first control step does not pay for it."""
     ok = np.ones((3, 4), bool)
-    choose_band(ok, 0, 1, 1, 0)
+    choose_band(ok, 0, 1, 1, 0, 1)
     band_around_route(ok, np.ones(3, np.int64), np.zeros(3, bool), 0, 1)
     xs = np.arange(3.0)
     pursuit(xs, np.zeros(3), 0.0, 0.0, 0.0, 1.5, 0.17, 0.9, 0.05, 1.0)
