@@ -306,12 +306,23 @@ def test_three_joules_meets_the_border_square(ctl) -> None:
     assert max(abs(s[2]) for s in before) < 0.02
 
 
-def test_a_car_at_its_bands_edge_heading_out_of_it_gets_a_plan(ctl) -> None:
-    # Off the road below y = 3.3 m (forbidden). The car stands exactly on the edge of the band
-    # its rear axle may use, heading 0.09 rad out of it: it cannot turn back without drifting
-    # 2 cm further out (psi^2 / (2 kappa_max)), so with the band hard from the first stage only
-    # standing still is feasible and every solve failed. The first stages may use part of the
-    # lateral margin: a plan is found, and the exact check still finds the footprint clear.
+@pytest.mark.parametrize(("inside_m", "heading_rad"), [(0.0, -0.09), (0.045, -0.045),
+                                                     (0.08, -0.045)])
+def test_a_car_at_or_inside_its_bands_edge_heading_out_of_it_gets_a_plan(
+    ctl, inside_m: float, heading_rad: float,
+) -> None:
+    # Off the road below y = 3.3 m (forbidden).
+    # - On the edge of the band its rear axle may use (inside_m = 0), heading 0.09 rad out of
+    #   it: it cannot turn back without drifting 2 cm further out (psi^2 / (2 kappa_max)), so
+    #   with the band hard from the first stage only standing still is feasible and every
+    #   solve failed. The first stages may use part of the lateral margin.
+    # - 4.5 or 8 cm further out, inside the margin of the forbidden edge (not on the forbidden
+    #   cells), as the OS1-64 car at 0 J once stood beside the bump's far end: its
+    #   pure-pursuit route drifts 2 mm further out before it turns back, and the corridor
+    #   ended there (the route "off the band"). Near the car the route may use the same
+    #   grace, and at 8 cm, where the car's own cell is in no free run, the band starts from
+    #   the nearest one.
+    # Each time a plan is found, and the exact check still finds the footprint clear.
     snap = _map(hazard=False)
     forbidden = np.zeros(snap.shape, bool)
     forbidden[:33, :] = True
@@ -321,35 +332,10 @@ def test_a_car_at_its_bands_edge_heading_out_of_it_gets_a_plan(ctl) -> None:
         ctl.step((5.0, 4.0, 0.0), snap, REF, 3.0, forbidden)
     lo = seen[0].lo[np.searchsorted(seen[0].stations, 0.0)]  # the band's edge, d (m)
     assert -0.4 < lo < 0.0  # the forbidden edge at d = -0.7 plus the half-width and margin
-    hist, _ = _run(ctl, snap, (5.0, 4.0 + lo, -0.09), 3.0, 15, forbidden=forbidden)
-    assert all(r.fallback is None for _, r in hist), [r.fallback for _, r in hist]
-    for _, r in hist:
-        pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, _foot(ctl))
-        cells = pr.cells
-        assert not forbidden[cells[:, 0], cells[:, 1]].any()
-    assert hist[-1][0][0] > 6.5  # and it drives on
-
-
-@pytest.mark.parametrize("inside_m", [0.045, 0.08])
-def test_a_car_inside_its_bands_margin_heading_out_gets_a_plan(ctl, inside_m: float) -> None:
-    # As above, 4.5 or 8 cm further out: inside the lateral margin of the forbidden edge (not
-    # on the forbidden cells), heading 0.045 rad out, as the OS1-64 car at 0 J once stood
-    # beside the bump's far end. Its pure-pursuit route drifts 2 mm further out before it
-    # turns back; when the corridor ended there (the route "off the band"), every solve
-    # failed. The route may use the NLP's band grace near the car, and at 8 cm, where the
-    # car's own cell is in no free run, the band starts from the nearest one: plans are found
-    # and verified.
-    snap = _map(hazard=False)
-    forbidden = np.zeros(snap.shape, bool)
-    forbidden[:33, :] = True
-    with pytest.MonkeyPatch.context() as mp:
-        seen = _spy_corridors(mp)
-        ctl.reset()
-        ctl.step((5.0, 4.0, 0.0), snap, REF, 3.0, forbidden)
-    lo = seen[0].lo[np.searchsorted(seen[0].stations, 0.0)]
-    hist, _ = _run(ctl, snap, (5.0, 4.0 + lo - inside_m, -0.045), 3.0, 15, forbidden=forbidden)
+    start = (5.0, 4.0 + lo - inside_m, heading_rad)
+    hist, _ = _run(ctl, snap, start, 3.0, 15, forbidden=forbidden)
     assert all(r.fallback is None for _, r in hist), [r.fallback for _, r in hist]
     for _, r in hist:
         pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, _foot(ctl))
         assert not forbidden[pr.cells[:, 0], pr.cells[:, 1]].any()
-    assert hist[-1][0][0] > 6.5
+    assert hist[-1][0][0] > 6.5  # and it drives on
