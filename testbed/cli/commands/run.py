@@ -127,6 +127,9 @@ def _run_with_progress(loop_cls, options):
         console=None,
         transient=True,
         redirect_stdout=False,
+        # rich redraws from a thread of the loop's process: 2 Hz is enough to watch, and at
+        # its default 10 Hz the redraws took 5-10 % of the loop
+        refresh_per_second=2,
     ) as bar:
         task = bar.add_task("run", total=1.0, status="")
 
