@@ -54,7 +54,8 @@ def _spec() -> PerceptionSpec:
     run = scenario.run
     return PerceptionSpec(
         world=scenario.world, cast_rays=True, lidar_pattern=run.lidar_pattern,
-        range_noise_std_m=run.range_noise_std_m, dropout_prob=run.dropout_prob, seed=5,
+        range_noise_std_m=run.range_noise_std_m, dropout_prob=run.dropout_prob,
+        rng=np.random.default_rng(5),
         mapper=MapperConfig.for_robot(robot), map_center_xy=(0.0, -1.5),
         prior_center_xy=(0.0, -1.5), prior_radius_m=4.0, prior_elevation_m=0.0,
         dt_s=5e-4, steps_per_grid_log=1000,
@@ -66,7 +67,7 @@ POSES = [((x, -1.5, 1.0), (0.0, 0.0, 0.0, 1.0), (x - 0.3, -1.5)) for x in (0.0, 
 
 
 def test_the_worker_makes_the_maps_the_loop_would_make_itself(tmp_path) -> None:
-    spec = _spec()
+    spec = _spec()  # each with its own generator from the same seed (the noise draws)
     with McapLogger(tmp_path / "inline.mcap") as log:
         inline = InlinePerception(spec, log, MapLatency(1, 200))
         for k, (pos, quat, xy) in enumerate(POSES):
@@ -74,7 +75,7 @@ def test_the_worker_makes_the_maps_the_loop_would_make_itself(tmp_path) -> None:
         inline_maps = [inline.map_for(200 * k) for k in (1, 2)]
     worker = LoopWorker(tmp_path / "worker.mcap")
     try:
-        worker.start_perception(spec, MapLatency(1, 200))
+        worker.start_perception(_spec(), MapLatency(1, 200))
         worker_maps = []
         for k, (pos, quat, xy) in enumerate(POSES):
             worker.submit(200 * k, pos, quat, xy)

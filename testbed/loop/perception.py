@@ -34,7 +34,8 @@ class PerceptionSpec:
             every cloud in (PyBullet backend).
         lidar_pattern: a preset name or pattern TOML path (``load_pattern``).
         range_noise_std_m, dropout_prob: the sensor's noise.
-        seed: seed of the sensor's random generator (the run's only one).
+        rng: the generator the sensor draws its noise and dropouts from: the run's only one,
+            seeded with the run's seed (the worker process gets a copy in the same state).
         mapper: the mapper's configuration.
         map_center_xy: where the mapper's window starts (m).
         prior_center_xy, prior_radius_m, prior_elevation_m: the flat-ground prior around the
@@ -51,7 +52,7 @@ class PerceptionSpec:
     lidar_pattern: str
     range_noise_std_m: float
     dropout_prob: float
-    seed: int
+    rng: np.random.Generator
     mapper: MapperConfig
     map_center_xy: tuple[float, float]
     prior_center_xy: tuple[float, float]
@@ -62,13 +63,13 @@ class PerceptionSpec:
     log_point_clouds: bool = True
 
 
-def make_sensor(spec: PerceptionSpec, backend: Any) -> Any:
-    """The run's lidar on ``backend``, with the spec's noise and its own seeded generator."""
+def make_sensor(spec: PerceptionSpec, backend: Any, rng: np.random.Generator) -> Any:
+    """The run's lidar on ``backend``, with the spec's noise, drawing from ``rng``."""
     from testbed.sensors import LidarSensor, load_pattern
 
     return LidarSensor(
         load_pattern(spec.lidar_pattern), backend, range_noise_std_m=spec.range_noise_std_m,
-        dropout_prob=spec.dropout_prob, rng=np.random.default_rng(spec.seed),
+        dropout_prob=spec.dropout_prob, rng=rng,
     )
 
 
@@ -88,7 +89,8 @@ class Perception:
             from testbed.sensors import EmbreeRayBackend
             from testbed.world import build_static_objects
 
-            self.sensor = make_sensor(spec, EmbreeRayBackend(build_static_objects(spec.world)))
+            backend = EmbreeRayBackend(build_static_objects(spec.world))
+            self.sensor = make_sensor(spec, backend, spec.rng)
         self.mapper = LambdaFieldMapper(spec.mapper, spec.map_center_xy)
         self._warm_up()
         self.mapper.seed_flat_ground(spec.prior_center_xy, spec.prior_radius_m,
@@ -107,7 +109,9 @@ class Perception:
         cx, cy = spec.prior_center_xy
         pose = ((cx, cy, spec.prior_elevation_m + 1.0), (0.0, 0.0, 0.0, 1.0))
         if self.sensor is not None:
-            scan = make_sensor(spec, self.sensor.backend).scan(*pose, 0.0)
+            # a generator of its own: the run's draws stay untouched
+            scan = make_sensor(spec, self.sensor.backend, np.random.default_rng(0)).scan(*pose,
+                                                                                         0.0)
             points, origin = scan.points_world, scan.origin
         else:
             points = np.array([[cx + 2.0, cy, spec.prior_elevation_m]], np.float32)

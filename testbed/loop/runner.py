@@ -158,6 +158,7 @@ class ClosedLoop:
         rates = opts.rates
         wall_start = time.perf_counter()
         timers = _Timers()
+        rng = np.random.default_rng(self.seed)  # the run's only generator: the lidar's noise
         static_objects = build_static_objects(self.scenario.world)
 
         # the worker process starts first: it imports and builds its part meanwhile
@@ -203,7 +204,7 @@ class ClosedLoop:
                 world=self.scenario.world, cast_rays=opts.lidar_backend == "embree",
                 lidar_pattern=str(self.scenario.lidar_pattern_path or run_cfg.lidar_pattern),
                 range_noise_std_m=run_cfg.range_noise_std_m, dropout_prob=run_cfg.dropout_prob,
-                seed=self.seed, mapper=mapper_config, map_center_xy=(start.x_m, start.y_m),
+                rng=rng, mapper=mapper_config, map_center_xy=(start.x_m, start.y_m),
                 prior_center_xy=(float(lidar_xy[0]), float(lidar_xy[1])),
                 prior_radius_m=self.start_clear_radius_m,
                 prior_elevation_m=vs0.z_m - self.robot.wheel_radius_m,
@@ -220,7 +221,7 @@ class ClosedLoop:
             sensor = None
             if not perception_spec.cast_rays:
                 sensor = make_sensor(perception_spec, PyBulletRayBackend(
-                    sim.client, ignore_body_ids=[car.body_id]))
+                    sim.client, ignore_body_ids=[car.body_id]), rng)
             nmpc_config = NMPCConfig(time_budget_ms=opts.nmpc_time_budget_ms)
             planner = (
                 CorridorNMPC(nmpc_config, self.robot)
