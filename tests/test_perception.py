@@ -109,3 +109,28 @@ def test_a_perception_failure_in_the_worker_is_a_log_error_for_the_loop(tmp_path
     finally:
         with pytest.raises(LogError):
             worker.close()
+
+
+def test_a_map_slot_gives_its_map_back_and_refuses_another_steps() -> None:
+    from testbed.loop.worker import MapSlots
+    from testbed.mapping import MapSnapshot
+
+    rng = np.random.default_rng(1)
+    slots = MapSlots.create((30, 40), 2, 0.1)
+    try:
+        snap = MapSnapshot.synthetic(rng.uniform(0, 5, (30, 40)), rng.uniform(0, 0.1, (30, 40)),
+                                     origin_xy=(-1.5, 2.0), known=rng.random((30, 40)) > 0.3)
+        forbidden = rng.random((30, 40)) > 0.8
+        slots.write(1, 200, snap, forbidden)
+        back, back_forbidden = slots.read(1, 200)
+        assert back.origin_xy == snap.origin_xy and back.resolution_m == 0.1
+        for name in ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count",
+                     "known"):
+            np.testing.assert_array_equal(getattr(back, name), getattr(snap, name))
+        np.testing.assert_array_equal(back_forbidden, forbidden)
+        slots.write(1, 400, snap, forbidden)  # the slot reused by a later scan
+        with pytest.raises(LogError, match="holds step 400"):
+            slots.read(1, 200)
+    finally:
+        slots.close(unlink=True)
+    assert not Path(slots.path).exists()

@@ -61,11 +61,12 @@ class MapSlots:
     snapshot each in a file under /dev/shm (or the temp directory), so that a 1.6 MB map is
     copied once, instead of pickled through a pipe.
 
-    A slot's header holds the step of its map twice, written before and after the arrays: a
-    reader copies the arrays and checks that both still name the step it expects (a map being
-    overwritten while it is copied is an error, never a silent mix). The loop needs at most the
-    maps of ``latency + scans per control period`` scans at once, and the slots are used in
-    turn, so a slot is never rewritten while it can still be read (see
+    A slot's header holds the step of its map twice, written before and after the arrays. The
+    worker announces a map through the pipe only once it is written (the pipe orders the two
+    processes); a reader copies the arrays and checks that both stamps still name the step it
+    expects, so a map overwritten while it is copied would be an error, never a silent mix.
+    The loop needs at most the maps of ``latency + scans per control period`` scans at once,
+    and the slots are used in turn, so a slot is never rewritten while it can still be read (see
     :meth:`LoopWorker.start_perception`).
     """
 
@@ -168,6 +169,10 @@ class LoopWorker:
                  f"_worker_entry({to_worker_r}, {from_worker_w})", str(self.path)],
                 pass_fds=(to_worker_r, from_worker_w), stdin=subprocess.DEVNULL, env=env,
             )
+        except OSError as exc:
+            os.close(to_worker_w)
+            os.close(from_worker_r)
+            raise LogError(f"cannot start the worker process ({sys.executable}): {exc}") from None
         finally:
             # Only the worker may hold these ends: its reads see EOF when this process dies.
             os.close(to_worker_r)
