@@ -134,3 +134,22 @@ def test_a_map_slot_gives_its_map_back_and_refuses_another_steps() -> None:
     finally:
         slots.close(unlink=True)
     assert not Path(slots.path).exists()
+
+
+def test_map_slots_without_room_are_a_log_error_and_leave_no_file(monkeypatch, tmp_path) -> None:
+    import errno
+    import os
+    from types import SimpleNamespace
+
+    from testbed.loop import worker
+
+    def full(fd: int, offset: int, length: int) -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(worker.os, "posix_fallocate", full)
+    monkeypatch.setattr(worker.tempfile, "tempdir", str(tmp_path))
+    no_room = SimpleNamespace(total=0, used=0, free=0)
+    monkeypatch.setattr(worker.shutil, "disk_usage", lambda path: no_room)  # no /dev/shm room
+    with pytest.raises(LogError, match="cannot allocate"):
+        worker.MapSlots.create((200, 200), 4, 0.1)
+    assert list(tmp_path.iterdir()) == []

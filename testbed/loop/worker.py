@@ -29,6 +29,7 @@ import contextlib
 import fcntl
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -78,25 +79,46 @@ class MapSlots:
     def __init__(self, path: str, shape: tuple[int, int], count: int, resolution_m: float,
                  create: bool) -> None:
         self.path, self.shape, self.count, self.resolution_m = path, shape, count, resolution_m
-        cells = shape[0] * shape[1]
-        self._offsets = []
-        offset = 8 * self._HEADER
-        for _name, dtype in self._FIELDS:
-            self._offsets.append(offset)
-            offset += -(-cells * np.dtype(dtype).itemsize // 8) * 8  # 8-byte aligned
-        self.slot_bytes = offset
+        self._offsets, self.slot_bytes = self._layout(shape)
         size = self.slot_bytes * count
         if create:
             with open(path, "wb") as fh:
-                fh.truncate(size)
+                try:  # the pages now: a full tmpfs is an error here, not a SIGBUS mid-run
+                    os.posix_fallocate(fh.fileno(), 0, size)
+                except OSError as exc:
+                    raise LogError(f"cannot allocate {size / 1e6:.1f} MB of map slots in "
+                                   f"{path}: {exc.strerror}") from None
+                except AttributeError:  # pragma: no cover - no posix_fallocate here
+                    fh.truncate(size)
         self._buf = np.memmap(path, dtype=np.uint8, mode="r+", shape=(size,))
 
     @classmethod
+    def _layout(cls, shape: tuple[int, int]) -> tuple[list[int], int]:
+        """Byte offsets of the arrays in a slot (8-byte aligned) and the slot's size."""
+        cells = shape[0] * shape[1]
+        offsets, offset = [], 8 * cls._HEADER
+        for _name, dtype in cls._FIELDS:
+            offsets.append(offset)
+            offset += -(-cells * np.dtype(dtype).itemsize // 8) * 8
+        return offsets, offset
+
+    @classmethod
     def create(cls, shape: tuple[int, int], count: int, resolution_m: float) -> MapSlots:
-        directory = "/dev/shm" if os.path.isdir("/dev/shm") else None
+        """Slots in a new file: under /dev/shm when it has room to spare (containers often
+        give it 64 MB), else in the temp directory (the page cache serves it as well)."""
+        size = count * cls._layout(shape)[1]
+        directory = None
+        with contextlib.suppress(OSError):
+            if shutil.disk_usage("/dev/shm").free > 8 * size:
+                directory = "/dev/shm"
         fd, path = tempfile.mkstemp(prefix="testbed-maps-", dir=directory)
         os.close(fd)
-        return cls(path, shape, count, resolution_m, create=True)
+        try:
+            return cls(path, shape, count, resolution_m, create=True)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+            raise
 
     def _views(self, slot: int) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
         base = slot * self.slot_bytes
