@@ -37,9 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        # inside the try: a Ctrl-C while the commands' modules are still imported is one line too
+        parser = build_parser()
+        args = parser.parse_args(argv)
         return int(args.handler(args) or 0)
     except TestbedError as exc:
         print(f"testbed: error: {exc}", file=sys.stderr)

@@ -18,9 +18,9 @@ order the loop made them, and writes the same messages as the inline classes wou
 - The worker is a fresh ``python -c`` interpreter: unlike ``multiprocessing``'s spawn it never
   re-runs the caller's ``__main__`` script, and unlike a fork it does not copy a process that
   holds solver and compiler threads.
-- The worker ignores SIGINT and SIGTERM (the loop's process handles them and closes the
-  worker, which finishes the file); if the loop's process dies, the worker sees its pipe close
-  and finishes the file itself.
+- The worker runs in a session of its own and ignores SIGINT and SIGTERM: the loop's process
+  handles them and closes the worker, which finishes the file. If the loop's process dies, the
+  worker sees its pipe close and finishes the file itself.
 """
 
 from __future__ import annotations
@@ -190,6 +190,9 @@ class LoopWorker:
                 [sys.executable, "-c", "from testbed.loop.worker import _worker_entry; "
                  f"_worker_entry({to_worker_r}, {from_worker_w})", str(self.path)],
                 pass_fds=(to_worker_r, from_worker_w), stdin=subprocess.DEVNULL, env=env,
+                # its own session: a Ctrl-C in the terminal reaches the loop's process only,
+                # even while the worker is still starting (before it can ignore signals)
+                start_new_session=True,
             )
         except OSError as exc:
             os.close(to_worker_w)
