@@ -193,6 +193,7 @@ class InlineRecorder(McapLogger):
             self.contacts(*unpack_contacts(packed))
 
     def vehicle_speed(self, speed_mps: float) -> None:
+        """See :meth:`ContactMonitor.vehicle_speed` (nothing before :meth:`start_contacts`)."""
         if self.monitor is not None:
             self.monitor.vehicle_speed(speed_mps)
 
@@ -202,12 +203,13 @@ class InlineRecorder(McapLogger):
 
     @property
     def impact_count(self) -> int:
+        """Impacts detected so far."""
         return 0 if self.monitor is None else len(self.monitor.impacts)
 
     def summary(self) -> RecorderSummary:
+        """What the contact analysis measured so far (copies)."""
         m = self.monitor
         if m is None:
             return RecorderSummary(busy_s=self.busy_s)
-        m_impacts = list(m.impacts)
-        return RecorderSummary(m_impacts, m.max_wheel_energy_j, dict(m.obstacle_speeds_mps),
-                               self.busy_s)
+        return RecorderSummary(list(m.impacts), m.max_wheel_energy_j,
+                               dict(m.obstacle_speeds_mps), self.busy_s)
