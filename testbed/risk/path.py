@@ -235,10 +235,8 @@ def path_risk(
             readonly(snapshot.known, bool), readonly(snapshot.lambda_, float),
             readonly(snapshot.height_diff_m, float), float(unknown_lambda_per_m2),
             float(unknown_height_m))
-        row_r = wheel_energy_j(sv[:, None], row_h, stiffness_n_per_m=wheel.stiffness_n_per_m,
-                               mass_kg=wheel.mass_kg, wheel_radius_m=wheel.wheel_radius_m)
-        return _path_risk(snapshot, cells, lam_c, row_r.reshape(-1)[row_of], row_h, row_r,
-                          unknown_any, spose, is_end, n_s)
+        return _path_risk(snapshot, wheel, sv, cells, lam_c, row_of, row_h, unknown_any,
+                          spose, is_end)
     px = sx[:, None, None] + offsets[None, :, None] * c[:, None, None] - lat * s[:, None, None]
     py = sy[:, None, None] + offsets[None, :, None] * s[:, None, None] + lat * c[:, None, None]
     iy, ix = snapshot.world_to_cell(px, py)
@@ -249,15 +247,8 @@ def path_risk(
     lam = np.where(known, snapshot.lambda_.reshape(-1)[flat], unknown_lambda_per_m2)
     hgt = np.where(known, snapshot.height_diff_m.reshape(-1)[flat], unknown_height_m)
 
-    # 3. row heights and energies
+    # 3. row heights (their energies: _path_risk)
     row_h = hgt.max(axis=2)  # (n_s, n_rows)
-    row_r = wheel_energy_j(
-        sv[:, None],
-        row_h,
-        stiffness_n_per_m=wheel.stiffness_n_per_m,
-        mass_kg=wheel.mass_kg,
-        wheel_radius_m=wheel.wheel_radius_m,
-    )
 
     # 4. first visit of every cell in path order (off-window cells get unique keys too)
     off = np.int64(1 << 31)
@@ -268,19 +259,27 @@ def path_risk(
     n_lat_rows = n_lat * offsets.size
     row_of = first // n_lat  # flat (sample, row) index
     lam_c = lam.reshape(-1)[first]
-    r_c = row_r.reshape(-1)[row_of]
     unknown_any = ~known.reshape(n_s, n_lat_rows).all(axis=1)
     cells = np.stack((iy.reshape(-1)[first], ix.reshape(-1)[first]), axis=1)
-    return _path_risk(snapshot, cells, lam_c, r_c, row_h, row_r, unknown_any, spose, is_end,
-                      n_s)
+    return _path_risk(snapshot, wheel, sv, cells, lam_c, row_of, row_h, unknown_any, spose,
+                      is_end)
 
 
 def _path_risk(
-    snapshot: MapSnapshot, cells: np.ndarray, lam_c: np.ndarray, r_c: np.ndarray,
-    row_h: np.ndarray, row_r: np.ndarray, unknown_any: np.ndarray, spose: np.ndarray,
-    is_end: np.ndarray, n_s: int,
+    snapshot: MapSnapshot, wheel: WheelModel, sv: np.ndarray, cells: np.ndarray,
+    lam_c: np.ndarray, row_of: np.ndarray, row_h: np.ndarray, unknown_any: np.ndarray,
+    spose: np.ndarray, is_end: np.ndarray,
 ) -> PathRisk:
-    """Step 5: P, K_i and E[r] from the first-visit cells (both paths; numpy reductions)."""
+    """The rows' energies, then P, K_i and E[r] from the first-visit cells (``row_of``: the
+    flat (sample, row) index that first visited each); both paths, numpy reductions."""
+    row_r = wheel_energy_j(
+        sv[:, None],
+        row_h,
+        stiffness_n_per_m=wheel.stiffness_n_per_m,
+        mass_kg=wheel.mass_kg,
+        wheel_radius_m=wheel.wheel_radius_m,
+    )
+    r_c = row_r.reshape(-1)[row_of]
     mu = snapshot.cell_area_m2 * lam_c
     before = np.cumsum(mu) - mu
     k = np.exp(-before) * -np.expm1(-mu)
@@ -301,7 +300,5 @@ def _path_risk(
         enters_unknown=enters_unknown,
         unknown_from_pose=unknown_from,
         pose_heights_m=row_max[pose_idx],
-        sample_count=n_s,
+        sample_count=sv.size,
     )
-
-
