@@ -214,7 +214,7 @@ class ClosedLoop:
             if worker is not None:
                 worker.start_perception(perception_spec, latency,
                                         scans_per_control=-(-steps_control // steps_lidar))
-                perception: Any = worker
+                perception = worker
             else:
                 perception = InlinePerception(perception_spec, recorder, latency)
             # PyBullet rays need the physics client: that scan is cast here, mapped there
@@ -330,8 +330,7 @@ class ClosedLoop:
                 if collision is not None:
                     state.outcome = "collision"
                     state.collision = collision
-                    recorder.log_json("/run/events", sim.time_s, {
-                        "time_s": sim.time_s, "kind": "collision", "message": collision})
+                    recorder.event(sim.time_s, "collision", collision)
                     break
                 if self.progress is not None and step % (steps_control * 5) == 0:
                     self.progress(sim.time_s, self.duration_s,

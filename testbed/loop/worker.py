@@ -367,6 +367,9 @@ class LoopWorker:
             self._check(self._drain(wait_for=None))
         elif self._failure:
             raise LogError(self._failure)
+        self._send_batch()
+
+    def _send_batch(self) -> None:
         if self._batch:
             batch, self._batch = self._batch, []
             try:
@@ -375,17 +378,10 @@ class LoopWorker:
                 raise LogError(f"the worker process is gone: {exc}") from None
 
     def _request(self, name: str, timeout_s: float = 300.0) -> Any:
-        if self._contacts:
-            self._close_contacts()
-        self._batch.append((name, ()))
+        self._append(name, ())
         with contextlib.suppress(LogError):  # a failure is reported, the request still runs
             self._hand_off()
-        if self._batch:  # the hand-off raised before sending
-            batch, self._batch = self._batch, []
-            try:
-                self._to_worker.send(batch)
-            except (OSError, ValueError) as exc:
-                raise LogError(f"the worker process is gone: {exc}") from None
+        self._send_batch()  # when the hand-off raised before sending
         while True:
             kind, value = self._drain(wait_for=name, timeout_s=timeout_s)
             if kind in ("ok", "error", "gone"):
@@ -433,7 +429,8 @@ def _worker_entry(inbox_fd: int, outbox_fd: int) -> None:
 def _worker_main(path: str, inbox: Connection, outbox: Connection) -> None:
     """The worker process: an :class:`InlineRecorder` (and, once started, a
     :class:`Perception`) fed by the batches in ``inbox``."""
-    # The loop's process decides when the run ends; Ctrl-C in a terminal signals the whole group.
+    # The loop's process decides when the run ends: a signal sent to the worker itself (its
+    # session keeps a terminal's Ctrl-C away) does not end it early either.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
