@@ -192,7 +192,7 @@ def sample_grid(
                 if zero_hazards_block and kn and lam > 0.0:
                     hd = True
             bl = hd or not kn
-            key = (iy + (1 << 20)) * (1 << 21) + ix + (1 << 20)
+            key = (iy + (1 << 20)) * (1 << 21) + ix + (1 << 20)  # verify.cell_keys, per cell
             k = np.searchsorted(exempt_sorted, key)
             if k < n_ex and exempt_sorted[k] == key:  # under the car now
                 bl = False
