@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import sys
+import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -108,4 +110,27 @@ def test_warm_up_compiles_every_kernel_the_control_step_calls() -> None:
              "print(len(k.occlusion_gaps.signatures), len(k.small_holes.signatures))")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                          check=True).stdout.split()
+    assert out == ["1", "1"]
+
+
+def test_the_planners_windowed_view_uses_the_warmed_up_kernels() -> None:
+    # the planner fills a window of the snapshot (strided views of its arrays): the kernels
+    # must get the contiguous read-only arrays they were warmed up for, not compile again
+    probe = textwrap.dedent("""
+        import numpy as np
+        from nmpc_scene import CAR
+        from testbed.control import NMPCConfig, corridor, map_view as m
+        from testbed.mapping import MapSnapshot
+        m.warm_up()
+        rng = np.random.default_rng(3)
+        known = rng.random((300, 300)) > 0.05  # isolated holes and short gaps everywhere
+        snap = MapSnapshot.synthetic(np.zeros((300, 300)), 0.0, known=known)
+        ctl = corridor.CorridorNMPC(NMPCConfig(), CAR, use_numba=True)
+        view = ctl._planner_view(snap, np.array([10.0, 15.0]), np.array([1.0, 0.0]))
+        assert view is not snap and view.known.sum() > snap.known.sum()
+        k = m._kernels
+        print(len(k.occlusion_gaps.signatures), len(k.small_holes.signatures))
+    """)
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).parent).stdout.split()
     assert out == ["1", "1"]

@@ -16,6 +16,7 @@ import pytest
 
 from testbed.errors import ConfigError
 from testbed.mapping import LambdaFieldMapper, MapperConfig, MapSnapshot, intensity_per_m2
+from testbed.mapping.snapshot import handed_over
 from testbed.mapping.synthetic import BoxScene, ring_directions, scan
 
 VLP16 = ring_directions(16, 1800)
@@ -382,3 +383,28 @@ def test_known_at_looks_up_world_points_and_is_false_off_the_window() -> None:
     x = np.array([1.25, 1.25, 1.35, 0.95, 1.25])
     y = np.array([0.15, 0.05, 0.15, 0.15, 0.45])
     assert snap.known_at(x, y).tolist() == [True, False, False, False, False]
+
+
+def test_derive_shares_what_it_keeps_and_copies_what_it_may_not_take() -> None:
+    lam = np.arange(12.0).reshape(3, 4)
+    snap = MapSnapshot.synthetic(lam, 0.05, origin_xy=(1.0, 2.0))
+    given = np.full((3, 4), 7.0)  # writable: its owner could change it later, so copied
+    taken = handed_over(np.full((3, 4), 0.2))  # handed over: taken as it is
+    out = snap.derive(origin_xy=(3, 4), lambda_=given, height_diff_m=taken)
+    assert out.origin_xy == (3.0, 4.0) and out.resolution_m == snap.resolution_m
+    given[0, 0] = -1.0
+    assert out.lambda_[0, 0] == 7.0 and not out.lambda_.flags.writeable
+    assert out.height_diff_m is taken
+    for name in ("elevation_m", "safe_count", "hazard_count", "known"):
+        assert getattr(out, name) is getattr(snap, name)  # shared, read-only
+    np.testing.assert_array_equal(snap.lambda_, lam)  # the original is unchanged
+    # a window: views of the read-only arrays, no copy, the origin moved
+    part = snap.derive(origin_xy=(1.1, 2.1), **{n: getattr(snap, n)[1:, 1:] for n in (
+        "lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count", "known")})
+    assert part.shape == (2, 3) and np.shares_memory(part.lambda_, snap.lambda_)
+    ints = snap.derive(safe_count=handed_over(np.ones((3, 4))))  # float for an int field
+    assert ints.safe_count.dtype == np.int64  # copied into the field's dtype
+    with pytest.raises(ValueError, match="known has shape"):
+        snap.derive(known=np.ones((2, 2), bool))
+    with pytest.raises(TypeError, match="unknown arrays"):
+        snap.derive(lambda_x=lam)

@@ -73,7 +73,7 @@ from testbed.control.verify import (
     verify_plan,
 )
 from testbed.mapping.config import MapperConfig
-from testbed.mapping.snapshot import MapSnapshot
+from testbed.mapping.snapshot import MapSnapshot, handed_over
 from testbed.risk import path as risk_path
 from testbed.risk.energy import WheelModel
 from testbed.risk.path import Footprint
@@ -742,10 +742,10 @@ class CorridorNMPC:
         if y0 >= y1 or x0 >= x1:
             return snapshot
         window = (slice(y0, y1), slice(x0, x1))
-        part = dataclasses.replace(
-            snapshot,
+        # views of the snapshot's read-only arrays: shared, not copied
+        part = snapshot.derive(
             origin_xy=(snapshot.origin_xy[0] + x0 * res, snapshot.origin_xy[1] + y0 * res),
-            **{name: np.asarray(getattr(snapshot, name))[window] for name in
+            **{name: getattr(snapshot, name)[window] for name in
                ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count",
                 "known")},
         )
@@ -760,8 +760,8 @@ class CorridorNMPC:
         for name in ("lambda_", "height_diff_m", "known"):
             full = np.array(getattr(snapshot, name))
             full[window] = getattr(filled, name)
-            out[name] = full
-        return dataclasses.replace(snapshot, **out)
+            out[name] = handed_over(full)
+        return snapshot.derive(**out)
 
     def _footprint_free(self, free: np.ndarray) -> np.ndarray:
         """Where a footprint (half-width plus margin across, a wheel radius along) centred on

@@ -24,13 +24,12 @@ With numba importable, both run as compiled cell loops
 
 from __future__ import annotations
 
-import dataclasses
 from types import ModuleType
 
 import numpy as np
 
-from testbed.compiled import use_kernels
-from testbed.mapping.snapshot import MapSnapshot
+from testbed.compiled import readonly, use_kernels
+from testbed.mapping.snapshot import MapSnapshot, handed_over
 
 _kernels: ModuleType | None
 try:  # numba is optional: without it the numpy code runs
@@ -90,8 +89,7 @@ def fill_small_holes(
         if not _kernels.small_holes(known, lam, hgt, elev, h_safe_m, wheel_radius_m,
                                     lambda_max_per_m2, min_known_neighbours, passes):
             return snapshot
-        return dataclasses.replace(snapshot, lambda_=lam, height_diff_m=hgt, known=known,
-                                   elevation_m=elev)
+        return _filled(snapshot, lam, hgt, elev, known)
     ny, nx = known.shape
     for _ in range(passes):
         kp = np.pad(known, 1)
@@ -124,8 +122,7 @@ def fill_small_holes(
         lam[fill], hgt[fill] = lmax[fill], hmax[fill]
         elev[fill] = top[fill]  # the next pass (and the caller) sees the higher neighbour
         known |= fill
-    return dataclasses.replace(snapshot, lambda_=lam, height_diff_m=hgt, known=known,
-                               elevation_m=elev)
+    return _filled(snapshot, lam, hgt, elev, known)
 
 
 def _gap_brackets(known: np.ndarray, max_gap_cells: int) -> tuple[np.ndarray, ...]:
@@ -166,8 +163,11 @@ def fill_occlusion_gaps(
     max_gap_cells = int(np.floor(max_gap_m / snapshot.resolution_m + 1e-9))
     if max_gap_cells <= 0:
         return snapshot
-    lam = np.asarray(snapshot.lambda_, float)
-    hgt = np.asarray(snapshot.height_diff_m, float)
+    # read-only and C-contiguous, as the kernel is compiled for (a planner's window of a
+    # snapshot is a strided view: copied here, once)
+    known = readonly(known, bool)
+    lam = readonly(snapshot.lambda_, float)
+    hgt = readonly(snapshot.height_diff_m, float)
     elev = np.where(known, np.asarray(snapshot.elevation_m, float), 0.0)
     out_lam = lam.copy()
     out_h = hgt.copy()
@@ -179,8 +179,7 @@ def fill_occlusion_gaps(
                                 lambda_max_per_m2, out_lam, out_h, out_e, filled)
         if not filled.any():
             return snapshot
-        return dataclasses.replace(snapshot, lambda_=out_lam, height_diff_m=out_h,
-                                   elevation_m=out_e, known=known | filled)
+        return _filled(snapshot, out_lam, out_h, out_e, known | filled)
     for transpose in (False, True):
         k = known.T if transpose else known
         fill, a, b = _gap_brackets(k, max_gap_cells)
@@ -209,6 +208,11 @@ def fill_occlusion_gaps(
         filled |= fill
     if not filled.any():
         return snapshot
-    return dataclasses.replace(
-        snapshot, lambda_=out_lam, height_diff_m=out_h, elevation_m=out_e, known=known | filled
-    )
+    return _filled(snapshot, out_lam, out_h, out_e, known | filled)
+
+
+def _filled(snapshot: MapSnapshot, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray,
+            known: np.ndarray) -> MapSnapshot:
+    """``snapshot`` with the filled arrays (this module's own, handed over without a copy)."""
+    return snapshot.derive(lambda_=handed_over(lam), height_diff_m=handed_over(hgt),
+                           elevation_m=handed_over(elev), known=handed_over(known))

@@ -19,6 +19,14 @@ from typing import Any
 import numpy as np
 
 _ARRAYS = ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count", "known")
+_DTYPES: dict[str, Any] = {"safe_count": np.int64, "hazard_count": np.int64, "known": bool}
+
+
+def handed_over(a: np.ndarray) -> np.ndarray:
+    """``a`` made read-only, for :meth:`MapSnapshot.derive` to take without a copy: the caller
+    gives the array up (keeps no writable reference to it or to its base)."""
+    a.flags.writeable = False
+    return a
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -54,13 +62,49 @@ class MapSnapshot:
         shape = np.shape(self.lambda_)
         if len(shape) != 2:
             raise ValueError(f"lambda_ must be 2-D (ny, nx), got shape {shape}")
-        dtypes = {"safe_count": np.int64, "hazard_count": np.int64, "known": bool}
         for name in _ARRAYS:
-            arr = np.array(getattr(self, name), dtype=dtypes.get(name, np.float64), copy=True)
+            arr = np.array(getattr(self, name), dtype=_DTYPES.get(name, np.float64), copy=True)
             if arr.shape != shape:
                 raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
             arr.flags.writeable = False
             object.__setattr__(self, name, arr)
+
+    def derive(
+        self, *, origin_xy: tuple[float, float] | None = None, **arrays: np.ndarray
+    ) -> MapSnapshot:
+        """This snapshot with ``origin_xy`` and some of its arrays replaced (planners' derived
+        views make several a control step; the constructor would copy all six arrays each time).
+
+        Arrays not given are shared: they are read-only. A given array that is read-only and
+        of its field's dtype is taken as it is - the caller hands it over and keeps no writable
+        reference to it (see :func:`handed_over`); any other is copied, as the constructor does.
+        The arrays must all have one 2-D shape (ValueError otherwise).
+        """
+        unknown = set(arrays) - set(_ARRAYS)
+        if unknown:
+            raise TypeError(f"derive() got unknown arrays {sorted(unknown)}")
+        out = object.__new__(MapSnapshot)
+        xy = self.origin_xy if origin_xy is None else tuple(float(v) for v in origin_xy)
+        object.__setattr__(out, "origin_xy", xy)
+        object.__setattr__(out, "resolution_m", self.resolution_m)
+        object.__setattr__(out, "scan_count", self.scan_count)
+        shape = np.shape(arrays.get("lambda_", self.lambda_))
+        if len(shape) != 2:
+            raise ValueError(f"lambda_ must be 2-D (ny, nx), got shape {shape}")
+        for name in _ARRAYS:
+            arr = arrays.get(name)
+            if arr is None:
+                arr = getattr(self, name)
+            else:
+                dtype = _DTYPES.get(name, np.float64)
+                if not (isinstance(arr, np.ndarray) and arr.dtype == dtype
+                        and not arr.flags.writeable):
+                    arr = np.array(arr, dtype=dtype, copy=True)
+                    arr.flags.writeable = False
+            if arr.shape != shape:
+                raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
+            object.__setattr__(out, name, arr)
+        return out
 
     def __reduce__(self) -> tuple:
         # through the constructor, so that an unpickled snapshot is read-only too
