@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+
 import pytest
 import trimesh
+
+# The tests never use native NMPC libraries a user built (testbed.control.native): they get a
+# cache of their own, empty at the start, inherited by the CLI runs they start.
+os.environ["TESTBED_CACHE_DIR"] = tempfile.mkdtemp(prefix="testbed-test-cache-")
 
 
 @pytest.fixture(scope="session")

@@ -75,3 +75,18 @@ def test_real_process_exit_code_and_no_traceback(tmp_path) -> None:
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("testbed: error: ")
+
+
+def test_compile_says_why_no_library_was_built(capsys, monkeypatch, tmp_path) -> None:
+    # a compiler that fails at once: exit code 1, the reason on stdout, nothing left cached
+    monkeypatch.setenv("TESTBED_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", "false")
+    assert main(["compile"]) == 1
+    out = capsys.readouterr()
+    assert "expression graphs (the C build failed" in out.out
+    assert "compiling the NMPC's functions" in out.err
+    assert not list(tmp_path.glob("*.so"))
+
+
+def test_compile_rejects_a_missing_scenario(capsys) -> None:
+    _fails_cleanly(capsys, ["compile", "worlds/nope.toml"], "nope.toml")

@@ -17,6 +17,10 @@ client). The worker process (:mod:`testbed.loop.worker`) runs beside the loop; i
 per part is ``worker_busy_s``: ``recorder`` (log writing, contact decoding, impact detection),
 ``lidar`` (Embree), ``mapping``, ``logging`` (clouds and grids).
 
+The NMPC's NLP functions are native code (``--native``, default ``build``: compiled once before
+the runs when missing, see :mod:`testbed.control.native`; ``nmpc_functions`` says which were
+used; ``--native off`` benchmarks the expression graphs).
+
 ``--map-latency 0`` benchmarks the loop whose planner waits for the map of the scan taken at
 the same instant; ``--no-worker`` the loop with everything in one process (then the breakdown
 has ``lidar``, ``mapping`` and ``logging`` in full).
@@ -25,6 +29,7 @@ has ``lidar``, ``mapping`` and ``logging`` in full).
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -44,6 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scans the planner's map lags behind (see testbed run)")
     parser.add_argument("--no-worker", action="store_true",
                         help="everything in the loop's process (no worker process)")
+    parser.add_argument(
+        "--native", choices=("off", "cached", "build"), default="build",
+        help="the NMPC's NLP functions as native code (default: built before the runs when "
+        "missing, ~1 min once; not part of the runs' setup)",
+    )
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -52,6 +62,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from testbed.world.scenario import WORLDS_DIR
 
     scenario = Path(args.scenario) if args.scenario else WORLDS_DIR / "speed_bump.toml"
+    native_build_s = _prebuild_native(scenario) if args.native == "build" else 0.0
     per_backend: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for backend in [b.strip() for b in args.backends.split(",") if b.strip()]:
@@ -63,6 +74,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 lidar_backend=backend,
                 map_latency_scans=args.map_latency,
                 worker="inline" if args.no_worker else "process",
+                nmpc_native=args.native,
             )
             result = ClosedLoop(options).run()
             wall = result.wall_time_s - result.setup_s  # the loop itself
@@ -78,6 +90,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "breakdown_s": breakdown,
                 "share": {k: v / wall for k, v in breakdown.items()},
                 "worker_busy_s": result.worker_busy_s,
+                "nmpc_functions": result.nmpc_functions,
                 "log_bytes": (Path(tmp) / f"bench-{backend}.mcap").stat().st_size,
             }
     first = next(iter(per_backend.values()))
@@ -91,5 +104,22 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "worker": "inline" if args.no_worker else "process",
         "breakdown_s": first["breakdown_s"],
         "target_real_time_factor": 5.0,
+        "nmpc_functions": first["nmpc_functions"],
+        "native_build_s": native_build_s,
         "backends": per_backend,
     }
+
+
+def _prebuild_native(scenario: Path) -> float:
+    """Build the NMPC's native library for the scenario's robot when it is not cached yet, so
+    that a first benchmark does not count a minute of compiling as a run's setup (seconds)."""
+    from testbed.control import NMPCConfig
+    from testbed.control.corridor import CorridorNMPC
+    from testbed.robot import load_robot
+    from testbed.world import load_scenario
+
+    robot = load_robot(load_scenario(scenario).robot_path)
+    ctl = CorridorNMPC(NMPCConfig(), robot, native="build", on_native_build=lambda text: print(
+        f"testbed: {text}", file=sys.stderr, flush=True))
+    ctl.ensure_built()
+    return ctl.native_build_s

@@ -8,6 +8,8 @@ lane / off-road mask comes from the world. Otherwise a synthetic bump map is use
 says which (``map_source``).
 
 The controller is the closed loop's, :class:`~testbed.control.corridor.CorridorNMPC`.
+Its NLP functions are native code by default (``--native build`` compiles them once, about a
+minute, see :mod:`testbed.control.native`; ``nmpc_functions`` says which were used);
 ``solve_ms`` is its whole control step (map preparation, route choice, all solves, exact
 verification, fallbacks); ``solver_only_ms`` the IPOPT calls alone. ``baseline_solve_ms`` is the
 same NLP as a plain Opti + IPOPT formulation (every basis function summed, Opti's bookkeeping,
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -47,6 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--patch", action="store_true",
         help="also replay the 2-D patch NMPC (RiskNMPC) with its own baseline (slow)",
     )
+    parser.add_argument(
+        "--native", choices=("off", "cached", "build"), default="build",
+        help="the NLP's functions as native code (default: build them when missing, ~1 min once)",
+    )
     parser.add_argument("--point-spacing", type=float, default=0.04, help="terrain sampling [m]")
     parser.add_argument(
         "--time-budget-ms",
@@ -55,6 +62,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="NMPC time budget for the replay (the controller's default is 80 ms; over-time "
         "plans fall back, which would change the replayed trajectory on a slow machine)",
     )
+
+
+def _note(text: str) -> None:
+    print(f"testbed: {text}", file=sys.stderr, flush=True)
 
 
 def _stats(ms: list[float]) -> dict[str, float]:
@@ -190,10 +201,10 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
 
     scene = _scene(args, scene_cls)
     cfg = NMPCConfig(time_budget_ms=args.time_budget_ms)
-    ctl = CorridorNMPC(cfg, robot)
+    ctl = CorridorNMPC(cfg, robot, native=args.native, on_native_build=_note)
     t0 = time.perf_counter()
     ctl.ensure_built()
-    build_s = time.perf_counter() - t0
+    build_s = time.perf_counter() - t0 - ctl.native_build_s
     rep = _replay(ctl, scene, args, cfg.dt_s, robot.wheelbase_m)
     solve_ms = [r.solve_ms for r in rep.results]
     solver_ms = [r.solver_ms for r in rep.results]
@@ -238,6 +249,8 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
         "steps_on_hazard": len(rep.crossing_mps),
         "final_x_m": float(rep.final_state[0]),
         "build_s": build_s,
+        "nmpc_functions": ctl.native_note,
+        "native_build_s": ctl.native_build_s,
         "baseline_build_s": baseline_build_s,
         "horizon_steps": cfg.horizon_steps,
         "time_budget_ms": cfg.time_budget_ms,

@@ -63,6 +63,7 @@ import numpy as np
 from testbed.compiled import readonly, use_kernels
 from testbed.control import map_view, route_pursuit
 from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
+from testbed.control.native import NativeMode, native_nlp
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
 from testbed.control.reference import reference_states
 from testbed.control.verify import (
@@ -175,6 +176,11 @@ class CorridorNMPC:
         use_numba: the corridor's loops as compiled kernels
             (:mod:`~testbed.control.corridor_kernels`, the same results): None when numba is
             importable, False the Python reference, True requires them.
+        native: the NLP's functions as a native library (:mod:`~testbed.control.native`, the
+            same results, ~20 % faster solves): ``"cached"`` when one was built before,
+            ``"build"`` compiles it when missing (about a minute, once), ``"off"`` never.
+            Which was used is in :attr:`native_note`.
+        on_native_build: called with a one-line note before a native build starts.
     """
 
     def __init__(
@@ -187,8 +193,15 @@ class CorridorNMPC:
         route_tolerance_m: float = 0.3,
         occlusion_gap_m: float = 0.6,
         use_numba: bool | None = None,
+        native: NativeMode = "cached",
+        on_native_build: Any = None,
     ) -> None:
         self.config = config
+        self.native = native
+        self._on_native_build = on_native_build
+        self.native_note = "not built yet"
+        self.native_library: str | None = None  # the library IPOPT loaded its functions from
+        self.native_build_s = 0.0
         self.robot = robot
         self.wheel = WheelModel.from_robot(robot)
         self.v_max = float(config.v_max_mps or robot.max_speed_mps)
@@ -442,10 +455,22 @@ class CorridorNMPC:
         t0 = time.perf_counter()
         nlp, lbg, ubg, n = self._nlp()
         opts = {**_IPOPT_OPTIONS, "ipopt.max_iter": self.config.max_iter * 2}
-        self._solver = ca.nlpsol("corridor_nmpc", "ipopt", nlp, opts)
+        lib = native_nlp(nlp, opts, self.native, name="corridor_nmpc",
+                         on_build=self._on_native_build)
+        self.native_note, self.native_build_s = lib.note, lib.build_s
+        problem: Any = nlp
+        if lib.library is not None:
+            try:
+                self._solver = ca.nlpsol("corridor_nmpc", "ipopt", str(lib.library), opts)
+                problem = self.native_library = str(lib.library)
+            except RuntimeError as exc:  # a library that does not load: the graphs then
+                first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "?"
+                self.native_note = f"expression graphs ({lib.library} did not load: {first})"
+        if problem is nlp:
+            self._solver = ca.nlpsol("corridor_nmpc", "ipopt", nlp, opts)
         # the monotone barrier at a tight tolerance: slower, but it converges on the few
         # problems where the adaptive one fails (tried last, only when the others failed)
-        self._solver_robust = ca.nlpsol("corridor_nmpc_monotone", "ipopt", nlp, {
+        self._solver_robust = ca.nlpsol("corridor_nmpc_monotone", "ipopt", problem, {
             **opts, **_IPOPT_MONOTONE})
         # the shifted last plan with its shifted duals: IPOPT starts from both instead of
         # estimating the multipliers (replayed steps: about a quarter fewer iterations). It
@@ -454,7 +479,7 @@ class CorridorNMPC:
         # fraction of the 120 the warm start would still spend (replayed closed-loop 3 J run:
         # slowest step 313 -> 211 ms, same plans; on 673 warm solves of three closed-loop runs
         # the slowest took 40 iterations)
-        self._solver_warm = ca.nlpsol("corridor_nmpc_warm", "ipopt", nlp, {
+        self._solver_warm = ca.nlpsol("corridor_nmpc_warm", "ipopt", problem, {
             **opts, **_IPOPT_WARM, "ipopt.max_iter": min(50, opts["ipopt.max_iter"])})
         where = {tag: i for i, tag in enumerate(self._row_tags)}
         self._g_shift = np.array([where.get((k + 1, kind), i)

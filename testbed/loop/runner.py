@@ -90,6 +90,8 @@ class RunResult:
     # loop; breakdown_s has what the loop itself spends (with a worker: handing work over and
     # waiting for maps under "perception"). Empty without a worker.
     worker_busy_s: dict[str, float] = field(default_factory=dict)
+    # how the NMPC evaluated its NLP: native functions (which library) or expression graphs
+    nmpc_functions: str = ""
 
     def to_json(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -112,15 +114,19 @@ class ClosedLoop:
         options: the resolved run options (flags + scenario defaults).
         progress: optional callback ``progress(sim_time_s, duration_s, status_text)`` called a few
             times per simulated second (the CLI draws a progress bar with it).
+        on_note: optional callback for one-line notes during the set-up (a native NMPC build
+            that is about to take a minute).
     """
 
     def __init__(
         self,
         options: RunOptions,
         progress: Callable[[float, float, str], None] | None = None,
+        on_note: Callable[[str], None] | None = None,
     ) -> None:
         self.options = options
         self.progress = progress
+        self.on_note = on_note
         self.start_clear_radius_m = START_CLEAR_RADIUS_M
         self.scenario = load_scenario(options.scenario_path)
         self.robot = load_robot(self.scenario.robot_path)
@@ -224,13 +230,15 @@ class ClosedLoop:
                     sim.client, ignore_body_ids=[car.body_id]), rng)
             nmpc_config = NMPCConfig(time_budget_ms=opts.nmpc_time_budget_ms)
             planner = (
-                CorridorNMPC(nmpc_config, self.robot)
+                CorridorNMPC(nmpc_config, self.robot, native=opts.nmpc_native,
+                             on_native_build=self.on_note)
                 if opts.controller == "corridor"
                 else RiskNMPC(nmpc_config, self.robot)
             )
             # the solver is built once per run, before the clock of the loop starts
             if isinstance(planner, CorridorNMPC):
                 planner.ensure_built()
+                state.nmpc_functions = planner.native_note
             else:
                 planner.ensure_built(mapper_config.resolution_m)
             recorder.start_contacts(ContactSpec(
@@ -381,6 +389,7 @@ class ClosedLoop:
                 stop_reason=state.stop_reason if state.outcome == "stopped" else None,
                 setup_s=state.setup_s,
                 worker_busy_s=worker_busy,
+                nmpc_functions=state.nmpc_functions,
             )
             try:
                 recorder.add_metadata("result", result.to_json())
@@ -431,6 +440,7 @@ class _RunState:
     stop_reason: str | None = None
     last_status: str = ""
     setup_s: float = 0.0
+    nmpc_functions: str = ""
 
     def record_control(self, result: Any) -> None:
         if result.exact_risk_j is not None and math.isfinite(result.exact_risk_j):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -51,6 +52,7 @@ def _summary_lines(result) -> list[str]:
         f"{result.setup_s:.1f} s of setup: "
         f"{result.sim_time_s / max(result.wall_time_s - result.setup_s, 1e-9):.1f}x)",
         f"max predicted risk of an executed plan: {result.max_predicted_risk_j:.3f} J",
+        f"NMPC functions: {result.nmpc_functions or '-'}",
         f"max measured wheel energy: {result.max_wheel_energy_j:.3f} J",
     ]
     for name, speed in sorted(result.obstacle_speeds_mps.items()):
@@ -98,14 +100,18 @@ def _handle(args: argparse.Namespace) -> int:
         controller=args.controller,
         gui=args.gui,
         worker="inline" if args.no_worker else "process",
+        nmpc_native=args.native,
         **({} if budget is None else {"nmpc_time_budget_ms": budget}),
         **({} if latency is None else {"map_latency_scans": latency}),
     )
+    def note(text: str) -> None:
+        print(f"testbed: {text}", file=sys.stderr, flush=True)
+
     if args.json:
-        loop = ClosedLoop(options)
+        loop = ClosedLoop(options, on_note=note)
         result = loop.run()
     else:
-        result = _run_with_progress(ClosedLoop, options)
+        result = _run_with_progress(ClosedLoop, options, note)
     if args.json:
         print(json.dumps(result.to_json()))
     else:
@@ -115,7 +121,7 @@ def _handle(args: argparse.Namespace) -> int:
     return 0 if result.outcome in ("goal", "stopped", "timeout", "collision") else 1
 
 
-def _run_with_progress(loop_cls, options):
+def _run_with_progress(loop_cls, options, note):
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(
@@ -136,7 +142,7 @@ def _run_with_progress(loop_cls, options):
         def progress(sim_t: float, total: float, status: str) -> None:
             bar.update(task, completed=sim_t, total=total, status=status)
 
-        loop = loop_cls(options, progress=progress)
+        loop = loop_cls(options, progress=progress, on_note=note)
         bar.update(task, total=loop.duration_s, description=loop.scenario.name)
         return loop.run()
 
@@ -173,6 +179,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--no-worker", action="store_true",
         help="record and map in the loop's process instead of a worker process (same log)",
+    )
+    p.add_argument(
+        "--native", choices=("off", "cached", "build"), default="cached",
+        help="the NMPC's NLP functions as native code (same plans, ~20%% faster solves): "
+        "'cached' (default) if `testbed compile` built them before, 'build' compiles them "
+        "first when missing (C compiler, about a minute, once), 'off' never",
     )
     p.add_argument("--gui", action="store_true", help="open the PyBullet GUI (needs a display)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")

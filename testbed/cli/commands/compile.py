@@ -1,0 +1,51 @@
+"""``testbed compile [SCENARIO ...]``: build the NMPC's native NLP functions once.
+
+For each scenario's robot (default: the speed-bump scenario's), the corridor NMPC's NLP
+functions are written as C and compiled with the system's C compiler into the cache
+(:mod:`testbed.control.native`; about a minute each). Later runs load them (``testbed run``'s
+default ``--native cached``): the same plans, ~20 % faster solves. Exit code 1 when no library
+could be built (no C compiler, or the build failed), with the reason. To rebuild, delete the
+cache folder it prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _run(args: argparse.Namespace) -> int:
+    from testbed.control import NMPCConfig
+    from testbed.control.corridor import CorridorNMPC
+    from testbed.control.native import cache_dir
+    from testbed.robot import load_robot
+    from testbed.world import load_scenario
+    from testbed.world.scenario import WORLDS_DIR
+
+    paths = [Path(p) for p in args.scenarios] or [WORLDS_DIR / "speed_bump.toml"]
+    robots = {}
+    for path in paths:
+        robot_path = load_scenario(path).robot_path
+        robots.setdefault(str(Path(robot_path).resolve()), robot_path)
+    ok = True
+    for robot_path in robots.values():
+        robot = load_robot(robot_path)
+        ctl = CorridorNMPC(NMPCConfig(), robot, native="build", on_native_build=lambda text:
+                           print(f"testbed: {text}", file=sys.stderr, flush=True))
+        ctl.ensure_built()
+        ok &= ctl.native_library is not None
+        took = f" in {ctl.native_build_s:.0f} s" if ctl.native_build_s > 0 else ""
+        print(f"{robot.name}: {ctl.native_note}{took}")
+    print(f"cache: {cache_dir()}")
+    return 0 if ok else 1
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "compile", help="build the NMPC's native NLP functions once (C compiler, ~1 min)",
+        description=__doc__,
+    )
+    parser.add_argument("scenarios", nargs="*", metavar="SCENARIO",
+                        help="scenario TOMLs whose robots to build for (default speed_bump)")
+    parser.set_defaults(handler=_run)

@@ -1,0 +1,154 @@
+"""The NMPC's NLP functions as native code, built once with the system's C compiler.
+
+IPOPT spends about half of a warm solve evaluating the constraints, their Jacobian and the
+Lagrangian's Hessian. CasADi evaluates them in its virtual machine; here CasADi writes them as C
+(``generate_dependencies``), the C compiler builds a shared library, and IPOPT is given the
+library instead of the expression graphs (``casadi.nlpsol(name, "ipopt", "lib.so", options)``).
+On the 3 J replay a solve is ~20 % faster (``testbed bench nmpc``).
+
+**Same numbers.** The generated C performs the virtual machine's operations in the same order
+on IEEE doubles; it is compiled without fast-math and with floating-point contraction off (no
+fused multiply-add), so every function returns the same floats and IPOPT takes the same
+iterates. ``tests/test_native.py`` checks solves bit for bit.
+
+**The cache.** Libraries live in ``$TESTBED_CACHE_DIR`` (default ``$XDG_CACHE_HOME/testbed`` or
+``~/.cache/testbed``), keyed by a hash of the NLP's serialised expression graph, CasADi's
+version, the compiler and its flags: a changed NLP gets a new library, never a stale one. A
+library is written under a temporary name and renamed, so concurrent builds cannot leave a
+partial file. Building takes about a minute (-O1; -O2 took 80 s and was no faster).
+
+Everything here degrades to the virtual machine: no compiler, a failed build or a library that
+does not load gives ``None`` and a reason, never an error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Literal
+
+import casadi as ca
+
+NativeMode = Literal["off", "cached", "build"]
+NATIVE_MODES: tuple[str, ...] = ("off", "cached", "build")
+# -O1: -O0 gave no gain over the virtual machine, -O2 none over -O1 for 1.8x the build time.
+# -ffp-contract=off: no fused multiply-add, so the results are the virtual machine's.
+_FLAGS = ("-O1", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
+_FORMAT = "1"  # bump when what goes into a library changes
+
+
+def cache_dir() -> Path:
+    """Where built libraries are kept (``$TESTBED_CACHE_DIR``, else the XDG cache)."""
+    env = os.environ.get("TESTBED_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "testbed"
+
+
+def find_compiler() -> str | None:
+    """``$CC`` if set, else ``cc`` or ``gcc`` on the PATH; None when there is none."""
+    names = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc"]
+    for name in names:
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class NativeNLP:
+    """The outcome of :func:`native_nlp`: ``library`` is the shared library to give
+    ``nlpsol`` (None: use the expression graphs), ``note`` says which and why,
+    ``build_s`` the time spent compiling in this call (0 when loaded from the cache)."""
+
+    library: Path | None
+    note: str
+    build_s: float = 0.0
+
+
+def _compiler_id(compiler: str) -> str:
+    try:
+        out = subprocess.run([compiler, "--version"], capture_output=True, text=True,
+                             timeout=30, check=False)
+        return out.stdout.splitlines()[0] if out.stdout else compiler
+    except (OSError, subprocess.SubprocessError):
+        return compiler
+
+
+def library_key(nlp: dict[str, Any], compiler_id: str) -> str:
+    """The cache key: the NLP's expression graph, CasADi's version, the compiler, its flags."""
+    graph = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]]).serialize()
+    h = hashlib.sha256()
+    for part in (_FORMAT, ca.__version__, compiler_id, " ".join(_FLAGS), graph):
+        h.update(part.encode())
+        h.update(b"\0")
+    return h.hexdigest()[:24]
+
+
+def native_nlp(
+    nlp: dict[str, Any],
+    solver_options: dict[str, Any],
+    mode: NativeMode,
+    *,
+    name: str = "nmpc",
+    on_build: Callable[[str], None] | None = None,
+) -> NativeNLP:
+    """The shared library of ``nlp``'s IPOPT functions, from the cache or built now.
+
+    Args:
+        nlp: ``{x, p, f, g}`` of SX expressions (what ``nlpsol`` is given).
+        solver_options: the ``nlpsol`` options the functions are generated with.
+        mode: ``"off"`` (never), ``"cached"`` (use a library built before, never compile),
+            ``"build"`` (compile when missing; about a minute).
+        name: the library's file-name prefix.
+        on_build: called with a one-line message before compiling (a progress note).
+    """
+    if mode == "off":
+        return NativeNLP(None, "expression graphs (native functions off)")
+    compiler = find_compiler()
+    if compiler is None:
+        return NativeNLP(None, "expression graphs (no C compiler: set CC or install gcc)")
+    key = library_key(nlp, _compiler_id(compiler))
+    folder = cache_dir()
+    lib = folder / f"{name}-{key}.so"
+    if lib.is_file():
+        return NativeNLP(lib, f"native functions ({lib})")
+    if mode != "build":
+        return NativeNLP(None, "expression graphs (no native library built yet: "
+                               "`testbed compile` builds it)")
+    if on_build is not None:
+        on_build(f"compiling the NMPC's functions with {compiler} (once, about a minute) "
+                 f"into {folder}")
+    t0 = time.perf_counter()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix="testbed-native-", dir=folder) as tmp:
+            src = Path(tmp) / f"{name}.c"
+            vm = ca.nlpsol(f"{name}_source", "ipopt", nlp, solver_options)
+            # generate_dependencies writes into the working directory
+            cwd = os.getcwd()
+            os.chdir(tmp)
+            try:
+                vm.generate_dependencies(src.name, {"with_header": False})
+            finally:
+                os.chdir(cwd)
+            out = Path(tmp) / f"{name}.so"
+            run = subprocess.run([compiler, *_FLAGS, str(src), "-o", str(out)],
+                                 capture_output=True, text=True, check=False)
+            if run.returncode != 0:
+                first = (run.stderr.strip().splitlines() or ["?"])[0]
+                return NativeNLP(None, f"expression graphs (the C build failed: {first})",
+                                 time.perf_counter() - t0)
+            os.replace(out, lib)  # atomic: a reader sees no library or a whole one
+    except (OSError, RuntimeError) as exc:
+        return NativeNLP(None, f"expression graphs (could not build the native functions: "
+                               f"{exc})", time.perf_counter() - t0)
+    return NativeNLP(lib, f"native functions ({lib}, built)", time.perf_counter() - t0)
