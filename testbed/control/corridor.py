@@ -64,6 +64,7 @@ from testbed.compiled import readonly, use_kernels
 from testbed.control import map_view, route_pursuit
 from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
 from testbed.control.native import NativeMode, native_nlp
+from testbed.control.nlp_call import BufferedNLP
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
 from testbed.control.reference import reference_states
 from testbed.control.verify import (
@@ -492,9 +493,12 @@ class CorridorNMPC:
         lbx[nu0::2], ubx[nu0::2] = 0.0, self.v_max
         lbx[nu0 + 1 :: 2], ubx[nu0 + 1 :: 2] = -self.steer_max, self.steer_max
         self._lbx, self._ubx = lbx, ubx
-        # the bounds never change: converted to DM once, not in every solver call (~0.15 ms)
-        self._bounds = {name: ca.DM(value) for name, value in
-                        (("lbx", lbx), ("ubx", ubx), ("lbg", self._lbg), ("ubg", self._ubg))}
+        # called through bound numpy buffers (testbed.control.nlp_call), the bounds, which
+        # never change, set once: no conversion of the inputs and outputs in every call
+        bounds = {"lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg}
+        self._solver, self._solver_robust, self._solver_warm = (
+            BufferedNLP(f, bounds) for f in (self._solver, self._solver_robust,
+                                              self._solver_warm))
         self._n = n
         map_view.warm_up()
         risk_path.warm_up()
@@ -1038,16 +1042,15 @@ class CorridorNMPC:
                 w0 = make_guess()
                 t0 = time.perf_counter()
                 try:
-                    sol = solver(x0=w0, p=pvec, **self._bounds, **duals)
+                    sol = solver(x0=w0, p=pvec, **duals)
                     stats = solver.stats()
                     status = stats.get("return_status", "?")
                     success = bool(stats.get("success", False)) or status in (
                         "Solve_Succeeded", "Solved_To_Acceptable_Level")
                     iters += int(stats.get("iter_count", 0))
-                    w = np.asarray(sol["x"]).reshape(-1)
-                    cost = float(sol["f"])
-                    duals_out = (np.asarray(sol["lam_x"]).reshape(-1),
-                                 np.asarray(sol["lam_g"]).reshape(-1))
+                    w = sol["x"]
+                    cost = float(sol["f"][0])
+                    duals_out = (sol["lam_x"], sol["lam_g"])
                 except RuntimeError as exc:  # solver crash: a failed attempt, never fatal
                     status, success, w, cost = f"error: {exc}", False, None, math.inf
                 solver_ms += (time.perf_counter() - t0) * 1e3
