@@ -85,6 +85,29 @@ def test_the_compiled_route_matches_the_interpreted_one(seed: int) -> None:
         np.testing.assert_allclose(nb._route(*args), py._route(*args), rtol=0.0, atol=1e-12)
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_the_compiled_route_target_and_rollout_give_numpys_floats(seed: int) -> None:
+    from testbed.control import corridor_kernels as k
+    from testbed.control.nmpc import simulate
+
+    rng = np.random.default_rng(seed)
+    py, nb = _controllers()
+    st = py._stations
+    for _ in range(8):
+        centre = np.cumsum(rng.normal(0.0, 0.08, st.size))
+        lo = centre - rng.uniform(0.2, 1.5, st.size)
+        hi = np.maximum(centre + rng.uniform(-0.3, 1.5, st.size), lo)  # some zero-width
+        s_end = float(st[-1]) if rng.random() < 0.3 else float(rng.uniform(0.0, st[-1]))
+        r_ant, hold = float(rng.uniform(5.0, 20.0)), float(rng.uniform(0.5, 3.0))
+        ref = py._route_target(st, lo, hi, s_end, r_ant, hold)
+        np.testing.assert_array_equal(k.route_target(st, lo, hi, s_end, r_ant, hold), ref)
+        controls = np.column_stack((rng.uniform(0.0, 1.5, 30), rng.uniform(-0.2, 0.2, 30)))
+        state = np.array([rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(-4, 4)])
+        np.testing.assert_array_equal(nb._simulate(state, controls),
+                                      simulate(state, controls, 0.1, CAR.wheelbase_m))
+        assert py._simulate(state, controls) is not None  # the reference path runs too
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_the_compiled_map_sampling_and_box_sums_match_numpy(seed: int) -> None:
     from testbed.control.verify import cell_keys
@@ -126,18 +149,24 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         from testbed.control import corridor_kernels as k
         from testbed.mapping import MapSnapshot
         k.warm_up()
+        kernels = (k.choose_band, k.band_around_route, k.pursuit, k.sample_grid,
+                   k.footprint_free, k.route_target, k.rollout)
+        print(*(len(f.signatures) for f in kernels))  # all compiled by the warm-up
         ctl = corridor.CorridorNMPC(NMPCConfig(), CAR, use_numba=True)
         snap = MapSnapshot.synthetic(np.zeros((50, 60)), 0.0, origin_xy=(-1.0, -2.5))
         for forbidden in (None, np.zeros((50, 60), bool)):
             blocked, hard, _, _ = ctl._sample(snap, forbidden, np.zeros(2), np.array([1.0, 0]),
                                               np.zeros(1, np.int64), 3.0)
             ctl._footprint_free(~blocked)
-        print(*(len(f.signatures) for f in (k.choose_band, k.band_around_route, k.pursuit,
-                                            k.sample_grid, k.footprint_free)))
+        st = ctl._stations
+        ctl._route(st, st * 0.0 - 1.0, st * 0.0 + 1.0, 5.0, 0.0, 0.1, 0.02)
+        plan = ctl._simulate(np.zeros(3), np.zeros((30, 2)))
+        ctl._simulate(plan[-1], np.vstack([np.zeros((29, 2))[1:], np.zeros((1, 2))]))
+        print(*(len(f.signatures) for f in kernels))  # and no other signature since
     """)
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                          check=True, cwd=Path(__file__).parent).stdout.split()
-    assert out == ["1"] * 5
+    assert out == ["1"] * 14
 
 
 def test_the_route_turns_no_tighter_than_the_steering_limit() -> None:

@@ -820,22 +820,17 @@ class CorridorNMPC:
         target with the model's steering limit (90 %), integrated along the path.
         """
         r_ant = 3.0 * self._r_min_m
-        ahead = (stations[None, :] >= stations[:, None]) & (stations[None, :] < s_end)
-        reach = (stations[None, :] - stations[:, None]) ** 2 / (4.0 * r_ant)
-        lo_need = np.where(ahead, lo[None, :] - reach, -np.inf).max(axis=1)
-        hi_need = np.where(ahead, hi[None, :] + reach, np.inf).min(axis=1)
         L = self.wheelbase
         look = max(1.5, 1.5 * L)
         # pursuit aims ``look`` ahead and so cuts corners: hold each requirement that long
         # (plus half a metre) after the band stops making it, or the route leaves too early
         hold = look + 0.5
-        behind = (stations[None, :] <= stations[:, None]) & (
-            stations[None, :] >= stations[:, None] - hold) & (stations[None, :] < s_end)
-        lo_back = np.where(behind, lo[None, :], -np.inf).max(axis=1)
-        hi_back = np.where(behind, hi[None, :], np.inf).min(axis=1)
-        lo_t = np.maximum(np.maximum(lo, lo_need), lo_back)
-        hi_t = np.maximum(np.minimum(np.minimum(hi, hi_need), hi_back), lo_t)
-        target = np.clip(0.0, lo_t, hi_t)
+        if self._kernels_on and _ck is not None:
+            target = _ck.route_target(np.ascontiguousarray(stations, float),
+                                      np.ascontiguousarray(lo, float),
+                                      np.ascontiguousarray(hi, float), float(s_end), r_ant, hold)
+        else:
+            target = self._route_target(stations, lo, hi, s_end, r_ant, hold)
         steer = 0.9 * self.steer_max
         ds = 0.05
         s_stop = float(stations[-1]) + look
@@ -845,6 +840,23 @@ class CorridorNMPC:
         back = stations < s0
         route[back] = d0 + (stations[back] - s0) * math.tan(psi0)
         return route
+
+    @staticmethod
+    def _route_target(stations: np.ndarray, lo: np.ndarray, hi: np.ndarray, s_end: float,
+                      r_ant: float, hold: float) -> np.ndarray:
+        """The pursuit's target at each station (numpy reference of
+        :func:`~testbed.control.corridor_kernels.route_target`)."""
+        ahead = (stations[None, :] >= stations[:, None]) & (stations[None, :] < s_end)
+        reach = (stations[None, :] - stations[:, None]) ** 2 / (4.0 * r_ant)
+        lo_need = np.where(ahead, lo[None, :] - reach, -np.inf).max(axis=1)
+        hi_need = np.where(ahead, hi[None, :] + reach, np.inf).min(axis=1)
+        behind = (stations[None, :] <= stations[:, None]) & (
+            stations[None, :] >= stations[:, None] - hold) & (stations[None, :] < s_end)
+        lo_back = np.where(behind, lo[None, :], -np.inf).max(axis=1)
+        hi_back = np.where(behind, hi[None, :], np.inf).min(axis=1)
+        lo_t = np.maximum(np.maximum(lo, lo_need), lo_back)
+        hi_t = np.maximum(np.minimum(np.minimum(hi, hi_need), hi_back), lo_t)
+        return np.clip(0.0, lo_t, hi_t)
 
     def _coefficients(self, cor: _Corridor) -> tuple[np.ndarray, ...]:
         """Knot control points: the obstacle band, the hazard and the height are dilated two
@@ -1059,7 +1071,7 @@ class CorridorNMPC:
                     continue
                 poses, controls = self._unpack(w)
                 # re-roll the exact discrete model so what is verified is what the model does
-                poses = simulate(st, controls, dt, self.wheelbase)
+                poses = self._simulate(st, controls)
                 verdict = verify_plan(snapshot, poses, controls[:, 0], thr, self.wheel,
                                       self.footprint, forbidden, exempt)
                 late = time.perf_counter() > deadline
@@ -1094,6 +1106,15 @@ class CorridorNMPC:
         return self._fallback(st, snapshot, thr, forbidden, exempt, reason, t_start, notes,
                               tuple(candidates), solver_ms, iters, xr)
 
+    def _simulate(self, st: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """The model's rollout (:func:`~testbed.control.nmpc.simulate`; compiled when the
+        kernels are on: the same poses, ~50 us less a call)."""
+        if self._kernels_on and _ck is not None:
+            return _ck.rollout(np.ascontiguousarray(st, float),
+                               np.ascontiguousarray(controls, float), self.config.dt_s,
+                               self.wheelbase)
+        return simulate(st, controls, self.config.dt_s, self.wheelbase)
+
     def _s_needed(self, n: int, dt: float) -> float:
         return self.v_max * n * dt + self.wheelbase + self.lead_m
 
@@ -1101,7 +1122,7 @@ class CorridorNMPC:
         assert self._last_plan is not None
         _, controls = self._last_plan
         shifted = np.vstack([controls[1:], controls[-1:]])
-        poses = simulate(st, shifted, self.config.dt_s, self.wheelbase)
+        poses = self._simulate(st, shifted)
         return np.concatenate([poses.reshape(-1), shifted.reshape(-1)])
 
     def _shifted_duals(self) -> dict[str, np.ndarray]:
@@ -1130,7 +1151,7 @@ class CorridorNMPC:
         """The safest verified plan when no optimal one passes: the last good plan shifted,
         else its longest verified prefix followed by a stop, else stopping here."""
         c = self.config
-        n, dt = c.horizon_steps, c.dt_s
+        n = c.horizon_steps
         options = []
         if self._last_plan is not None:
             _, controls = self._last_plan
@@ -1142,7 +1163,7 @@ class CorridorNMPC:
                 options.append((f"last plan, stopping after {keep} steps", trunc))
         options.append(("stop here", np.zeros((n, 2))))
         for name, controls in options:
-            poses = simulate(st, controls, dt, self.wheelbase)
+            poses = self._simulate(st, controls)
             verdict = verify_plan(snapshot, poses, controls[:, 0], thr, self.wheel,
                                   self.footprint, forbidden, exempt)
             if verdict.ok or name == "stop here":

@@ -230,6 +230,57 @@ def footprint_free(free: np.ndarray, k_s: int, k_lat: int) -> np.ndarray:
 pursuit = numba.njit(**_JIT)(route_pursuit.pursuit)
 
 
+@numba.njit(**_JIT)
+def route_target(
+    stations: np.ndarray, lo: np.ndarray, hi: np.ndarray, s_end: float, r_ant: float,
+    hold: float,
+) -> np.ndarray:
+    """``CorridorNMPC._route``'s target: at each station the offset nearest 0 within the band
+    [lo, hi], tightened by what the band requires ahead (within ``(s' - s)^2 / (4 r_ant)``)
+    and by what it required up to ``hold`` behind; stations at or past ``s_end`` do not
+    count. The numpy version's floats: the same subtractions, squares and divisions, and
+    maxima and minima (exact)."""
+    n = stations.size
+    four_r = 4.0 * r_ant
+    out = np.empty(n)
+    for i in range(n):
+        si = stations[i]
+        lo_need, hi_need = -np.inf, np.inf
+        lo_back, hi_back = -np.inf, np.inf
+        for j in range(n):
+            sj = stations[j]
+            if sj >= s_end:
+                continue
+            if sj >= si:
+                dd = sj - si
+                reach = dd * dd / four_r
+                lo_need = max(lo_need, lo[j] - reach)
+                hi_need = min(hi_need, hi[j] + reach)
+            if sj <= si and sj >= si - hold:
+                lo_back = max(lo_back, lo[j])
+                hi_back = min(hi_back, hi[j])
+        lo_t = max(max(lo[i], lo_need), lo_back)
+        hi_t = max(min(min(hi[i], hi_need), hi_back), lo_t)
+        out[i] = min(max(0.0, lo_t), hi_t)
+    return out
+
+
+@numba.njit(**_JIT)
+def rollout(state: np.ndarray, controls: np.ndarray, dt: float, wheelbase: float) -> np.ndarray:
+    """:func:`testbed.control.nmpc.simulate` compiled: the same operations in the same order
+    (libm's cos, sin and tan), so the same poses."""
+    n = controls.shape[0]
+    out = np.empty((n + 1, 3))
+    out[0, 0], out[0, 1], out[0, 2] = state[0], state[1], state[2]
+    for k in range(n):
+        v, d = controls[k, 0], controls[k, 1]
+        x, y, th = out[k, 0], out[k, 1], out[k, 2]
+        out[k + 1, 0] = x + dt * v * np.cos(th)
+        out[k + 1, 1] = y + dt * v * np.sin(th)
+        out[k + 1, 2] = th + dt * v * np.tan(d) / wheelbase
+    return out
+
+
 def warm_up() -> None:
     """Compile (or load from the disk cache) every kernel now, with the argument types the
     controller passes, so that the first control step does not pay for it."""
@@ -244,3 +295,5 @@ def warm_up() -> None:
     sample_grid(grid, grid, 0.0, 0.0, 1.0, 0.0, -1.0, -1.0, 0.1, fixed, fixed, fixed_mask,
                 fixed_mask, False, np.zeros(1, np.int64), 0.25, False, 0.01)
     footprint_free(ok, 1, 1)
+    route_target(xs, np.zeros(3), np.ones(3), 2.0, 10.0, 2.0)
+    rollout(np.zeros(3), np.zeros((2, 2)), 0.1, 0.9)
