@@ -7,6 +7,9 @@ for closed forms, since the model is exact arithmetic on the same formulas).
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -302,3 +305,56 @@ def test_the_compiled_cells_give_the_numpy_model_field_by_field() -> None:
         off_window = ~m.inside(ref.cells[:, 0], ref.cells[:, 1])
         seen.update({("off window", bool(off_window.any())), ("unknown", ref.enters_unknown)})
     assert len(seen) == 4  # paths with and without off-window cells and unknown cells
+
+
+def test_the_compiled_densification_gives_numpys_samples() -> None:
+    from testbed.risk import path as path_module
+
+    if path_module._kernels is None:
+        pytest.skip("numba not importable")
+    rng = np.random.default_rng(5)
+    for trial in range(60):
+        n = int(rng.integers(1, 40))
+        poses = np.cumsum(rng.normal([0.2, 0.0, 0.0], [0.15, 0.15, 1.5], (n, 3)), axis=0)
+        if trial % 5 == 0:  # yaw changes across the +-pi wrap, and exact multiples of pi
+            poses[:, 2] = np.pi * rng.integers(-3, 4, n)
+        v_pose = rng.uniform(0.0, 1.5, n)
+        v_inside = rng.uniform(0.0, 1.5, max(n - 1, 0))
+        step, reach = float(rng.choice([0.01, 0.05, 0.3])), float(rng.uniform(0.0, 1.5))
+        ref = path_module._densify(poses, v_pose, v_inside, step, reach)
+        out = path_module._kernels.densify(poses, v_pose, v_inside, step, reach)
+        for name, a, b in zip(("sx", "sy", "syaw", "sv", "spose", "is_end"), out, ref,
+                              strict=True):
+            assert a.dtype == b.dtype, name
+            np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def test_warm_up_compiles_the_kernels_path_risk_calls() -> None:
+    # a fresh interpreter: the warm-up compiles both kernels, and path_risk's calls (a plan,
+    # a single pose, writable or read-only inputs) use no other signature
+    from testbed.risk import path as path_module
+
+    if path_module._kernels is None:
+        pytest.skip("numba not importable")
+    probe = textwrap.dedent("""
+        import numpy as np
+        from testbed.mapping import MapSnapshot
+        from testbed.risk import Footprint, WheelModel, path_risk
+        from testbed.risk import path as p
+        p.warm_up()
+        k = p._kernels
+        print(len(k.densify.signatures), len(k.footprint_cells.signatures))
+        snap = MapSnapshot.synthetic(np.zeros((40, 40)), 0.0)
+        wheel = WheelModel(mass_kg=50.0, wheel_radius_m=0.25, stiffness_n_per_m=1.5e5)
+        fp = Footprint(width_m=0.7, row_offsets_m=(1.1, 0.2))
+        poses = np.column_stack((np.linspace(1, 3, 31), np.full(31, 2.0), np.zeros(31)))
+        path_risk(snap, poses, np.ones(30), wheel, fp)
+        frozen = poses.copy()
+        frozen.flags.writeable = False
+        path_risk(snap, frozen, np.ones(31), wheel, fp)
+        path_risk(snap, poses[:1], [0.0], wheel, fp)
+        print(len(k.densify.signatures), len(k.footprint_cells.signatures))
+    """)
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["1"] * 4

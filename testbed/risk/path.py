@@ -205,29 +205,21 @@ def path_risk(
     half_w = 0.5 * footprint.width_m
 
     # 1. densify: n_k sub-steps per segment, samples at t = j / n_k, j = 1..n_k (+ pose 0)
-    d = np.diff(p, axis=0)
-    dyaw = (d[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
     reach = math.hypot(float(np.max(np.abs(offsets))), half_w)
-    sweep = np.hypot(d[:, 0], d[:, 1]) + np.abs(dyaw) * reach
-    n_sub = np.maximum(1, np.ceil(sweep / step)).astype(np.int64)
-    seg = np.repeat(np.arange(n_poses - 1), n_sub)
-    ends = np.cumsum(n_sub)
-    j = np.arange(seg.size) - np.repeat(ends - n_sub, n_sub) + 1
-    t = j / n_sub[seg]
-    is_end = j == n_sub[seg]
-    sx = np.concatenate(([p[0, 0]], p[seg, 0] + t * d[seg, 0]))
-    sy = np.concatenate(([p[0, 1]], p[seg, 1] + t * d[seg, 1]))
-    syaw = np.concatenate(([p[0, 2]], p[seg, 2] + t * dyaw[seg]))
-    sv = np.concatenate(([v_pose[0]], np.where(is_end, v_pose[seg + 1], v_inside[seg])))
-    # pose index each sample "belongs to" for unknown_from_pose: the end pose of its segment
-    spose = np.concatenate(([0], seg + 1))
+    kernels = use_kernels(use_numba, _kernels is not None)
+    if kernels:
+        assert _kernels is not None
+        sx, sy, syaw, sv, spose, is_end = _kernels.densify(
+            readonly(p, float), readonly(v_pose, float), readonly(v_inside, float), step, reach)
+    else:
+        sx, sy, syaw, sv, spose, is_end = _densify(p, v_pose, v_inside, step, reach)
     n_s = sx.size
 
     # 2. rows x lateral sample points -> cells; shape (n_s, n_rows, n_lat)
     n_lat = math.ceil(footprint.width_m / step) + 1
     lat = np.linspace(-half_w, half_w, n_lat)
     c, s = np.cos(syaw), np.sin(syaw)
-    if use_kernels(use_numba, _kernels is not None):
+    if kernels:
         assert _kernels is not None
         x0, y0 = snapshot.origin_xy
         cells, row_of, lam_c, row_h, unknown_any, _ = _kernels.footprint_cells(
@@ -263,6 +255,30 @@ def path_risk(
     cells = np.stack((iy.reshape(-1)[first], ix.reshape(-1)[first]), axis=1)
     return _path_risk(snapshot, wheel, sv, cells, lam_c, row_of, row_h, unknown_any, spose,
                       is_end)
+
+
+def _densify(
+    p: np.ndarray, v_pose: np.ndarray, v_inside: np.ndarray, step: float, reach: float,
+) -> tuple[np.ndarray, ...]:
+    """Step 1 of :func:`path_risk` in numpy (the reference of the compiled
+    :func:`~testbed.risk.path_kernels.densify`): ``(sx, sy, syaw, sv, spose, is_end)``."""
+    n_poses = p.shape[0]
+    d = np.diff(p, axis=0)
+    dyaw = (d[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+    sweep = np.hypot(d[:, 0], d[:, 1]) + np.abs(dyaw) * reach
+    n_sub = np.maximum(1, np.ceil(sweep / step)).astype(np.int64)
+    seg = np.repeat(np.arange(n_poses - 1), n_sub)
+    ends = np.cumsum(n_sub)
+    j = np.arange(seg.size) - np.repeat(ends - n_sub, n_sub) + 1
+    t = j / n_sub[seg]
+    is_end = j == n_sub[seg]
+    sx = np.concatenate(([p[0, 0]], p[seg, 0] + t * d[seg, 0]))
+    sy = np.concatenate(([p[0, 1]], p[seg, 1] + t * d[seg, 1]))
+    syaw = np.concatenate(([p[0, 2]], p[seg, 2] + t * dyaw[seg]))
+    sv = np.concatenate(([v_pose[0]], np.where(is_end, v_pose[seg + 1], v_inside[seg])))
+    # pose index each sample "belongs to" for unknown_from_pose: the end pose of its segment
+    spose = np.concatenate(([0], seg + 1))
+    return sx, sy, syaw, sv, spose, is_end
 
 
 def _path_risk(

@@ -4,9 +4,10 @@ Imported by :mod:`testbed.risk.path` only when numba is importable; the numpy co
 the reference (``tests/test_risk_path.py`` compares the two on random maps and paths, field by
 field, exactly). The numpy version builds (samples x rows x lateral) arrays of points, cells and
 keys and sorts the keys to find each cell's first visit; here one loop over the same points, in
-the same order and with the same arithmetic, marks visited cells. The densification before and
-the reductions after (cumulative sums, the dot product, the energies) stay numpy, so the
-results are the same floats. Compiled on first call and cached on disk (``cache=True``).
+the same order and with the same arithmetic, marks visited cells. The densification before it
+(:func:`densify`) is the numpy code's arithmetic sample by sample; the reductions after
+(cumulative sums, the dot product, the energies) stay numpy, so the results are the same
+floats. Compiled on first call and cached on disk (``cache=True``).
 """
 
 from __future__ import annotations
@@ -89,6 +90,53 @@ def footprint_cells(
     return cells[:n], row_of[:n], lam_c[:n], row_h, unknown_any, np.array([n])
 
 
+@numba.njit(**_JIT)
+def densify(
+    p: np.ndarray, v_pose: np.ndarray, v_inside: np.ndarray, step: float, reach: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``path_risk``'s step 1: the poses ``p (N, 3)`` densified into samples ``j / n_k`` of
+    each segment (``n_k`` sub-steps of at most ``step`` of sweep), after the first pose.
+
+    Returns ``(sx, sy, syaw, sv, spose, is_end)`` as the numpy code builds them: the same
+    subtractions, divisions and products per sample, Python's float modulo (numpy's
+    remainder) for the yaw change, so the same floats.
+    """
+    n_seg = p.shape[0] - 1
+    n_sub = np.empty(n_seg, np.int64)
+    dyaw = np.empty(n_seg)
+    total = 1
+    for i in range(n_seg):
+        dx = p[i + 1, 0] - p[i, 0]
+        dy = p[i + 1, 1] - p[i, 1]
+        dyaw[i] = (p[i + 1, 2] - p[i, 2] + np.pi) % (2.0 * np.pi) - np.pi
+        sweep = np.hypot(dx, dy) + np.abs(dyaw[i]) * reach
+        n_sub[i] = max(1, np.int64(np.ceil(sweep / step)))
+        total += n_sub[i]
+    sx = np.empty(total)
+    sy = np.empty(total)
+    syaw = np.empty(total)
+    sv = np.empty(total)
+    spose = np.empty(total, np.int64)
+    is_end = np.empty(total - 1, np.bool_)
+    sx[0], sy[0], syaw[0], sv[0], spose[0] = p[0, 0], p[0, 1], p[0, 2], v_pose[0], 0
+    k = 1
+    for i in range(n_seg):
+        dx = p[i + 1, 0] - p[i, 0]
+        dy = p[i + 1, 1] - p[i, 1]
+        n = n_sub[i]
+        for j in range(1, n + 1):
+            t = j / n
+            sx[k] = p[i, 0] + t * dx
+            sy[k] = p[i, 1] + t * dy
+            syaw[k] = p[i, 2] + t * dyaw[i]
+            end = j == n
+            sv[k] = v_pose[i + 1] if end else v_inside[i]
+            spose[k] = i + 1
+            is_end[k - 1] = end
+            k += 1
+    return sx, sy, syaw, sv, spose, is_end
+
+
 def warm_up() -> None:
     """Compile (or load from numba's disk cache) the kernel with the argument types
     ``path_risk`` passes (the snapshot's read-only arrays)."""
@@ -98,3 +146,6 @@ def warm_up() -> None:
     fixed.flags.writeable = fixed_mask.flags.writeable = False
     footprint_cells(one, one, one, one, one, one, 0.0, 0.0, 0.1, fixed_mask, fixed, fixed, 0.0,
                     0.0)
+    poses, speeds = np.zeros((2, 3)), np.zeros(2)  # path_risk passes read-only views
+    poses.flags.writeable = speeds.flags.writeable = False
+    densify(poses, speeds, speeds[:1], 0.05, 1.0)
