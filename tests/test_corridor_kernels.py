@@ -108,6 +108,31 @@ def test_the_compiled_route_target_and_rollout_give_numpys_floats(seed: int) -> 
         assert py._simulate(state, controls) is not None  # the reference path runs too
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_the_compiled_hazard_rows_give_numpys_floats(seed: int) -> None:
+    from testbed.control import corridor_kernels as k
+
+    rng = np.random.default_rng(seed)
+    py, _ = _controllers()
+    lat = py._lat
+    S, D = py._stations.size, lat.size
+    for trial in range(10):
+        lam_da = np.where(rng.random((S, D)) < 0.1, rng.uniform(0.0, 2.0, (S, D)), 0.0)
+        hgt = np.where(rng.random((S, D)) < 0.2, rng.uniform(0.0, 0.3, (S, D)), 0.0)
+        centre = np.cumsum(rng.normal(0.0, 0.1, S))
+        lo = centre - rng.uniform(0.0, 3.0, S)
+        hi = centre + rng.uniform(-1.0, 3.0, S)  # some bands empty or inverted
+        route = centre + rng.normal(0.0, 0.5, S)
+        spread = float(rng.uniform(0.0, 0.6))
+        # narrow and wide rows; a row wider than the grid (no window fits: 0, as numpy)
+        k_lat = [math.ceil(py.half_width_m / 0.1), 2, D][trial % 3]
+        ref = py._hazard_rows(lam_da, hgt, lo, hi, route, spread, k_lat)
+        out = k.hazard_rows(lam_da, hgt, lat, lo, hi, route, spread, py.half_width_m, k_lat)
+        np.testing.assert_array_equal(out[0], ref[0])
+        np.testing.assert_array_equal(out[1], ref[1])
+        assert (ref[0] > 0).any() and (ref[1] == 0).any()
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_the_compiled_map_sampling_and_box_sums_match_numpy(seed: int) -> None:
     from testbed.control.verify import cell_keys
@@ -150,7 +175,7 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         from testbed.mapping import MapSnapshot
         k.warm_up()
         kernels = (k.choose_band, k.band_around_route, k.pursuit, k.sample_grid,
-                   k.footprint_free, k.route_target, k.rollout)
+                   k.footprint_free, k.route_target, k.rollout, k.hazard_rows)
         print(*(len(f.signatures) for f in kernels))  # all compiled by the warm-up
         ctl = corridor.CorridorNMPC(NMPCConfig(), CAR, use_numba=True)
         snap = MapSnapshot.synthetic(np.zeros((50, 60)), 0.0, origin_xy=(-1.0, -2.5))
@@ -160,13 +185,18 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
             ctl._footprint_free(~blocked)
         st = ctl._stations
         ctl._route(st, st * 0.0 - 1.0, st * 0.0 + 1.0, 5.0, 0.0, 0.1, 0.02)
+        ok = ctl._footprint_free(~blocked)
+        cache = {}
+        for policy in ("reference", "left"):
+            ctl._corridor(ok, ok, np.zeros(blocked.shape), np.zeros(blocked.shape), 0.0, 0.0,
+                          0.0, policy, cache)
         plan = ctl._simulate(np.zeros(3), np.zeros((30, 2)))
         ctl._simulate(plan[-1], np.vstack([np.zeros((29, 2))[1:], np.zeros((1, 2))]))
         print(*(len(f.signatures) for f in kernels))  # and no other signature since
     """)
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                          check=True, cwd=Path(__file__).parent).stdout.split()
-    assert out == ["1"] * 14
+    assert out == ["1"] * 16
 
 
 def test_the_route_turns_no_tighter_than_the_steering_limit() -> None:

@@ -618,7 +618,7 @@ class CorridorNMPC:
         cache = {} if cache is None else cache
         stations, lat = self._stations, self._lat
         k_lat = math.ceil(self.half_width_m / _LATERAL_M)
-        S, D = ok.shape
+        D = ok.shape[1]
         i0 = int(np.argmin(np.abs(stations - s0)))
         j_ref = int(np.argmin(np.abs(lat)))  # the reference's own lateral cell
         j0 = int(np.argmin(np.abs(lat - d0)))
@@ -649,8 +649,30 @@ class CorridorNMPC:
         if i_end >= 0:
             s_end = min(s_end, float(stations[i_end]) - _STATION_M)
         # hazard the leading row can meet: worst lateral placement near the route, in the band
-        # (vectorised over the stations: for each, the cells [a, b) a row can cover)
         spread = self.route_tolerance_m + 0.15  # the front axle runs slightly off the route
+        if self._kernels_on and _ck is not None:
+            row_mass, row_h = _ck.hazard_rows(
+                np.ascontiguousarray(lam_da, float), np.ascontiguousarray(hgt, float),
+                np.ascontiguousarray(lat, float), np.ascontiguousarray(lo, float),
+                np.ascontiguousarray(hi, float), np.ascontiguousarray(route, float), spread,
+                self.half_width_m, k_lat)
+        else:
+            row_mass, row_h = self._hazard_rows(lam_da, hgt, lo, hi, route, spread, k_lat)
+        cor = _Corridor(stations, lo, hi, route, np.cumsum(row_mass), row_h, s_end, hard_end,
+                        policy)
+        cache[key] = cor
+        return cor
+
+    def _hazard_rows(
+        self, lam_da: np.ndarray, hgt: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+        route: np.ndarray, spread: float, k_lat: int,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per station, the largest ``da * lambda`` a footprint row can sweep near the route in
+        the band, and the largest H there (numpy reference of
+        :func:`~testbed.control.corridor_kernels.hazard_rows`; vectorised over the stations:
+        for each, the cells [a, b) a row can cover)."""
+        lat = self._lat
+        S, D = lam_da.shape
         c_lo = np.maximum(lo, route - spread)
         c_hi = np.minimum(hi, route + spread)
         swap = c_hi < c_lo
@@ -675,10 +697,7 @@ class CorridorNMPC:
         empty = b <= a
         row_mass[empty] = 0.0
         row_h[empty] = 0.0
-        cor = _Corridor(stations, lo, hi, route, np.cumsum(row_mass), row_h, s_end, hard_end,
-                        policy)
-        cache[key] = cor
-        return cor
+        return row_mass, row_h
 
     def _choose_band(
         self, ok_hard: np.ndarray, i0: int, j0: int, j_ref: int, policy: str, cache: dict

@@ -266,6 +266,59 @@ def route_target(
 
 
 @numba.njit(**_JIT)
+def _search(a: np.ndarray, v: float, right: bool) -> int:
+    """``np.searchsorted(a, v, side)`` on an increasing array."""
+    lo, hi = 0, a.size
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if a[mid] < v or (right and a[mid] == v):
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@numba.njit(**_JIT)
+def hazard_rows(
+    lam_da: np.ndarray, hgt: np.ndarray, lat: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+    route: np.ndarray, spread: float, half_width: float, k_lat: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``CorridorNMPC._corridor``'s hazard per station: the largest ``da * lambda`` a
+    footprint row (2 k_lat + 1 cells) covers inside the cells [a, b) it can reach near the
+    route and in the band, and the largest H there (0 where it reaches none). The numpy
+    version's floats: row prefix sums added in order, their differences, maxima."""
+    S, D = lam_da.shape
+    w = 2 * k_lat + 1
+    row_mass = np.zeros(S)
+    row_h = np.zeros(S)
+    csum = np.empty(D + 1)
+    for i in range(S):
+        c_lo = max(lo[i], route[i] - spread)
+        c_hi = min(hi[i], route[i] + spread)
+        if c_hi < c_lo:
+            c_lo, c_hi = lo[i], hi[i]
+        a = _search(lat, c_lo - half_width, False)
+        b = min(_search(lat, c_hi + half_width, True), D)
+        if b <= a:
+            continue  # empty: 0 and 0
+        csum[0] = 0.0
+        for j in range(D):
+            csum[j + 1] = csum[j] + lam_da[i, j]
+        if b - a <= w:
+            row_mass[i] = csum[b] - csum[a]
+        elif w <= D:  # the largest sum of a row-wide window inside [a, b)
+            best = -np.inf
+            for j in range(a, b - w + 1):
+                best = max(best, csum[j + w] - csum[j])
+            row_mass[i] = best
+        h = -np.inf
+        for j in range(a, b):
+            h = max(h, hgt[i, j])
+        row_h[i] = h
+    return row_mass, row_h
+
+
+@numba.njit(**_JIT)
 def rollout(state: np.ndarray, controls: np.ndarray, dt: float, wheelbase: float) -> np.ndarray:
     """:func:`testbed.control.nmpc.simulate` compiled: the same operations in the same order
     (libm's cos, sin and tan), so the same poses."""
@@ -296,4 +349,5 @@ def warm_up() -> None:
                 fixed_mask, False, np.zeros(1, np.int64), 0.25, False, 0.01)
     footprint_free(ok, 1, 1)
     route_target(xs, np.zeros(3), np.ones(3), 2.0, 10.0, 2.0)
+    hazard_rows(grid, grid, np.arange(4.0), xs, xs, xs, 0.3, 0.5, 1)
     rollout(np.zeros(3), np.zeros((2, 2)), 0.1, 0.9)
