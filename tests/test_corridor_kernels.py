@@ -140,7 +140,7 @@ def test_the_compiled_map_sampling_and_box_sums_match_numpy(seed: int) -> None:
 
     rng = np.random.default_rng(seed)
     py, nb = _controllers()
-    for trial in range(5):
+    for trial in range(6):
         ny, nx = 80, 120
         lam = np.where(rng.random((ny, nx)) < 0.1, rng.uniform(0, 20, (ny, nx)), 0.0)
         hgt = np.where(rng.random((ny, nx)) < 0.15, rng.uniform(0, 0.4, (ny, nx)), 0.0)
@@ -152,14 +152,28 @@ def test_the_compiled_map_sampling_and_box_sums_match_numpy(seed: int) -> None:
         heading = rng.uniform(-np.pi, np.pi)
         tangent = np.array([np.cos(heading), np.sin(heading)])
         origin = np.array(snap.cell_center(ny // 2, nx // 2)) + rng.normal(0, 0.3, 2)
-        # the cells under the car: some inside, some off the map
-        exempt = cell_keys(rng.integers(-5, ny + 5, 30), rng.integers(-5, nx + 5, 30))
+        # the cells under the car: scattered (some off the map), a footprint's block (here
+        # partly off the map: the kernel searches only inside the block's bounding box), none
+        if trial % 3 == 0:
+            exempt = cell_keys(rng.integers(-5, ny + 5, 30), rng.integers(-5, nx + 5, 30))
+        elif trial % 3 == 1:
+            cy, cx = snap.world_to_cell(origin[0], origin[1])  # under the grid's origin
+            iy0, ix0 = int(cy) - 3, int(cx) - 6
+            by, bx = np.meshgrid(np.arange(iy0, iy0 + 7), np.arange(ix0, ix0 + 12),
+                                 indexing="ij")
+            exempt = cell_keys(by.ravel(), bx.ravel())
+        else:
+            exempt = np.zeros(0, np.int64)
         threshold = 0.0 if trial % 3 == 0 else 3.0
         ref = py._sample(snap, forbidden, origin, tangent, exempt, threshold)
         out = nb._sample(snap, forbidden, origin, tangent, exempt, threshold)
         for a, b in zip(ref, out, strict=True):
             np.testing.assert_array_equal(a, b)
         assert ref[0].any() and not ref[0].all()  # the grid does cross the map's edges
+        if trial % 3 == 1:  # the block frees cells the map blocks
+            plain = py._sample(snap, forbidden, origin, tangent, np.zeros(0, np.int64),
+                               threshold)
+            assert (plain[0] & ~ref[0]).any()
         for free in (~ref[0], ~ref[1], _random_free(rng, ref[0].shape)):
             np.testing.assert_array_equal(py._footprint_free(free), nb._footprint_free(free))
 

@@ -171,6 +171,16 @@ def sample_grid(
     hgt = np.empty((S, D))
     nrm_x, nrm_y = -ty, tx
     n_ex = exempt_sorted.size
+    # the exempt cells' bounding box: the key search only runs for cells inside it
+    ey0, ey1, ex0, ex1 = 1, 0, 1, 0  # empty
+    for k in range(n_ex):
+        ey = exempt_sorted[k] // (1 << 21) - (1 << 20)
+        ex = exempt_sorted[k] % (1 << 21) - (1 << 20)
+        if k == 0:
+            ey0, ey1, ex0, ex1 = ey, ey, ex, ex
+        else:
+            ey0, ey1 = min(ey0, ey), max(ey1, ey)
+            ex0, ex1 = min(ex0, ex), max(ex1, ex)
     for i in range(S):
         for j in range(D):
             x = ox + ss[i, j] * tx + dd[i, j] * nrm_x
@@ -192,11 +202,12 @@ def sample_grid(
                 if zero_hazards_block and kn and lam > 0.0:
                     hd = True
             bl = hd or not kn
-            key = (iy + (1 << 20)) * (1 << 21) + ix + (1 << 20)  # verify.cell_keys, per cell
-            k = np.searchsorted(exempt_sorted, key)
-            if k < n_ex and exempt_sorted[k] == key:  # under the car now
-                bl = False
-                hd = False
+            if ey0 <= iy <= ey1 and ex0 <= ix <= ex1:
+                key = (iy + (1 << 20)) * (1 << 21) + ix + (1 << 20)  # verify.cell_keys
+                k = np.searchsorted(exempt_sorted, key)
+                if k < n_ex and exempt_sorted[k] == key:  # under the car now
+                    bl = False
+                    hd = False
             blocked[i, j] = bl
             hard[i, j] = hd
             lam_da[i, j] = lam * cell_area_m2
