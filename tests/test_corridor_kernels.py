@@ -133,6 +133,24 @@ def test_the_compiled_hazard_rows_give_numpys_floats(seed: int) -> None:
         assert (ref[0] > 0).any() and (ref[1] == 0).any()
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_the_compiled_knot_windows_give_numpys_control_points(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    py, nb = _controllers()
+    for trial in range(8):
+        # with fewer stations than knots (odd trials), the end knots' windows hold no station
+        # and take the nearest one's value
+        st = py._stations if trial % 2 == 0 else py._stations[15:-20]
+        centre = np.cumsum(rng.normal(0.0, 0.1, st.size))
+        lo, hi = centre - rng.uniform(0.3, 2.0, st.size), centre + rng.uniform(0.3, 2.0, st.size)
+        lam_cum = np.cumsum(np.where(rng.random(st.size) < 0.1, rng.uniform(0, 2, st.size), 0))
+        h_max = np.where(rng.random(st.size) < 0.2, rng.uniform(0.0, 0.3, st.size), 0.0)
+        cor = corridor._Corridor(st, lo, hi, centre, lam_cum, h_max, float(st[-1]), False,
+                                 "reference")
+        for a, b in zip(py._coefficients(cor), nb._coefficients(cor), strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_the_compiled_map_sampling_and_box_sums_match_numpy(seed: int) -> None:
     from testbed.control.verify import cell_keys
@@ -189,7 +207,8 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         from testbed.mapping import MapSnapshot
         k.warm_up()
         kernels = (k.choose_band, k.band_around_route, k.pursuit, k.sample_grid,
-                   k.footprint_free, k.route_target, k.rollout, k.hazard_rows)
+                   k.footprint_free, k.route_target, k.rollout, k.hazard_rows,
+                   k.knot_windows)
         print(*(len(f.signatures) for f in kernels))  # all compiled by the warm-up
         ctl = corridor.CorridorNMPC(NMPCConfig(), CAR, use_numba=True)
         snap = MapSnapshot.synthetic(np.zeros((50, 60)), 0.0, origin_xy=(-1.0, -2.5))
@@ -202,15 +221,16 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         ok = ctl._footprint_free(~blocked)
         cache = {}
         for policy in ("reference", "left"):
-            ctl._corridor(ok, ok, np.zeros(blocked.shape), np.zeros(blocked.shape), 0.0, 0.0,
-                          0.0, policy, cache)
+            cor = ctl._corridor(ok, ok, np.zeros(blocked.shape), np.zeros(blocked.shape), 0.0,
+                                0.0, 0.0, policy, cache)
+        ctl._coefficients(cor)
         plan = ctl._simulate(np.zeros(3), np.zeros((30, 2)))
         ctl._simulate(plan[-1], np.vstack([np.zeros((29, 2))[1:], np.zeros((1, 2))]))
         print(*(len(f.signatures) for f in kernels))  # and no other signature since
     """)
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                          check=True, cwd=Path(__file__).parent).stdout.split()
-    assert out == ["1"] * 16
+    assert out == ["1"] * 18
 
 
 def test_the_route_turns_no_tighter_than_the_steering_limit() -> None:

@@ -887,6 +887,10 @@ class CorridorNMPC:
         def window(values: np.ndarray, reduce: Any, ahead: float = 2 * _KNOT_M,
                    behind: float = 2 * _KNOT_M) -> np.ndarray:
             # the stations in [knot - behind, knot + ahead] (sorted: a slice), else the nearest
+            if self._kernels_on and _ck is not None:
+                return _ck.knot_windows(np.ascontiguousarray(st, float), kn,
+                                        np.ascontiguousarray(values, float), ahead, behind,
+                                        reduce is np.max)
             first = np.searchsorted(st, kn - behind, side="left")
             last = np.searchsorted(st, kn + ahead, side="right")
             nearest = np.abs(st[None, :] - kn[:, None]).argmin(axis=1)

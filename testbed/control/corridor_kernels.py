@@ -330,6 +330,32 @@ def hazard_rows(
 
 
 @numba.njit(**_JIT)
+def knot_windows(
+    st: np.ndarray, kn: np.ndarray, values: np.ndarray, ahead: float, behind: float,
+    take_max: bool,
+) -> np.ndarray:
+    """``CorridorNMPC._coefficients``' windows: per knot, the largest (``take_max``) or
+    smallest of ``values`` over the stations in [knot - behind, knot + ahead] (``st``
+    increasing), else at the station nearest the knot (the first of equals)."""
+    out = np.empty(kn.size)
+    for k in range(kn.size):
+        first = _search(st, kn[k] - behind, False)
+        last = _search(st, kn[k] + ahead, True)
+        if last <= first:
+            best, first = np.inf, 0
+            for i in range(st.size):
+                gap = np.abs(st[i] - kn[k])
+                if gap < best:
+                    best, first = gap, i
+            last = first + 1
+        acc = values[first]
+        for i in range(first + 1, last):
+            acc = max(acc, values[i]) if take_max else min(acc, values[i])
+        out[k] = acc
+    return out
+
+
+@numba.njit(**_JIT)
 def rollout(state: np.ndarray, controls: np.ndarray, dt: float, wheelbase: float) -> np.ndarray:
     """:func:`testbed.control.nmpc.simulate` compiled: the same operations in the same order
     (libm's cos, sin and tan), so the same poses."""
@@ -361,4 +387,5 @@ def warm_up() -> None:
     footprint_free(ok, 1, 1)
     route_target(xs, np.zeros(3), np.ones(3), 2.0, 10.0, 2.0)
     hazard_rows(grid, grid, np.arange(4.0), xs, xs, xs, 0.3, 0.5, 1)
+    knot_windows(xs, xs, xs, 0.4, 0.4, True)
     rollout(np.zeros(3), np.zeros((2, 2)), 0.1, 0.9)
