@@ -104,6 +104,14 @@ def test_reference_states_follow_the_path_and_stop_at_the_unknown():
     # around the corner: heading pi/2, unwrapped near the robot's yaw (2 pi + ...)
     ref, _ = reference_states(path, (10.0, 1.0, 2 * math.pi + 1.5), 5, 0.5, lambda x, y: x < 1e9)
     np.testing.assert_allclose(ref[:, 2], 2 * math.pi + math.pi / 2, atol=1e-12)
+    # a full circle (the path's heading crosses +-pi): unwrapped continuously from the yaw
+    ang = np.linspace(0.0, 2 * math.pi, 73)
+    circle = np.column_stack((5 * np.cos(ang), 5 * np.sin(ang)))
+    ref, _ = reference_states(circle, (5.0, 0.0, math.pi / 2 - 4 * math.pi), 60, 0.5,
+                              lambda x, y: x < 1e9)
+    tangent = math.pi / 2 - 4 * math.pi + np.arange(61) * 0.5 / 5  # d(heading)/ds = 1/R
+    np.testing.assert_allclose(ref[:, 2], tangent, atol=2 * math.pi / 72)
+    assert np.all(np.abs(np.diff(ref[:, 2])) < 0.2)
     with pytest.raises(ValueError):
         reference_states(np.array([[0.0, 0.0]]), (0, 0, 0), 5, 0.1, lambda x, y: x < 1)
 

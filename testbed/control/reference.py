@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
-
-
-def _wrap(a: np.ndarray | float) -> np.ndarray | float:
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def project_onto_path(path_xy: np.ndarray, x: float, y: float) -> float:
@@ -79,10 +76,12 @@ def reference_states(
         s_known = float(ss[first_bad - 1]) if first_bad > 0 else s0
     s_k = np.minimum(s0 + step_m * np.arange(n_steps + 1), s_known)
     rx, ry, rh = at(s_k)
-    # unwrap progressively, starting within pi of the current yaw
+    # unwrap progressively, starting within pi of the current yaw (Python floats: the same
+    # floor modulo as numpy's, without a numpy call per state)
     out_h = np.empty_like(rh)
     prev = yaw
-    for k, h in enumerate(rh):
-        prev = prev + float(_wrap(h - prev))
+    two_pi = 2.0 * math.pi
+    for k, h in enumerate(rh.tolist()):
+        prev = prev + ((h - prev + math.pi) % two_pi - math.pi)
         out_h[k] = prev
     return np.stack((rx, ry, out_h), axis=1), s_known - s0
