@@ -45,10 +45,12 @@ def sanitize(snapshot: MapSnapshot) -> tuple[MapSnapshot, int]:
     """
     lam = np.asarray(snapshot.lambda_, float)
     hgt = np.asarray(snapshot.height_diff_m, float)
-    bad = ~(np.isfinite(lam) & np.isfinite(hgt))
-    count = int(bad.sum())
+    good = np.isfinite(lam)
+    good &= np.isfinite(hgt)
+    count = good.size - int(np.count_nonzero(good))  # count_nonzero: ~10x a bool sum
     if count == 0:
         return snapshot, 0
+    bad = ~good
     fixed = dataclasses.replace(
         snapshot,
         lambda_=np.where(bad, 0.0, lam),
