@@ -1029,7 +1029,10 @@ class CorridorNMPC:
         cache: dict = {}
         for policy in ("reference", "left", "right"):
             cor = self._corridor(ok, ok_hard, lam_da, hgt, s0, d0, psi0, policy, cache)
-            key = (round(cor.s_end, 2), tuple(np.round(cor.lo, 2)), tuple(np.round(cor.hi, 2)))
+            # bytes of the rounded bands: as tuples of floats, but without a Python float each
+            # (the bands are lattice values, so no -0.0 / 0.0 pair can tell them apart)
+            key = (round(cor.s_end, 2), np.round(cor.lo, 2).tobytes(),
+                   np.round(cor.hi, 2).tobytes())
             if key not in seen:
                 seen.add(key)
                 corridors.append(cor)
