@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -148,3 +151,62 @@ def test_sanitize_and_verify():
     haz = MapSnapshot.synthetic(np.where(np.arange(40) == 24, 500.0, 0.0)[None].repeat(40, 0), 0.07)
     v = verify_plan(haz, poses, u[:, 0], 3.0, WHEEL, FOOT, None, exempt)
     assert not v.ok and "over the threshold" in v.reason
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_compiled_cell_check_gives_the_numpy_verdicts(seed: int) -> None:
+    from testbed.control import verify
+
+    if verify._kernels is None:
+        pytest.skip("numba not importable")
+    rng = np.random.default_rng(seed)
+    reasons = set()
+    for trial in range(30):
+        ny, nx = 40, 60
+        known = rng.random((ny, nx)) > [0.0, 0.01, 0.05][trial % 3]
+        lam = np.where(rng.random((ny, nx)) < 0.05, rng.uniform(0, 800, (ny, nx)), 0.0)
+        snap = MapSnapshot.synthetic(lam, 0.06, known=known, origin_xy=(-0.5, -2.0))
+        forbidden = (rng.random((ny, nx)) < 0.01) if trial % 2 else None
+        st = np.array([rng.uniform(0.0, 2.0), rng.uniform(-0.5, 0.5), rng.normal(0.0, 0.3)])
+        u = np.column_stack((rng.uniform(0.0, 1.5, 12), rng.uniform(-0.2, 0.2, 12)))
+        poses = simulate(st, u, 0.1, 0.9)  # some run off the map's end
+        exempt = start_cells(snap, st, WHEEL, FOOT)
+        thr = float(rng.choice([0.0, 3.0, 40.0]))
+        ref = verify_plan(snap, poses, u[:, 0], thr, WHEEL, FOOT, forbidden, exempt,
+                          use_numba=False)
+        out = verify_plan(snap, poses, u[:, 0], thr, WHEEL, FOOT, forbidden, exempt,
+                          use_numba=True)
+        assert (out.ok, out.reason, out.exact_risk_j) == (ref.ok, ref.reason, ref.exact_risk_j)
+        reasons.add("ok" if ref.ok else next(
+            (w for w in ("unknown", "forbidden", "threshold") if w in ref.reason), ref.reason))
+    # verified; refused for an unknown cell, for a forbidden one, for the risk
+    assert reasons == {"ok", "unknown", "forbidden", "threshold"}, reasons
+
+
+def test_warm_up_compiles_the_cell_check_verify_plan_calls() -> None:
+    # a fresh interpreter: one signature from the warm-up, none added by verify_plan's calls
+    from testbed.control import verify
+
+    if verify._kernels is None:
+        pytest.skip("numba not importable")
+    probe = textwrap.dedent("""
+        import numpy as np
+        from testbed.control import simulate, verify
+        from testbed.mapping.snapshot import MapSnapshot
+        from testbed.risk import Footprint, WheelModel
+        verify.warm_up()
+        k = verify._kernels.first_bad_cell
+        print(len(k.signatures))
+        wheel, foot = WheelModel(150_000.0, 50.0, 0.25), Footprint(0.7, (0.9, 0.0))
+        snap = MapSnapshot.synthetic(np.zeros((40, 40)), 0.0)
+        st = np.array([1.0, 2.0, 0.0])
+        u = np.tile([1.0, 0.0], (10, 1))
+        exempt = verify.start_cells(snap, st, wheel, foot)
+        for forbidden in (None, np.zeros((40, 40), bool)):
+            verify.verify_plan(snap, simulate(st, u, 0.1, 0.9), u[:, 0], 3.0, wheel, foot,
+                               forbidden, exempt)
+        print(len(k.signatures))
+    """)
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["1", "1"]

@@ -61,7 +61,7 @@ import casadi as ca
 import numpy as np
 
 from testbed.compiled import readonly, use_kernels
-from testbed.control import map_view, route_pursuit
+from testbed.control import map_view, route_pursuit, verify
 from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
 from testbed.control.native import NativeMode, native_nlp
 from testbed.control.nlp_call import BufferedNLP
@@ -502,6 +502,7 @@ class CorridorNMPC:
         self._n = n
         map_view.warm_up()
         risk_path.warm_up()
+        verify.warm_up()
         if self._kernels_on:
             assert _ck is not None
             _ck.warm_up()

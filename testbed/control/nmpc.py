@@ -34,6 +34,7 @@ from testbed.control.fields import BLOCKED, FieldCrop, evaluate_numpy, prepare_c
 from testbed.control.ocp import NU, NX, FastOCP, OcpSpec, OptiBaseline
 from testbed.control.reference import reference_states
 from testbed.control.verify import check_step_inputs, sanitize, start_cells, verify_plan
+from testbed.control.verify import warm_up as verify_warm_up
 from testbed.errors import ConfigError
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk import path as risk_path
@@ -228,7 +229,8 @@ class RiskNMPC:
             if self._baseline_wanted:
                 self.baseline = OptiBaseline(self.spec, self.config.max_iter)
             self._res = resolution_m
-            risk_path.warm_up()  # the exact check's kernel, before the first step
+            risk_path.warm_up()  # the exact check's kernels, before the first step
+            verify_warm_up()
         return self._ocp
 
     def reset(self) -> None:

@@ -9,12 +9,26 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from types import ModuleType
 from typing import Any
 
 import numpy as np
 
+from testbed.compiled import readonly, use_kernels
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk.path import Footprint, PathRisk, path_risk
+
+_kernels: ModuleType | None
+try:  # numba is optional: without it the numpy check runs
+    from testbed.control import verify_kernels as _kernels
+except ImportError:  # pragma: no cover - numba is a dependency, but keep the fallback honest
+    _kernels = None
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the cell check now (see verify_kernels)."""
+    if _kernels is not None:
+        _kernels.warm_up()
 
 
 def check_step_inputs(
@@ -104,12 +118,30 @@ def verify_plan(
     exempt_keys: np.ndarray,
     *,
     atol_j: float = 1e-9,
+    use_numba: bool | None = None,
 ) -> Verdict:
-    """Check a plan ``poses (N+1, 3)`` with per-segment ``speeds (N,)`` against the exact model."""
+    """Check a plan ``poses (N+1, 3)`` with per-segment ``speeds (N,)`` against the exact model.
+
+    ``use_numba``: check the cells with the compiled kernel
+    (:mod:`testbed.control.verify_kernels`; default when numba is importable) or with numpy
+    (False); the same verdicts.
+    """
     if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(speeds))):
         return Verdict(False, "plan is not finite", float("nan"), None)
     pr = path_risk(snapshot, poses, speeds, wheel, footprint)
     cells = pr.cells
+    if use_kernels(use_numba, _kernels is not None):
+        assert _kernels is not None
+        known = readonly(snapshot.known, bool)
+        i_bad, banned = _kernels.first_bad_cell(
+            np.ascontiguousarray(cells, np.int64), known,
+            known if forbidden is None else readonly(forbidden, bool), forbidden is not None,
+            readonly(np.sort(np.asarray(exempt_keys, np.int64)), np.int64))
+        if i_bad >= 0:
+            what = "forbidden" if banned else "unknown"
+            return Verdict(False, f"enters an {what} cell {tuple(int(c) for c in cells[i_bad])}",
+                           pr.expected_j, pr)
+        return _risk_verdict(pr, threshold_j, atol_j)
     iy, ix = cells[:, 0], cells[:, 1]
     inside = snapshot.inside(iy, ix)
     ok_cell = np.zeros(cells.shape[0], bool)
@@ -129,6 +161,11 @@ def verify_plan(
         return Verdict(
             False, f"enters an {what} cell {tuple(int(c) for c in first)}", pr.expected_j, pr
         )
+    return _risk_verdict(pr, threshold_j, atol_j)
+
+
+def _risk_verdict(pr: PathRisk, threshold_j: float, atol_j: float) -> Verdict:
+    """The verdict of a plan whose cells may all be entered: its exact risk."""
     if not np.isfinite(pr.expected_j):
         return Verdict(False, "exact risk is not finite", pr.expected_j, pr)
     if pr.expected_j > threshold_j + atol_j:
