@@ -103,34 +103,60 @@ def test_filled_cells_carry_an_elevation_so_a_platform_stays_flat(use_numba: boo
 
 
 def test_warm_up_compiles_every_kernel_the_control_step_calls() -> None:
-    # a kernel left out of the warm-up is compiled inside the first control step (~1 s on a
-    # fresh install, 7 ms from numba's disk cache), which a real-time budget then rejects; a
-    # fresh interpreter, as the kernels the other tests ran are compiled in this one
-    probe = ("from testbed.control import map_view as m; m.warm_up(); k = m._kernels; "
-             "print(len(k.occlusion_gaps.signatures), len(k.small_holes.signatures))")
-    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
-                         check=True).stdout.split()
-    assert out == ["1", "1"]
-
-
-def test_the_planners_windowed_view_uses_the_warmed_up_kernels() -> None:
-    # the planner fills a window of the snapshot (strided views of its arrays): the kernels
-    # must get the contiguous read-only arrays they were warmed up for, not compile again
+    # A kernel left out of the warm-up is compiled inside the first control step (~1 s on a
+    # fresh install, 7 ms from numba's disk cache), which a real-time budget then rejects. In
+    # a fresh interpreter (the other tests compiled the kernels in this one): the warm-up
+    # compiles each kernel, and the planner's view - a strided window of the snapshot - adds
+    # no signature to any. (The count itself is not asserted: compiling fill_window afresh
+    # also registers the in-kernel calls' specialisations of the two fills.)
     probe = textwrap.dedent("""
         import numpy as np
         from nmpc_scene import CAR
         from testbed.control import NMPCConfig, corridor, map_view as m
         from testbed.mapping import MapSnapshot
         m.warm_up()
+        k = m._kernels
+        kernels = (k.occlusion_gaps, k.small_holes, k.fill_window)
+        print(*(len(f.signatures) for f in kernels))
         rng = np.random.default_rng(3)
         known = rng.random((300, 300)) > 0.05  # isolated holes and short gaps everywhere
         snap = MapSnapshot.synthetic(np.zeros((300, 300)), 0.0, known=known)
         ctl = corridor.CorridorNMPC(NMPCConfig(), CAR, use_numba=True)
         view = ctl._planner_view(snap, np.array([10.0, 15.0]), np.array([1.0, 0.0]))
         assert view is not snap and view.known.sum() > snap.known.sum()
-        k = m._kernels
-        print(len(k.occlusion_gaps.signatures), len(k.small_holes.signatures))
+        print(*(len(f.signatures) for f in kernels))
     """)
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                          check=True, cwd=Path(__file__).parent).stdout.split()
-    assert out == ["1", "1"]
+    after_warm_up, after_step = out[:3], out[3:]
+    assert all(int(n) >= 1 for n in after_warm_up) and after_step == after_warm_up
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_compiled_window_fill_gives_the_numpy_fills(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    for trial in range(12):
+        ny, nx = 90, 110
+        known = rng.random((ny, nx)) > [0.03, 0.15, 0.4][trial % 3]
+        if trial % 4 == 0:  # an occlusion shadow behind a step, 3 cells long
+            known[30:60, 40:43] = False
+        lam = np.where(rng.random((ny, nx)) < 0.1, rng.uniform(0, 200, (ny, nx)), 0.0)
+        hgt = np.where(rng.random((ny, nx)) < 0.2, rng.uniform(0, 0.3, (ny, nx)), 0.0)
+        elev = np.where(known, rng.choice([0.0, 0.12], (ny, nx)), 0.0)
+        snap = MapSnapshot.synthetic(lam, hgt, known=known, elevation_m=elev)
+        y0, x0 = int(rng.integers(0, 40)), int(rng.integers(0, 40))
+        window = (slice(y0, y0 + int(rng.integers(10, 50))),
+                  slice(x0, x0 + int(rng.integers(10, 70))))
+        kw = {"max_gap_m": [0.6, 0.0, 0.3][trial % 3], **RULE}
+        ref = map_view.fill_window(snap, window, use_numba=False, **kw)
+        out = map_view.fill_window(snap, window, use_numba=True, **kw)
+        assert (out is snap) == (ref is snap)
+        for name in ("lambda_", "height_diff_m", "known", "elevation_m"):
+            np.testing.assert_array_equal(getattr(out, name), getattr(ref, name), err_msg=name)
+        outside = np.ones((ny, nx), bool)
+        outside[window] = False
+        np.testing.assert_array_equal(ref.known[outside], known[outside])  # only the window
+    # all known: nothing to fill, the same snapshot
+    full = MapSnapshot.synthetic(np.zeros((20, 20)), 0.0)
+    assert map_view.fill_window(full, (slice(0, 20), slice(0, 20)), max_gap_m=0.6,
+                                use_numba=True, **RULE) is full

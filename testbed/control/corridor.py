@@ -62,7 +62,6 @@ import numpy as np
 
 from testbed.compiled import readonly, use_kernels
 from testbed.control import map_view, route_pursuit, verify
-from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
 from testbed.control.native import NativeMode, native_nlp
 from testbed.control.nlp_call import BufferedNLP
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
@@ -75,7 +74,7 @@ from testbed.control.verify import (
     verify_plan,
 )
 from testbed.mapping.config import MapperConfig
-from testbed.mapping.snapshot import MapSnapshot, handed_over
+from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk import path as risk_path
 from testbed.risk.energy import WheelModel
 from testbed.risk.path import Footprint
@@ -790,27 +789,10 @@ class CorridorNMPC:
         x0, x1 = max(int(ix.min()) - reach, 0), min(int(ix.max()) + reach + 1, nx)
         if y0 >= y1 or x0 >= x1:
             return snapshot
-        window = (slice(y0, y1), slice(x0, x1))
-        # views of the snapshot's read-only arrays: shared, not copied
-        part = snapshot.derive(
-            origin_xy=(snapshot.origin_xy[0] + x0 * res, snapshot.origin_xy[1] + y0 * res),
-            **{name: getattr(snapshot, name)[window] for name in
-               ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count",
-                "known")},
-        )
-        # gaps first: a hole on a step must get the step, not its neighbours' flat values
-        rule = {"h_safe_m": self._h_safe_m, "wheel_radius_m": self.wheel.wheel_radius_m,
-                "lambda_max_per_m2": self._lambda_max_per_m2}
-        filled = fill_small_holes(
-            fill_occlusion_gaps(part, max_gap_m=self.occlusion_gap_m, **rule), **rule)
-        if filled is part:
-            return snapshot
-        out = {}
-        for name in ("lambda_", "height_diff_m", "known"):
-            full = np.array(getattr(snapshot, name))
-            full[window] = getattr(filled, name)
-            out[name] = handed_over(full)
-        return snapshot.derive(**out)
+        return map_view.fill_window(
+            snapshot, (slice(y0, y1), slice(x0, x1)), max_gap_m=self.occlusion_gap_m,
+            h_safe_m=self._h_safe_m, wheel_radius_m=self.wheel.wheel_radius_m,
+            lambda_max_per_m2=self._lambda_max_per_m2, use_numba=self._kernels_on)
 
     def _footprint_free(self, free: np.ndarray) -> np.ndarray:
         """Where a footprint (half-width plus margin across, a wheel radius along) centred on

@@ -17,6 +17,9 @@ A filled cell takes the elevation of its higher bound (the higher gap end, the h
 neighbour), so that later fills compare real heights: the mapper reports 0 m where it has no
 elevation, which on a raised platform made every hole next to a filled cell a 12 cm step.
 
+:func:`fill_window` does both, in that order, on a window of the map (the planner's): one
+compiled pass with numba.
+
 With numba importable, both run as compiled cell loops
 (:mod:`testbed.control.map_view_kernels`) that give the same arrays as the numpy code here
 (``use_numba=False`` selects the numpy code; the tests compare the two).
@@ -51,10 +54,67 @@ def warm_up() -> None:
     # on its own: after the gap fill there would be no hole left, the kernel would not run, and
     # the first control step would compile it (7 ms)
     fill_small_holes(snap, **rule)
+    fill_window(snap, (slice(1, 5), slice(0, 6)), max_gap_m=0.2, **rule)
+
+
+def fill_window(
+    snapshot: MapSnapshot,
+    window: tuple[slice, slice],
+    *,
+    max_gap_m: float,
+    h_safe_m: float,
+    wheel_radius_m: float,
+    lambda_max_per_m2: float,
+    use_numba: bool | None = None,
+) -> MapSnapshot:
+    """``snapshot`` with the occlusion gaps and then the small holes of ``window`` (a pair
+    of slices with steps of 1) filled as :func:`fill_occlusion_gaps` and
+    :func:`fill_small_holes` fill them on that window; lambda, H and known change there, the
+    rest is the snapshot's. The same snapshot when nothing is filled. With numba, one
+    compiled pass (no intermediate snapshots); the same arrays."""
+    rule = {"h_safe_m": h_safe_m, "wheel_radius_m": wheel_radius_m,
+            "lambda_max_per_m2": lambda_max_per_m2}
+    ys, xs = window
+    y0, y1, x0, x1 = ys.start, ys.stop, xs.start, xs.stop
+    if _use_kernels(use_numba):
+        assert _kernels is not None
+        max_gap_cells = int(np.floor(max_gap_m / snapshot.resolution_m + 1e-9))
+        changed, lam, hgt, known = _kernels.fill_window(
+            readonly(snapshot.known, bool), readonly(snapshot.lambda_, float),
+            readonly(snapshot.height_diff_m, float), readonly(snapshot.elevation_m, float),
+            y0, y1, x0, x1, max_gap_cells, h_safe_m, wheel_radius_m, lambda_max_per_m2,
+            _HOLE_NEIGHBOURS, _HOLE_PASSES)
+        if not changed:
+            return snapshot
+        return snapshot.derive(lambda_=handed_over(lam), height_diff_m=handed_over(hgt),
+                               known=handed_over(known))
+    # views of the snapshot's read-only arrays: shared, not copied
+    part = snapshot.derive(
+        origin_xy=(snapshot.origin_xy[0] + x0 * snapshot.resolution_m,
+                   snapshot.origin_xy[1] + y0 * snapshot.resolution_m),
+        **{name: getattr(snapshot, name)[y0:y1, x0:x1] for name in
+           ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count", "known")},
+    )
+    # gaps first: a hole on a step must get the step, not its neighbours' flat values
+    filled = fill_small_holes(
+        fill_occlusion_gaps(part, max_gap_m=max_gap_m, use_numba=False, **rule),
+        use_numba=False, **rule)
+    if filled is part:
+        return snapshot
+    out = {}
+    for name in ("lambda_", "height_diff_m", "known"):
+        full = np.array(getattr(snapshot, name))
+        full[y0:y1, x0:x1] = getattr(filled, name)
+        out[name] = handed_over(full)
+    return snapshot.derive(**out)
 
 
 def _use_kernels(use_numba: bool | None) -> bool:
     return use_kernels(use_numba, _kernels is not None)
+
+
+_HOLE_NEIGHBOURS = 5  # fill_small_holes' defaults, used by fill_window
+_HOLE_PASSES = 2
 
 
 def fill_small_holes(
@@ -63,8 +123,8 @@ def fill_small_holes(
     h_safe_m: float,
     wheel_radius_m: float,
     lambda_max_per_m2: float,
-    min_known_neighbours: int = 5,
-    passes: int = 2,
+    min_known_neighbours: int = _HOLE_NEIGHBOURS,
+    passes: int = _HOLE_PASSES,
     use_numba: bool | None = None,
 ) -> MapSnapshot:
     """Never-observed cells with at least ``min_known_neighbours`` known 8-neighbours become

@@ -133,3 +133,49 @@ def occlusion_gaps(
                      lambda_max_per_m2, out_lam, out_h, out_e, filled, False)
     _gaps_along_rows(known.T, lam.T, hgt.T, elev.T, max_gap_cells, h_safe_m, wheel_radius_m,
                      lambda_max_per_m2, out_lam, out_h, out_e, filled, True)
+
+
+@numba.njit(**_JIT)
+def fill_window(
+    known_map: np.ndarray, lam_map: np.ndarray, hgt_map: np.ndarray, elev_map: np.ndarray,
+    y0: int, y1: int, x0: int, x1: int, max_gap_cells: int, h_safe_m: float,
+    wheel_radius_m: float, lambda_max_per_m2: float, min_known_neighbours: int, passes: int,
+) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray]:
+    """The occlusion gaps, then the small holes, filled on the window ``[y0:y1, x0:x1]`` of
+    the map, as :func:`~testbed.control.map_view.fill_occlusion_gaps` then
+    :func:`~testbed.control.map_view.fill_small_holes` on that window would (the same two
+    kernels, the same arrays): returns whether a cell was filled, and then whole-map copies of
+    lambda, H and known with the window's filled values (the elevation is only used inside)."""
+    known = known_map[y0:y1, x0:x1].copy()
+    lam = lam_map[y0:y1, x0:x1].copy()
+    hgt = hgt_map[y0:y1, x0:x1].copy()
+    elev_w = elev_map[y0:y1, x0:x1].copy()
+    n_known = 0
+    for v in known.ravel():
+        n_known += v
+    out_lam, out_h, out_e = lam, hgt, elev_w
+    changed = False
+    if 0 < n_known < known.size and max_gap_cells > 0:
+        elev = np.where(known, elev_w, 0.0)
+        out_lam, out_h, out_e = lam.copy(), hgt.copy(), elev_w.copy()
+        filled = np.zeros(known.shape, np.bool_)
+        occlusion_gaps(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
+                       lambda_max_per_m2, out_lam, out_h, out_e, filled)
+        for v in filled.ravel():
+            if v:
+                changed = True
+                break
+        if changed:
+            known = known | filled
+    if not known.all():
+        changed |= small_holes(known, out_lam, out_h, out_e, h_safe_m, wheel_radius_m,
+                               lambda_max_per_m2, min_known_neighbours, passes)
+    if not changed:  # the map as it is (empty arrays: the caller keeps its own)
+        return False, np.empty((0, 0)), np.empty((0, 0)), np.empty((0, 0), np.bool_)
+    lam_out = lam_map.copy()
+    hgt_out = hgt_map.copy()
+    known_out = known_map.copy()
+    lam_out[y0:y1, x0:x1] = out_lam
+    hgt_out[y0:y1, x0:x1] = out_h
+    known_out[y0:y1, x0:x1] = known
+    return True, lam_out, hgt_out, known_out
