@@ -35,7 +35,8 @@ def _run(args: argparse.Namespace) -> int:
                            print(f"testbed: {text}", file=sys.stderr, flush=True))
         ctl.ensure_built()
         ok &= ctl.native_library is not None
-        took = f" in {ctl.native_build_s:.0f} s" if ctl.native_build_s > 0 else ""
+        built = ctl.native_library is not None and ctl.native_build_s > 0
+        took = f" in {ctl.native_build_s:.0f} s" if built else ""
         print(f"{robot.name}: {ctl.native_note}{took}")
     print(f"cache: {cache_dir()}")
     return 0 if ok else 1
