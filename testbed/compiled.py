@@ -1,12 +1,19 @@
 """The one rule for optional numba kernels (lidar sensor, planner map view, corridor NMPC):
 ``use_numba`` None runs them when numba is importable, True requires them, False runs the
-numpy/Python reference."""
+numpy/Python reference. And the modes of the NMPC's native NLP functions
+(:mod:`testbed.control.native`), here so that the command line and the run options name them
+without importing CasADi."""
 
 from __future__ import annotations
 
-from typing import Any
+import typing
+from typing import Any, Literal
 
 import numpy as np
+
+# "off": never; "cached": a library built before; "build": compile it when missing
+NativeMode = Literal["off", "cached", "build"]
+NATIVE_MODES: tuple[str, ...] = typing.get_args(NativeMode)
 
 
 def use_kernels(use_numba: bool | None, available: bool) -> bool:

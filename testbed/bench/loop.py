@@ -29,10 +29,12 @@ has ``lidar``, ``mapping`` and ``logging`` in full).
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
+
+from testbed.cli import note
+from testbed.compiled import NATIVE_MODES
 
 NAME = "loop"
 HELP = "closed-loop real-time factor (3 J speed bump) per lidar backend, with breakdown"
@@ -50,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-worker", action="store_true",
                         help="everything in the loop's process (no worker process)")
     parser.add_argument(
-        "--native", choices=("off", "cached", "build"), default="build",
+        "--native", choices=NATIVE_MODES, default="build",
         help="the NMPC's NLP functions as native code (default: built before the runs when "
         "missing, ~1 min once; not part of the runs' setup)",
     )
@@ -113,13 +115,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def _prebuild_native(scenario: Path) -> float:
     """Build the NMPC's native library for the scenario's robot when it is not cached yet, so
     that a first benchmark does not count a minute of compiling as a run's setup (seconds)."""
-    from testbed.control import NMPCConfig
-    from testbed.control.corridor import CorridorNMPC
+    from testbed.control.corridor import prebuilt_native
     from testbed.robot import load_robot
     from testbed.world import load_scenario
 
     robot = load_robot(load_scenario(scenario).robot_path)
-    ctl = CorridorNMPC(NMPCConfig(), robot, native="build", on_native_build=lambda text: print(
-        f"testbed: {text}", file=sys.stderr, flush=True))
-    ctl.ensure_built()
-    return ctl.native_build_s
+    return prebuilt_native(robot, on_build=note).native_build_s

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -30,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from testbed.cli import note
+from testbed.compiled import NATIVE_MODES
 from testbed.control import NMPCConfig, RiskNMPC, simulate
 from testbed.risk import path_risk
 
@@ -51,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also replay the 2-D patch NMPC (RiskNMPC) with its own baseline (slow)",
     )
     parser.add_argument(
-        "--native", choices=("off", "cached", "build"), default="build",
+        "--native", choices=NATIVE_MODES, default="build",
         help="the NLP's functions as native code (default: build them when missing, ~1 min once)",
     )
     parser.add_argument("--point-spacing", type=float, default=0.04, help="terrain sampling [m]")
@@ -62,10 +63,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="NMPC time budget for the replay (the controller's default is 80 ms; over-time "
         "plans fall back, which would change the replayed trajectory on a slow machine)",
     )
-
-
-def _note(text: str) -> None:
-    print(f"testbed: {text}", file=sys.stderr, flush=True)
 
 
 def _stats(ms: list[float]) -> dict[str, float]:
@@ -201,7 +198,7 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
 
     scene = _scene(args, scene_cls)
     cfg = NMPCConfig(time_budget_ms=args.time_budget_ms)
-    ctl = CorridorNMPC(cfg, robot, native=args.native, on_native_build=_note)
+    ctl = CorridorNMPC(cfg, robot, native=args.native, on_native_build=note)
     t0 = time.perf_counter()
     ctl.ensure_built()
     build_s = time.perf_counter() - t0 - ctl.native_build_s

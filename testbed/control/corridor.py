@@ -60,9 +60,9 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 
-from testbed.compiled import readonly, use_kernels
+from testbed.compiled import NativeMode, readonly, use_kernels
 from testbed.control import map_view, route_pursuit, verify
-from testbed.control.native import NativeMode, native_nlp
+from testbed.control.native import native_nlp
 from testbed.control.nlp_call import BufferedNLP
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
 from testbed.control.reference import reference_states
@@ -1191,6 +1191,16 @@ class CorridorNMPC:
                     reference_xy_yaw=xr,
                 )
         raise AssertionError("unreachable: stopping is always returned")
+
+
+def prebuilt_native(robot: Any, on_build: Any = None) -> CorridorNMPC:
+    """A corridor NMPC for ``robot`` (default settings, the closed loop's NLP), built with
+    ``native="build"``: its native library is compiled now if it is not cached yet
+    (``testbed compile``, and the benchmarks before they time anything). ``on_build`` as
+    ``on_native_build``; the outcome is in the controller's ``native_*`` attributes."""
+    ctl = CorridorNMPC(NMPCConfig(), robot, native="build", on_native_build=on_build)
+    ctl.ensure_built()
+    return ctl
 
 
 def _onto_route(

@@ -32,12 +32,12 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import casadi as ca
 
-NativeMode = Literal["off", "cached", "build"]
-NATIVE_MODES: tuple[str, ...] = ("off", "cached", "build")
+from testbed.compiled import NativeMode
+
 # -O1: -O0 gave no gain over the virtual machine, -O2 none over -O1 for 1.8x the build time.
 # -ffp-contract=off: no fused multiply-add, so the results are the virtual machine's.
 _FLAGS = ("-O1", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")

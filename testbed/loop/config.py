@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 from typing import Literal
 
+from testbed.compiled import NativeMode
 from testbed.config import param, validate_fields
 from testbed.errors import ConfigError
 
@@ -81,7 +82,7 @@ class RunOptions:
     controller: Literal["corridor", "patch"] = "corridor"
     worker: Literal["process", "inline"] = "process"
     map_latency_scans: int = param(1, ge=0)
-    nmpc_native: Literal["off", "cached", "build"] = "cached"
+    nmpc_native: NativeMode = "cached"
     rates: LogRates = dataclasses.field(default_factory=LogRates)
 
     def __post_init__(self) -> None:

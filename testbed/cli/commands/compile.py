@@ -11,13 +11,13 @@ cache folder it prints.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
+
+from testbed.cli import note
 
 
 def _run(args: argparse.Namespace) -> int:
-    from testbed.control import NMPCConfig
-    from testbed.control.corridor import CorridorNMPC
+    from testbed.control.corridor import prebuilt_native
     from testbed.control.native import cache_dir
     from testbed.robot import load_robot
     from testbed.world import load_scenario
@@ -31,9 +31,7 @@ def _run(args: argparse.Namespace) -> int:
     ok = True
     for robot_path in robots.values():
         robot = load_robot(robot_path)
-        ctl = CorridorNMPC(NMPCConfig(), robot, native="build", on_native_build=lambda text:
-                           print(f"testbed: {text}", file=sys.stderr, flush=True))
-        ctl.ensure_built()
+        ctl = prebuilt_native(robot, on_build=note)
         ok &= ctl.native_library is not None
         built = ctl.native_library is not None and ctl.native_build_s > 0
         took = f" in {ctl.native_build_s:.0f} s" if built else ""

@@ -9,10 +9,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
+from testbed.cli import note
+from testbed.compiled import NATIVE_MODES
 from testbed.errors import ConfigError
 from testbed.world.scenario import WORLDS_DIR
 
@@ -104,9 +105,6 @@ def _handle(args: argparse.Namespace) -> int:
         **({} if budget is None else {"nmpc_time_budget_ms": budget}),
         **({} if latency is None else {"map_latency_scans": latency}),
     )
-    def note(text: str) -> None:
-        print(f"testbed: {text}", file=sys.stderr, flush=True)
-
     if args.json:
         loop = ClosedLoop(options, on_note=note)
         result = loop.run()
@@ -181,7 +179,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="record and map in the loop's process instead of a worker process (same log)",
     )
     p.add_argument(
-        "--native", choices=("off", "cached", "build"), default="cached",
+        "--native", choices=NATIVE_MODES, default="cached",
         help="the NMPC's NLP functions as native code (same plans, ~20%% faster solves): "
         "'cached' (default) if `testbed compile` built them before, 'build' compiles them "
         "first when missing (C compiler, about a minute, once), 'off' never",
