@@ -137,35 +137,12 @@ def verify_plan(
             np.ascontiguousarray(cells, np.int64), known,
             known if forbidden is None else readonly(forbidden, bool), forbidden is not None,
             readonly(np.sort(np.asarray(exempt_keys, np.int64)), np.int64))
-        if i_bad >= 0:
-            what = "forbidden" if banned else "unknown"
-            return Verdict(False, f"enters an {what} cell {tuple(int(c) for c in cells[i_bad])}",
-                           pr.expected_j, pr)
-        return _risk_verdict(pr, threshold_j, atol_j)
-    iy, ix = cells[:, 0], cells[:, 1]
-    inside = snapshot.inside(iy, ix)
-    ok_cell = np.zeros(cells.shape[0], bool)
-    ok_cell[inside] = snapshot.known[iy[inside], ix[inside]]
-    if forbidden is not None:
-        fb = np.zeros(cells.shape[0], bool)
-        fb[inside] = np.asarray(forbidden, bool)[iy[inside], ix[inside]]
-        ok_cell &= ~fb
-    bad = ~ok_cell & ~np.isin(_cell_keys(cells, snapshot.shape[1]), exempt_keys)
-    if bad.any():
-        first = cells[int(np.argmax(bad))]
-        what = (
-            "forbidden"
-            if (forbidden is not None and inside[np.argmax(bad)] and forbidden[first[0], first[1]])
-            else "unknown"
-        )
-        return Verdict(
-            False, f"enters an {what} cell {tuple(int(c) for c in first)}", pr.expected_j, pr
-        )
-    return _risk_verdict(pr, threshold_j, atol_j)
-
-
-def _risk_verdict(pr: PathRisk, threshold_j: float, atol_j: float) -> Verdict:
-    """The verdict of a plan whose cells may all be entered: its exact risk."""
+    else:
+        i_bad, banned = _first_bad_cell(snapshot, cells, forbidden, exempt_keys)
+    if i_bad >= 0:
+        what = "forbidden" if banned else "unknown"
+        return Verdict(False, f"enters an {what} cell {tuple(int(c) for c in cells[i_bad])}",
+                       pr.expected_j, pr)
     if not np.isfinite(pr.expected_j):
         return Verdict(False, "exact risk is not finite", pr.expected_j, pr)
     if pr.expected_j > threshold_j + atol_j:
@@ -176,3 +153,25 @@ def _risk_verdict(pr: PathRisk, threshold_j: float, atol_j: float) -> Verdict:
             pr,
         )
     return Verdict(True, "", pr.expected_j, pr)
+
+
+def _first_bad_cell(
+    snapshot: MapSnapshot, cells: np.ndarray, forbidden: np.ndarray | None,
+    exempt_keys: np.ndarray,
+) -> tuple[int, bool]:
+    """The first of ``cells`` that is unknown, off the window or forbidden and not exempt, and
+    whether it is forbidden; ``(-1, False)`` when every cell may be entered (the numpy
+    reference of :func:`~testbed.control.verify_kernels.first_bad_cell`)."""
+    iy, ix = cells[:, 0], cells[:, 1]
+    inside = snapshot.inside(iy, ix)
+    ok_cell = np.zeros(cells.shape[0], bool)
+    ok_cell[inside] = snapshot.known[iy[inside], ix[inside]]
+    fb = np.zeros(cells.shape[0], bool)
+    if forbidden is not None:
+        fb[inside] = np.asarray(forbidden, bool)[iy[inside], ix[inside]]
+        ok_cell &= ~fb
+    bad = ~ok_cell & ~np.isin(_cell_keys(cells, snapshot.shape[1]), exempt_keys)
+    if not bad.any():
+        return -1, False
+    i = int(np.argmax(bad))
+    return i, bool(fb[i])
