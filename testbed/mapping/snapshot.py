@@ -22,6 +22,21 @@ _ARRAYS = ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_coun
 _DTYPES: dict[str, Any] = {"safe_count": np.int64, "hazard_count": np.int64, "known": bool}
 
 
+def _frozen(name: str, value: Any, shape: tuple[int, ...], take: bool = False) -> np.ndarray:
+    """Field ``name`` as a read-only array of its dtype and ``shape`` (ValueError otherwise): a
+    copy, or with ``take`` the array itself when it is already read-only and of that dtype."""
+    dtype = _DTYPES.get(name, np.float64)
+    if (take and isinstance(value, np.ndarray) and value.dtype == dtype
+            and not value.flags.writeable):
+        arr = value
+    else:
+        arr = np.array(value, dtype=dtype, copy=True)
+        arr.flags.writeable = False
+    if arr.shape != shape:
+        raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
+    return arr
+
+
 def handed_over(a: np.ndarray) -> np.ndarray:
     """``a`` made read-only, for :meth:`MapSnapshot.derive` to take without a copy: the caller
     gives the array up (keeps no writable reference to it or to its base)."""
@@ -63,11 +78,7 @@ class MapSnapshot:
         if len(shape) != 2:
             raise ValueError(f"lambda_ must be 2-D (ny, nx), got shape {shape}")
         for name in _ARRAYS:
-            arr = np.array(getattr(self, name), dtype=_DTYPES.get(name, np.float64), copy=True)
-            if arr.shape != shape:
-                raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
-            arr.flags.writeable = False
-            object.__setattr__(self, name, arr)
+            object.__setattr__(self, name, _frozen(name, getattr(self, name), shape))
 
     def derive(
         self, *, origin_xy: tuple[float, float] | None = None, **arrays: np.ndarray
@@ -94,16 +105,8 @@ class MapSnapshot:
         for name in _ARRAYS:
             arr = arrays.get(name)
             if arr is None:
-                arr = getattr(self, name)
-            else:
-                dtype = _DTYPES.get(name, np.float64)
-                if not (isinstance(arr, np.ndarray) and arr.dtype == dtype
-                        and not arr.flags.writeable):
-                    arr = np.array(arr, dtype=dtype, copy=True)
-                    arr.flags.writeable = False
-            if arr.shape != shape:
-                raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
-            object.__setattr__(out, name, arr)
+                arr = getattr(self, name)  # read-only: shared
+            object.__setattr__(out, name, _frozen(name, arr, shape, take=True))
         return out
 
     def __reduce__(self) -> tuple:
