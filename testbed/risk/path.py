@@ -28,10 +28,10 @@ Unknown cells (``known = False``, or outside the window) take ``unknown_lambda_p
 ``unknown_height_m`` (defaults 0: the snapshot's finite fill values) and are always reported by
 ``enters_unknown`` / ``unknown_from_pose``.
 
-With numba importable, steps 2-4's walk over the footprint's points runs as one compiled loop
-(:mod:`testbed.risk.path_kernels`); the densification and every reduction stay numpy, so the
-result is the same, float for float (``use_numba=False`` runs the numpy code; the tests
-compare the two field by field).
+With numba importable, step 1's densification and steps 2-4's walk over the footprint's points
+run as compiled loops (:mod:`testbed.risk.path_kernels`) with the numpy code's arithmetic, and
+every reduction stays numpy, so the result is the same, float for float (``use_numba=False``
+runs the numpy code; the tests compare the two field by field).
 """
 
 from __future__ import annotations
@@ -58,8 +58,8 @@ except ImportError:  # pragma: no cover - numba is a dependency, but keep the fa
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernel now, so that the first path does not
-    pay for it (about 1 s on a fresh install)."""
+    """Compile (or load from numba's cache) the kernels now, so that the first path does not
+    pay for them (about 1 s on a fresh install)."""
     if _kernels is not None:
         _kernels.warm_up()
 
