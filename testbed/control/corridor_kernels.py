@@ -277,19 +277,6 @@ def route_target(
 
 
 @numba.njit(**_JIT)
-def _search(a: np.ndarray, v: float, right: bool) -> int:
-    """``np.searchsorted(a, v, side)`` on an increasing array."""
-    lo, hi = 0, a.size
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if a[mid] < v or (right and a[mid] == v):
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
-
-
-@numba.njit(**_JIT)
 def hazard_rows(
     lam_da: np.ndarray, hgt: np.ndarray, lat: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     route: np.ndarray, spread: float, half_width: float, k_lat: int,
@@ -308,8 +295,8 @@ def hazard_rows(
         c_hi = min(hi[i], route[i] + spread)
         if c_hi < c_lo:
             c_lo, c_hi = lo[i], hi[i]
-        a = _search(lat, c_lo - half_width, False)
-        b = min(_search(lat, c_hi + half_width, True), D)
+        a = np.searchsorted(lat, c_lo - half_width)
+        b = min(np.searchsorted(lat, c_hi + half_width, side="right"), D)
         if b <= a:
             continue  # empty: 0 and 0
         csum[0] = 0.0
@@ -339,8 +326,8 @@ def knot_windows(
     increasing), else at the station nearest the knot (the first of equals)."""
     out = np.empty(kn.size)
     for k in range(kn.size):
-        first = _search(st, kn[k] - behind, False)
-        last = _search(st, kn[k] + ahead, True)
+        first = np.searchsorted(st, kn[k] - behind)
+        last = np.searchsorted(st, kn[k] + ahead, side="right")
         if last <= first:
             best, first = np.inf, 0
             for i in range(st.size):
