@@ -12,7 +12,7 @@ import pytest
 
 from testbed.control import simulate
 from testbed.control.fields import BLOCKED, HEIGHT, LAMBDA, evaluate_numpy, prepare_crop
-from testbed.control.reference import project_onto_path, reference_states
+from testbed.control.reference import path_geometry, project_onto_path, reference_states
 from testbed.control.verify import sanitize, start_cells, verify_plan
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk import Footprint, WheelModel
@@ -119,6 +119,25 @@ def test_reference_states_follow_the_path_and_stop_at_the_unknown():
         reference_states(np.array([[0.0, 0.0]]), (0, 0, 0), 5, 0.1, lambda x, y: x < 1)
 
 
+def test_path_geometry_is_cached_by_value_and_skips_repeated_points():
+    path = np.array([[0.0, 0.0], [3.0, 4.0], [3.0, 4.0], [3.0, 10.0]])
+    geo = path_geometry(path)
+    assert geo is path_geometry(path.copy())  # same values: the cached geometry
+    assert geo.points_xy.shape == (3, 2) and geo.length_m == pytest.approx(11.0, abs=1e-12)
+    np.testing.assert_allclose(geo.s_cum_m, [0.0, 5.0, 11.0], atol=1e-12)
+    assert geo.seg_xy.shape == (3, 2) and geo.len2_m2[1] == 1e-18  # the path as given
+    assert not geo.points_xy.flags.writeable
+    # a repeated point no longer offsets the arc length (it used to add t * 1e-9 m)
+    assert project_onto_path(path, 4.0, 6.0) == 7.0
+    moved = path.copy()
+    moved[-1, 1] = 20.0  # another path: another geometry, not the cached one
+    assert path_geometry(moved).length_m == pytest.approx(21.0, abs=1e-12)
+    for bad in (np.zeros((1, 2)), np.array([[0.0, 0.0], [0.0, 0.0]]),
+                np.array([[0.0, 0.0], [np.nan, 1.0]])):
+        with pytest.raises(ValueError):
+            path_geometry(bad)
+
+
 def test_kinematic_model_closed_form():
     # constant v and delta: a circle of radius L / tan(delta) through the start
     L, v, d, dt = 0.9, 1.0, 0.15, 0.001
@@ -135,6 +154,13 @@ def test_sanitize_and_verify():
     lam[:, 32] = np.nan
     snap, bad = sanitize(MapSnapshot.synthetic(lam, 0.0))
     assert bad == 40 and not snap.known[:, 32].any() and np.all(np.isfinite(snap.lambda_))
+    # finite values whose sum overflows are not bad cells; an inf H alone is one
+    huge = MapSnapshot.synthetic(np.full((40, 40), 1e307), 0.0)
+    assert sanitize(huge) == (huge, 0)
+    hgt = np.zeros((40, 40))
+    hgt[3, 4] = -np.inf
+    one, bad = sanitize(MapSnapshot.synthetic(np.zeros((40, 40)), hgt))
+    assert bad == 1 and not one.known[3, 4] and one.height_diff_m[3, 4] == 0.0
     st = np.array([1.0, 2.0, 0.0])
     exempt = start_cells(snap, st, WHEEL, FOOT)
     u = np.tile([1.0, 0.0], (10, 1))
@@ -210,3 +236,18 @@ def test_warm_up_compiles_the_cell_check_verify_plan_calls() -> None:
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                          check=True).stdout.split()
     assert out == ["1", "1"]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_route_slope_is_numpys_gradient_float_for_float(seed: int) -> None:
+    from testbed.control.corridor import _gradient
+
+    rng = np.random.default_rng(seed)
+    for n in (2, 3, 17, 116):
+        uniform = np.arange(n) * 0.25  # exactly uniform: numpy's scalar-spacing branch
+        lattice = np.arange(-1.0, -1.0 + 0.1 * n - 1e-9, 0.1)[:n]  # arange: not exactly
+        uneven = np.cumsum(rng.uniform(0.05, 0.2, n))
+        for x in (uniform, lattice, uneven):
+            for _ in range(20):
+                f = rng.normal(size=n) * rng.uniform(0.0, 5.0)
+                assert np.array_equal(_gradient(f, x), np.gradient(f, x))

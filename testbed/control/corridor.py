@@ -65,7 +65,7 @@ from testbed.control import map_view, route_pursuit, verify
 from testbed.control.native import native_nlp
 from testbed.control.nlp_call import BufferedNLP
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
-from testbed.control.reference import reference_states
+from testbed.control.reference import path_geometry, reference_states
 from testbed.control.verify import (
     cell_keys,
     check_step_inputs,
@@ -237,6 +237,9 @@ class CorridorNMPC:
         self._r_min_m = self.wheelbase / math.tan(self.steer_max)
         self._lat = np.arange(-_HALF_WIDTH_M, _HALF_WIDTH_M + 1e-9, _LATERAL_M)
         self._grid = np.meshgrid(self._stations, self._lat, indexing="ij")  # (s, d) per sample
+        # (s, d) of the sampled area's corners, (2, 2) each (see _planner_view)
+        self._view_corners = np.meshgrid(self._stations[[0, -1]], self._lat[[0, -1]],
+                                         indexing="ij")
         self._solver: Any = None
         self._solver_robust: Any = None
         self._last_plan: tuple[np.ndarray, np.ndarray] | None = None  # (poses, controls)
@@ -780,7 +783,7 @@ class CorridorNMPC:
         res = snapshot.resolution_m
         reach = math.ceil(self.occlusion_gap_m / res) + 4  # cells
         nrm = np.array([-tangent[1], tangent[0]])
-        ss, dd = np.meshgrid(self._stations[[0, -1]], self._lat[[0, -1]], indexing="ij")
+        ss, dd = self._view_corners
         x = origin[0] + ss * tangent[0] + dd * nrm[0]
         y = origin[1] + ss * tangent[1] + dd * nrm[1]
         iy, ix = snapshot.world_to_cell(x.ravel(), y.ravel())
@@ -1211,13 +1214,41 @@ def _onto_route(
     nrm = np.array([-tangent[1], tangent[0]])
     s_ref = (xr[:, :2] - origin) @ tangent
     d_route = np.interp(s_ref, cor.stations, cor.route)
-    slope = np.interp(s_ref, cor.stations, np.gradient(cor.route, cor.stations))
+    slope = np.interp(s_ref, cor.stations, _gradient(cor.route, cor.stations))
     out = xr.copy()
     out[:, :2] = origin + s_ref[:, None] * tangent + d_route[:, None] * nrm
     frame_yaw = math.atan2(tangent[1], tangent[0])
     yaw = frame_yaw + np.arctan(slope)
     # keep the reference's yaw branch (continuous with the robot's)
     out[:, 2] = xr[:, 2] + (yaw - xr[:, 2] + math.pi) % (2.0 * math.pi) - math.pi
+    return out
+
+
+@functools.lru_cache(maxsize=4)
+def _gradient_weights(stations: bytes) -> tuple[Any, ...]:
+    x = np.frombuffer(stations, float)
+    dx = np.diff(x)
+    if (dx == dx[0]).all():
+        return (float(dx[0]),)
+    dx1, dx2 = dx[0:-1], dx[1:]
+    return (-(dx2) / (dx1 * (dx1 + dx2)), (dx2 - dx1) / (dx1 * dx2), dx1 / (dx2 * (dx1 + dx2)),
+            float(dx[0]), float(dx[-1]))
+
+
+def _gradient(f: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``np.gradient(f, x)`` of a 1-D ``f`` (first-order edges), the same floats, with the
+    weights of the fixed stations ``x`` computed once (np.gradient's checks and weights took
+    ~80 us a step)."""
+    w = _gradient_weights(np.ascontiguousarray(x, float).tobytes())
+    out = np.empty_like(f, dtype=float)
+    if len(w) == 1:
+        out[1:-1] = (f[2:] - f[:-2]) / (2.0 * w[0])
+        dx0 = dxn = w[0]
+    else:
+        a, b, c, dx0, dxn = w
+        out[1:-1] = a * f[:-2] + b * f[1:-1] + c * f[2:]
+    out[0] = (f[1] - f[0]) / dx0
+    out[-1] = (f[-1] - f[-2]) / dxn
     return out
 
 
@@ -1247,8 +1278,8 @@ def _frame(
     follow). The lattice's phase puts the origin on a map cell's centre along the tangent: on a
     path along the grid, stations spaced by the cell size then sample cell centres (on cell
     edges, rounding could skip a one-cell border and read its neighbour twice)."""
-    a, seg = ref[:-1], np.diff(ref, axis=0)
-    len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-18)
+    geo = path_geometry(ref)
+    a, seg, len2 = geo.start_xy, geo.seg_xy, geo.len2_m2
     t = np.clip(np.einsum("ij,ij->i", st[:2] - a, seg) / len2, 0.0, 1.0)
     proj = a + t[:, None] * seg
     i = int(np.argmin(np.sum((proj - st[:2]) ** 2, axis=1)))

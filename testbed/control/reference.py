@@ -2,23 +2,97 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from collections.abc import Callable
 
 import numpy as np
 
 
+@dataclasses.dataclass(frozen=True)
+class PathGeometry:
+    """What the controllers derive from a reference polyline, once per path (the path does not
+    change during a run; :func:`path_geometry` caches it by value).
+
+    Attributes:
+        start_xy: ``(M - 1, 2)`` segment start points of the polyline as given.
+        seg_xy: ``(M - 1, 2)`` segment vectors [m].
+        len2_m2: ``(M - 1,)`` squared segment lengths, at least 1e-18 [m^2].
+        points_xy: ``(K, 2)`` the polyline without repeated consecutive points (K >= 2).
+        d_xy: ``(K - 1, 2)`` its segment vectors [m].
+        d_len2_m2: their squared lengths, at least 1e-18 [m^2].
+        d_s_cum_m: ``(K,)`` arc length at its vertices from ``sqrt(d_len2_m2)`` [m].
+        d_len_m: ``(K - 1,)`` segment lengths by ``hypot`` [m].
+        s_cum_m: ``(K,)`` arc length at the vertices from ``d_len_m`` [m].
+    """
+
+    start_xy: np.ndarray
+    seg_xy: np.ndarray
+    len2_m2: np.ndarray
+    points_xy: np.ndarray
+    d_xy: np.ndarray
+    d_len2_m2: np.ndarray
+    d_s_cum_m: np.ndarray
+    d_len_m: np.ndarray
+    s_cum_m: np.ndarray
+
+    @property
+    def length_m(self) -> float:
+        return float(self.s_cum_m[-1])
+
+
+def _squared_lengths(seg: np.ndarray) -> np.ndarray:
+    return np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-18)
+
+
+@functools.lru_cache(maxsize=8)
+def _geometry(raw: bytes, n_points: int) -> PathGeometry:
+    path = np.frombuffer(raw, float).reshape(n_points, 2)
+    keep = np.concatenate(([True], np.any(np.diff(path, axis=0) != 0.0, axis=1)))
+    p = path[keep]
+    if p.shape[0] < 2:
+        raise ValueError("reference path needs two distinct points")
+    d = np.diff(p, axis=0)
+    d_len2 = _squared_lengths(d)
+    d_len = np.hypot(d[:, 0], d[:, 1])
+    seg = np.diff(path, axis=0)
+    arrays = {
+        "start_xy": path[:-1], "seg_xy": seg, "len2_m2": _squared_lengths(seg),
+        "points_xy": p, "d_xy": d, "d_len2_m2": d_len2,
+        "d_s_cum_m": np.concatenate(([0.0], np.cumsum(np.sqrt(d_len2)))),
+        "d_len_m": d_len, "s_cum_m": np.concatenate(([0.0], np.cumsum(d_len))),
+    }
+    for a in arrays.values():
+        a.flags.writeable = False
+    return PathGeometry(**arrays)
+
+
+def path_geometry(path_xy: np.ndarray) -> PathGeometry:
+    """The (cached) :class:`PathGeometry` of a polyline ``(M, 2)``.
+
+    Raises:
+        ValueError: not a finite ``(M >= 2, 2)`` array, or fewer than two distinct points.
+    """
+    p = np.asarray(path_xy, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 2 or not np.all(np.isfinite(p)):
+        raise ValueError(f"reference path must be a finite (M >= 2, 2) array, got {p.shape}")
+    return _geometry(np.ascontiguousarray(p).tobytes(), p.shape[0])
+
+
+def _project(geo: PathGeometry, x: float, y: float) -> float:
+    a, d, seg_len2 = geo.points_xy[:-1], geo.d_xy, geo.d_len2_m2
+    xy = np.array([x, y])
+    t = np.clip(np.einsum("ij,ij->i", xy - a, d) / seg_len2, 0.0, 1.0)
+    proj = a + t[:, None] * d
+    dist2 = np.sum((proj - xy) ** 2, axis=1)
+    i = int(np.argmin(dist2))
+    return float(geo.d_s_cum_m[i] + t[i] * np.sqrt(seg_len2[i]))
+
+
 def project_onto_path(path_xy: np.ndarray, x: float, y: float) -> float:
     """Arc length [m] of the point of the polyline ``path_xy (M, 2)`` closest to ``(x, y)``."""
-    a = path_xy[:-1]
-    d = np.diff(path_xy, axis=0)
-    seg_len2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
-    t = np.clip(np.einsum("ij,ij->i", np.array([x, y]) - a, d) / seg_len2, 0.0, 1.0)
-    proj = a + t[:, None] * d
-    dist2 = np.sum((proj - np.array([x, y])) ** 2, axis=1)
-    i = int(np.argmin(dist2))
-    s_cum = np.concatenate(([0.0], np.cumsum(np.sqrt(seg_len2))))
-    return float(s_cum[i] + t[i] * np.sqrt(seg_len2[i]))
+    return _project(path_geometry(path_xy), x, y)
 
 
 def reference_states(
@@ -43,19 +117,11 @@ def reference_states(
     Raises:
         ValueError: fewer than two distinct points, or non-finite values.
     """
-    p = np.asarray(path_xy, dtype=float)
-    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 2 or not np.all(np.isfinite(p)):
-        raise ValueError(f"reference path must be a finite (M >= 2, 2) array, got {p.shape}")
-    keep = np.concatenate(([True], np.any(np.diff(p, axis=0) != 0.0, axis=1)))
-    p = p[keep]
-    if p.shape[0] < 2:
-        raise ValueError("reference path needs two distinct points")
+    geo = path_geometry(path_xy)
+    p, seg, seg_len, s_cum = geo.points_xy, geo.d_xy, geo.d_len_m, geo.s_cum_m
     x, y, yaw = (float(v) for v in state)
-    seg = np.diff(p, axis=0)
-    seg_len = np.hypot(seg[:, 0], seg[:, 1])
-    s_cum = np.concatenate(([0.0], np.cumsum(seg_len)))
-    s_end = float(s_cum[-1])
-    s0 = project_onto_path(p, x, y)
+    s_end = geo.length_m
+    s0 = _project(geo, x, y)
     s_far = min(s0 + n_steps * step_m, s_end)
 
     def at(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -59,6 +59,12 @@ def sanitize(snapshot: MapSnapshot) -> tuple[MapSnapshot, int]:
     """
     lam = np.asarray(snapshot.lambda_, float)
     hgt = np.asarray(snapshot.height_diff_m, float)
+    # a finite sum means every value is finite (NaN and inf propagate; an overflowing sum of
+    # finite values only sends it to the full check): one reduction instead of two masks
+    with np.errstate(over="ignore", invalid="ignore"):
+        finite = math.isfinite(float(lam.sum())) and math.isfinite(float(hgt.sum()))
+    if finite:
+        return snapshot, 0
     good = np.isfinite(lam)
     good &= np.isfinite(hgt)
     count = good.size - int(np.count_nonzero(good))  # count_nonzero: ~10x a bool sum

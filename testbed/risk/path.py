@@ -37,6 +37,7 @@ runs the numpy code; the tests compare the two field by field).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from types import ModuleType
 from typing import Any
@@ -216,8 +217,7 @@ def path_risk(
     n_s = sx.size
 
     # 2. rows x lateral sample points -> cells; shape (n_s, n_rows, n_lat)
-    n_lat = math.ceil(footprint.width_m / step) + 1
-    lat = np.linspace(-half_w, half_w, n_lat)
+    lat = _lateral_offsets(half_w, math.ceil(footprint.width_m / step) + 1)
     c, s = np.cos(syaw), np.sin(syaw)
     if kernels:
         assert _kernels is not None
@@ -248,13 +248,21 @@ def path_risk(
     key_f = key.reshape(-1)
     _, first = np.unique(key_f, return_index=True)
     first.sort()
-    n_lat_rows = n_lat * offsets.size
-    row_of = first // n_lat  # flat (sample, row) index
+    n_lat_rows = lat.size * offsets.size
+    row_of = first // lat.size  # flat (sample, row) index
     lam_c = lam.reshape(-1)[first]
     unknown_any = ~known.reshape(n_s, n_lat_rows).all(axis=1)
     cells = np.stack((iy.reshape(-1)[first], ix.reshape(-1)[first]), axis=1)
     return _path_risk(snapshot, wheel, sv, cells, lam_c, row_of, row_h, unknown_any, spose,
                       is_end)
+
+
+@functools.lru_cache(maxsize=16)
+def _lateral_offsets(half_width_m: float, n_lat: int) -> np.ndarray:
+    """``np.linspace(-half_width_m, half_width_m, n_lat)``, made once per footprint and step
+    (linspace costs ~20 us, a tenth of a one-pose path risk). Shared: never written to (it
+    stays writable because the kernel is compiled for a writable array there)."""
+    return np.linspace(-half_width_m, half_width_m, n_lat)
 
 
 def _densify(
