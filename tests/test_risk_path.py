@@ -307,6 +307,33 @@ def test_the_compiled_cells_give_the_numpy_model_field_by_field() -> None:
     assert len(seen) == 4  # paths with and without off-window cells and unknown cells
 
 
+@pytest.mark.parametrize("use_numba", [False, None])
+def test_the_cells_under_one_pose_are_path_risks_of_that_pose(use_numba: bool | None) -> None:
+    from testbed.risk.path import footprint_at
+
+    rng = np.random.default_rng(7)
+    fp = Footprint(width_m=1.1, row_offsets_m=(1.2, 0.0))
+    seen = set()
+    for trial in range(40):
+        frac = 0.0 if trial % 4 == 1 else 0.3  # some maps without a hazard
+        lam = np.where(rng.random((60, 80)) < frac, rng.uniform(0, 300, (60, 80)), 0.0)
+        hgt = np.where(rng.random((60, 80)) < 0.3, rng.uniform(0, 0.3, (60, 80)), 0.0)
+        known = None if trial % 3 == 0 else rng.random((60, 80)) > 0.2
+        m = MapSnapshot.synthetic(lam, hgt, resolution_m=RES, origin_xy=(-1.0, -2.0),
+                                  known=known)
+        pose = rng.uniform([-2.5, -3.0, -np.pi], [7.0, 4.0, np.pi])  # some off the map
+        kw = {"unknown_lambda_per_m2": 50.0, "unknown_height_m": 0.1} if trial % 2 else {}
+        ref = path_risk(m, pose[None], [0.0], WHEEL, fp, use_numba=use_numba, **kw)
+        out = footprint_at(m, pose, fp, use_numba=use_numba, **kw)
+        np.testing.assert_array_equal(out.cells, ref.cells)
+        np.testing.assert_array_equal(out.lambdas, ref.lambdas)
+        assert out.max_height_m == ref.max_height_m
+        seen.add((ref.enters_unknown, bool(ref.lambdas.any())))
+    assert len(seen) == 4  # with and without unknown cells, with and without hazards
+    with pytest.raises(ValueError, match="pose"):
+        footprint_at(m, [1.0, np.nan, 0.0], fp)
+
+
 def test_the_compiled_densification_gives_numpys_samples() -> None:
     from testbed.risk import path as path_module
 
@@ -353,6 +380,7 @@ def test_warm_up_compiles_the_kernels_path_risk_calls() -> None:
         frozen.flags.writeable = False
         path_risk(snap, frozen, np.ones(31), wheel, fp)
         path_risk(snap, poses[:1], [0.0], wheel, fp)
+        p.footprint_at(snap, frozen[3], fp)
         print(len(k.densify.signatures), len(k.footprint_cells.signatures))
     """)
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,

@@ -994,7 +994,7 @@ class CorridorNMPC:
         n, dt = c.horizon_steps, c.dt_s
         # the cells under the car now: exempt from the unknown check, and counted at the
         # current speed, as in the exact model
-        exempt, standing = start_risk(snapshot, st, self.wheel, self.footprint)
+        exempt, standing = start_risk(snapshot, st, self.footprint)
         now_lam = float(np.sum(standing.lambdas) * snapshot.cell_area_m2)
         now_h = float(standing.max_height_m)
         xr, _ = reference_states(ref, tuple(st), n, self.v_max * dt, snapshot.known_at)

@@ -371,7 +371,7 @@ class RiskNMPC:
         pr0 = path_risk(snap, st.reshape(1, 3), [1.0], self.wheel, self.footprint)
         sigma0 = 1.0 - pr0.probability
         q0 = pr0.expected_j
-        exempt = start_cells(snap, st, self.wheel, self.footprint)
+        exempt = start_cells(snap, st, self.footprint)
         thr_s = max(thr * (1.0 - c.risk_margin), c.solver_floor_j)
         b = c.blocked_budget
         b0 = b + self._blocked_now(crop, st)

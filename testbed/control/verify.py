@@ -16,7 +16,7 @@ import numpy as np
 
 from testbed.compiled import readonly, use_kernels
 from testbed.mapping.snapshot import MapSnapshot
-from testbed.risk.path import Footprint, PathRisk, path_risk
+from testbed.risk.path import Footprint, PathRisk, StandingCells, footprint_at, path_risk
 
 _kernels: ModuleType | None
 try:  # numba is optional: without it the numpy check runs
@@ -100,17 +100,18 @@ def _cell_keys(cells: np.ndarray, nx: int) -> np.ndarray:
 
 
 def start_risk(
-    snapshot: MapSnapshot, pose: np.ndarray, wheel: Any, fp: Footprint
-) -> tuple[np.ndarray, PathRisk]:
-    """The footprint at ``pose``: keys of its cells (exempt from the unknown check) and the
-    exact path risk of standing there (its cells, lambdas and largest H)."""
-    pr = path_risk(snapshot, np.asarray(pose, float).reshape(1, 3), [0.0], wheel, fp)
-    return _cell_keys(pr.cells, snapshot.shape[1]), pr
+    snapshot: MapSnapshot, pose: np.ndarray, fp: Footprint
+) -> tuple[np.ndarray, StandingCells]:
+    """The footprint at ``pose``: keys of its cells (exempt from the unknown check) and what
+    the exact model counts of standing there (its cells, lambdas and largest H, as
+    :func:`~testbed.risk.path.path_risk` of that pose has them)."""
+    standing = footprint_at(snapshot, pose, fp)
+    return _cell_keys(standing.cells, snapshot.shape[1]), standing
 
 
-def start_cells(snapshot: MapSnapshot, pose: np.ndarray, wheel: Any, fp: Footprint) -> np.ndarray:
+def start_cells(snapshot: MapSnapshot, pose: np.ndarray, fp: Footprint) -> np.ndarray:
     """Keys of the cells under the footprint at ``pose`` (exempt from the unknown check)."""
-    return start_risk(snapshot, pose, wheel, fp)[0]
+    return start_risk(snapshot, pose, fp)[0]
 
 
 def verify_plan(

@@ -40,7 +40,7 @@ import dataclasses
 import functools
 import math
 from types import ModuleType
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -214,10 +214,55 @@ def path_risk(
             readonly(p, float), readonly(v_pose, float), readonly(v_inside, float), step, reach)
     else:
         sx, sy, syaw, sv, spose, is_end = _densify(p, v_pose, v_inside, step, reach)
-    n_s = sx.size
 
-    # 2. rows x lateral sample points -> cells; shape (n_s, n_rows, n_lat)
     lat = _lateral_offsets(half_w, math.ceil(footprint.width_m / step) + 1)
+    cells, row_of, lam_c, row_h, unknown_any = _footprint_walk(
+        snapshot, sx, sy, syaw, offsets, lat, float(unknown_lambda_per_m2),
+        float(unknown_height_m), kernels)
+    return _path_risk(snapshot, wheel, sv, cells, lam_c, row_of, row_h, unknown_any, spose,
+                      is_end)
+
+
+class StandingCells(NamedTuple):
+    """The cells under a footprint at one pose (:func:`footprint_at`)."""
+
+    cells: np.ndarray  # (n, 2) (iy, ix) in the order path_risk counts them
+    lambdas: np.ndarray  # (n,) their lambda [1/m^2] (the unknown value where unknown)
+    max_height_m: float  # the largest H under the rows
+
+
+def footprint_at(
+    snapshot: MapSnapshot, pose: Any, footprint: Footprint, *,
+    unknown_lambda_per_m2: float = 0.0, unknown_height_m: float = 0.0,
+    use_numba: bool | None = None,
+) -> StandingCells:
+    """The cells, lambdas and largest H under ``footprint`` at one pose ``(x, y, yaw)``: what
+    :func:`path_risk` of that single pose finds (its ``cells``, ``lambdas`` and
+    ``max_height_m``, the same floats), without its energies and validation of a path (a
+    control step asks for it every period; ~0.1 ms less)."""
+    p = np.asarray(pose, dtype=float).reshape(-1)
+    if p.size != 3 or not np.all(np.isfinite(p)):
+        raise ValueError(f"pose must be a finite (x, y, yaw), got {pose!r}")
+    step = 0.5 * snapshot.resolution_m
+    kernels = use_kernels(use_numba, _kernels is not None)
+    # fresh writable samples, as densify makes them (the kernel is compiled for those)
+    cells, _, lam_c, row_h, _ = _footprint_walk(
+        snapshot, np.array([p[0]]), np.array([p[1]]), np.array([p[2]]),
+        np.asarray(footprint.row_offsets_m, dtype=float),
+        _lateral_offsets(0.5 * footprint.width_m, math.ceil(footprint.width_m / step) + 1),
+        float(unknown_lambda_per_m2), float(unknown_height_m), kernels)
+    return StandingCells(cells, lam_c, float(row_h.max()))
+
+
+def _footprint_walk(
+    snapshot: MapSnapshot, sx: np.ndarray, sy: np.ndarray, syaw: np.ndarray,
+    offsets: np.ndarray, lat: np.ndarray, unknown_lambda: float, unknown_height: float,
+    kernels: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Steps 2-4 of :func:`path_risk`: ``(cells, row_of, lam_c, row_h, unknown_any)`` of the
+    footprint rows at the samples (compiled or numpy, the same results)."""
+    res = snapshot.resolution_m
+    # 2. rows x lateral sample points -> cells; shape (n_s, n_rows, n_lat)
     c, s = np.cos(syaw), np.sin(syaw)
     if kernels:
         assert _kernels is not None
@@ -225,10 +270,9 @@ def path_risk(
         cells, row_of, lam_c, row_h, unknown_any, _ = _kernels.footprint_cells(
             sx, sy, c, s, offsets, lat, float(x0), float(y0), float(res),
             readonly(snapshot.known, bool), readonly(snapshot.lambda_, float),
-            readonly(snapshot.height_diff_m, float), float(unknown_lambda_per_m2),
-            float(unknown_height_m))
-        return _path_risk(snapshot, wheel, sv, cells, lam_c, row_of, row_h, unknown_any,
-                          spose, is_end)
+            readonly(snapshot.height_diff_m, float), unknown_lambda, unknown_height)
+        return cells, row_of, lam_c, row_h, unknown_any
+    n_s = sx.size
     px = sx[:, None, None] + offsets[None, :, None] * c[:, None, None] - lat * s[:, None, None]
     py = sy[:, None, None] + offsets[None, :, None] * s[:, None, None] + lat * c[:, None, None]
     iy, ix = snapshot.world_to_cell(px, py)
@@ -236,8 +280,8 @@ def path_risk(
     inside = (iy >= 0) & (iy < ny) & (ix >= 0) & (ix < nx)
     flat = np.where(inside, iy * nx + ix, 0)
     known = snapshot.known.reshape(-1)[flat] & inside
-    lam = np.where(known, snapshot.lambda_.reshape(-1)[flat], unknown_lambda_per_m2)
-    hgt = np.where(known, snapshot.height_diff_m.reshape(-1)[flat], unknown_height_m)
+    lam = np.where(known, snapshot.lambda_.reshape(-1)[flat], unknown_lambda)
+    hgt = np.where(known, snapshot.height_diff_m.reshape(-1)[flat], unknown_height)
 
     # 3. row heights (their energies: _path_risk)
     row_h = hgt.max(axis=2)  # (n_s, n_rows)
@@ -253,8 +297,7 @@ def path_risk(
     lam_c = lam.reshape(-1)[first]
     unknown_any = ~known.reshape(n_s, n_lat_rows).all(axis=1)
     cells = np.stack((iy.reshape(-1)[first], ix.reshape(-1)[first]), axis=1)
-    return _path_risk(snapshot, wheel, sv, cells, lam_c, row_of, row_h, unknown_any, spose,
-                      is_end)
+    return cells, row_of, lam_c, row_h, unknown_any
 
 
 @functools.lru_cache(maxsize=16)
