@@ -215,7 +215,7 @@ def path_risk(
     else:
         sx, sy, syaw, sv, spose, is_end = _densify(p, v_pose, v_inside, step, reach)
 
-    lat = _lateral_offsets(half_w, math.ceil(footprint.width_m / step) + 1)
+    lat = _lateral_offsets(footprint.width_m, step)
     cells, row_of, lam_c, row_h, unknown_any = _footprint_walk(
         snapshot, sx, sy, syaw, offsets, lat, float(unknown_lambda_per_m2),
         float(unknown_height_m), kernels)
@@ -249,8 +249,8 @@ def footprint_at(
     cells, _, lam_c, row_h, _ = _footprint_walk(
         snapshot, np.array([p[0]]), np.array([p[1]]), np.array([p[2]]),
         np.asarray(footprint.row_offsets_m, dtype=float),
-        _lateral_offsets(0.5 * footprint.width_m, math.ceil(footprint.width_m / step) + 1),
-        float(unknown_lambda_per_m2), float(unknown_height_m), kernels)
+        _lateral_offsets(footprint.width_m, step), float(unknown_lambda_per_m2),
+        float(unknown_height_m), kernels)
     return StandingCells(cells, lam_c, float(row_h.max()))
 
 
@@ -301,11 +301,13 @@ def _footprint_walk(
 
 
 @functools.lru_cache(maxsize=16)
-def _lateral_offsets(half_width_m: float, n_lat: int) -> np.ndarray:
-    """``np.linspace(-half_width_m, half_width_m, n_lat)``, made once per footprint and step
-    (linspace costs ~20 us, a tenth of a one-pose path risk). Shared: never written to (it
-    stays writable because the kernel is compiled for a writable array there)."""
-    return np.linspace(-half_width_m, half_width_m, n_lat)
+def _lateral_offsets(width_m: float, step_m: float) -> np.ndarray:
+    """The lateral sample offsets across a footprint row ``width_m`` wide, every ``step_m`` at
+    most, ends included; made once per footprint and step (linspace costs ~20 us, a tenth of a
+    one-pose path risk). Shared: never written to (it stays writable because the kernel is
+    compiled for a writable array there)."""
+    half_w = 0.5 * width_m
+    return np.linspace(-half_w, half_w, math.ceil(width_m / step_m) + 1)
 
 
 def _densify(
