@@ -65,7 +65,7 @@ from testbed.control import map_view, route_pursuit, verify
 from testbed.control.native import native_nlp
 from testbed.control.nlp_call import BufferedNLP
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
-from testbed.control.reference import path_geometry, reference_states
+from testbed.control.reference import nearest_segment, path_geometry, reference_states
 from testbed.control.verify import (
     cell_keys,
     check_step_inputs,
@@ -1279,13 +1279,11 @@ def _frame(
     path along the grid, stations spaced by the cell size then sample cell centres (on cell
     edges, rounding could skip a one-cell border and read its neighbour twice)."""
     geo = path_geometry(ref)
-    a, seg, len2 = geo.start_xy, geo.seg_xy, geo.len2_m2
-    t = np.clip(np.einsum("ij,ij->i", st[:2] - a, seg) / len2, 0.0, 1.0)
-    proj = a + t[:, None] * seg
-    i = int(np.argmin(np.sum((proj - st[:2]) ** 2, axis=1)))
-    length = math.sqrt(len2[i])
+    a, seg = geo.start_xy, geo.seg_xy
+    i, t = nearest_segment(a, seg, geo.len2_m2, st[:2])
+    length = math.sqrt(geo.len2_m2[i])
     tangent = seg[i] / length
-    along = float(t[i]) * length
+    along = t * length
     res = snapshot.resolution_m
     centre = np.asarray(snapshot.origin_xy, float) + 0.5 * res  # a cell centre (world lattice)
     phase = float((centre - a[i]) @ tangent) % res

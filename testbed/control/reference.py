@@ -80,14 +80,20 @@ def path_geometry(path_xy: np.ndarray) -> PathGeometry:
     return _geometry(np.ascontiguousarray(p).tobytes(), p.shape[0])
 
 
+def nearest_segment(
+    start_xy: np.ndarray, seg_xy: np.ndarray, len2_m2: np.ndarray, xy: np.ndarray
+) -> tuple[int, float]:
+    """Index of the segment nearest to the point ``xy`` and the fraction ``t`` in [0, 1] of
+    its foot point along it (the first segment of equal distance)."""
+    t = np.clip(np.einsum("ij,ij->i", xy - start_xy, seg_xy) / len2_m2, 0.0, 1.0)
+    proj = start_xy + t[:, None] * seg_xy
+    i = int(np.argmin(np.sum((proj - xy) ** 2, axis=1)))
+    return i, float(t[i])
+
+
 def _project(geo: PathGeometry, x: float, y: float) -> float:
-    a, d, seg_len2 = geo.points_xy[:-1], geo.d_xy, geo.d_len2_m2
-    xy = np.array([x, y])
-    t = np.clip(np.einsum("ij,ij->i", xy - a, d) / seg_len2, 0.0, 1.0)
-    proj = a + t[:, None] * d
-    dist2 = np.sum((proj - xy) ** 2, axis=1)
-    i = int(np.argmin(dist2))
-    return float(geo.d_s_cum_m[i] + t[i] * np.sqrt(seg_len2[i]))
+    i, t = nearest_segment(geo.points_xy[:-1], geo.d_xy, geo.d_len2_m2, np.array([x, y]))
+    return float(geo.d_s_cum_m[i] + t * np.sqrt(geo.d_len2_m2[i]))
 
 
 def project_onto_path(path_xy: np.ndarray, x: float, y: float) -> float:
