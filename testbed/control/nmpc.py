@@ -33,7 +33,7 @@ from testbed.config import param, validate_fields
 from testbed.control.fields import BLOCKED, FieldCrop, evaluate_numpy, prepare_crop
 from testbed.control.ocp import NU, NX, FastOCP, OcpSpec, OptiBaseline
 from testbed.control.reference import reference_states
-from testbed.control.verify import check_step_inputs, sanitize, start_cells, verify_plan
+from testbed.control.verify import cell_keys, check_step_inputs, sanitize, verify_plan
 from testbed.control.verify import warm_up as verify_warm_up
 from testbed.errors import ConfigError
 from testbed.mapping.snapshot import MapSnapshot
@@ -371,7 +371,7 @@ class RiskNMPC:
         pr0 = path_risk(snap, st.reshape(1, 3), [1.0], self.wheel, self.footprint)
         sigma0 = 1.0 - pr0.probability
         q0 = pr0.expected_j
-        exempt = start_cells(snap, st, self.footprint)
+        exempt = cell_keys(pr0.cells[:, 0], pr0.cells[:, 1])  # the same footprint walk
         thr_s = max(thr * (1.0 - c.risk_margin), c.solver_floor_j)
         b = c.blocked_budget
         b0 = b + self._blocked_now(crop, st)
