@@ -105,8 +105,22 @@ _IPOPT_MONOTONE = {"ipopt.mu_strategy": "monotone", "ipopt.tol": 1e-6,
 # none failed; from 1e-7 two hit the 50-iteration limit, from 1e-4 the mean was 5.8 ms.
 # MUMPS's own matrix scaling is off there too: near the solution the KKT matrix is well scaled,
 # and computing the scaling costs 7 % of a warm solve (same iterates to 1e-6 on those problems).
+#
+# A warm solve may also stop at IPOPT's acceptable level as soon as one iterate reaches it (scaled
+# optimality error <= 3e-2, constraint violation <= 2e-3, complementarity <= 1e-3), in the
+# spirit of a real-time iteration: the next step goes on from this plan. Most warm solves need
+# one Newton step, but the pushes above cut it to ~95 % (fraction to the boundary), and a second
+# iteration only removed the remaining 5 %. 3 J replay: 138 instead of 75 of 150 solves in one
+# iteration. On its 149 warm problems (69 stopped at the acceptable level) the first commanded
+# speed is within 4.6e-3 m/s (p99 8e-4) and the steering within 2.8e-4 rad of the fully
+# converged plan's, and the cost at most 0.009 higher (2.3 % of the cost there).
+# Every plan is still verified exactly before it is executed. Smaller pushes would also save
+# iterations, but they let IPOPT stop next to the warm start, and the 0 J run then slowed down
+# in front of the bump instead of going around it.
 _IPOPT_WARM = {"ipopt.warm_start_init_point": "yes", "ipopt.mu_strategy": "monotone",
-               "ipopt.mu_init": 1e-5, "ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0}
+               "ipopt.mu_init": 1e-5, "ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0,
+               "ipopt.acceptable_iter": 1, "ipopt.acceptable_tol": 3e-2,
+               "ipopt.acceptable_constr_viol_tol": 2e-3, "ipopt.acceptable_compl_inf_tol": 1e-3}
 # calc_lam_p: CasADi would otherwise evaluate the constraints' Jacobian in the ~470 parameters
 # after every solve, for multipliers nobody reads (6 ms of a 10 ms solve on a free road).
 _IPOPT_OPTIONS = {
