@@ -12,6 +12,7 @@ import dataclasses
 import itertools
 import math
 
+import casadi as ca
 import numpy as np
 import pytest
 from nmpc_scene import (
@@ -28,9 +29,10 @@ from nmpc_scene import config as _config
 from nmpc_scene import drive as _run
 from nmpc_scene import road_map as _map
 
-from testbed.control import simulate
+from testbed.control import corridor, simulate
 from testbed.control.corridor import CorridorNMPC
 from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
+from testbed.control.nlp_call import BufferedNLP
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk import Footprint, max_speed_for_energy_mps, path_risk
 
@@ -304,6 +306,55 @@ def test_three_joules_meets_the_border_square(ctl) -> None:
     assert len(before) > 20
     assert max(abs(s[1] - 4.0) for s in before) < 0.02
     assert max(abs(s[2]) for s in before) < 0.02
+
+
+def test_a_warm_solve_stopped_at_the_acceptable_level_is_nearly_the_converged_plan(
+    ctl, monkeypatch
+) -> None:
+    # The warm solver may stop after one iteration at IPOPT's acceptable level (a real-time
+    # iteration). Each such solve of a 3 J crossing, solved again from the same primal-dual
+    # start to IPOPT's full tolerance: the first command and the cost barely differ.
+    warm = ctl._solver_warm
+    calls: list[tuple[dict, dict, str]] = []
+
+    def record(**inputs):
+        out = type(warm).__call__(warm, **inputs)
+        calls.append(({k: np.array(v, float) for k, v in inputs.items()}, out,
+                      warm.stats()["return_status"]))
+        return out
+
+    monkeypatch.setattr(ctl, "_solver_warm", _Recording(warm, record))
+    _run(ctl, _map(), (8.0, 4.0, 0.0), 3.0, 60)
+    stopped = [(i, o) for i, o, status in calls if status == "Solved_To_Acceptable_Level"]
+    assert len(stopped) >= 10, f"{len(stopped)} of {len(calls)} warm solves stopped early"
+    full = {k: v for k, v in corridor._IPOPT_WARM.items() if "acceptable" not in k}
+    problem = ctl.native_library or ctl._nlp()[0]
+    converged = BufferedNLP(
+        ca.nlpsol("converged", "ipopt", problem,
+                  {**corridor._IPOPT_OPTIONS, **full, "ipopt.max_iter": 200}),
+        {"lbx": ctl._lbx, "ubx": ctl._ubx, "lbg": ctl._lbg, "ubg": ctl._ubg})
+    u0 = 3 * (ctl._n + 1)
+    for inputs, out in stopped:
+        ref = converged(**inputs)
+        assert converged.stats()["return_status"] == "Solve_Succeeded"
+        # here: at most 1.2e-3 m/s, 1.6e-6 rad and 1e-4 of cost (3 J replay: 4.6e-3 m/s,
+        # 2.8e-4 rad, 0.009)
+        assert abs(out["x"][u0] - ref["x"][u0]) < 5e-3  # first speed [m/s]
+        assert abs(out["x"][u0 + 1] - ref["x"][u0 + 1]) < 5e-4  # first steering [rad]
+        assert out["f"][0] <= ref["f"][0] * 1.01 + 0.01
+
+
+class _Recording:
+    """A solver whose calls go through ``call``; its other attributes are the solver's."""
+
+    def __init__(self, solver, call) -> None:
+        self._solver, self._call = solver, call
+
+    def __call__(self, **inputs):
+        return self._call(**inputs)
+
+    def __getattr__(self, name):
+        return getattr(self._solver, name)
 
 
 @pytest.mark.parametrize(("inside_m", "heading_rad"), [(0.0, -0.09), (0.045, -0.045),
