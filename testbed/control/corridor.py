@@ -117,10 +117,14 @@ _IPOPT_MONOTONE = {"ipopt.mu_strategy": "monotone", "ipopt.tol": 1e-6,
 # Every plan is still verified exactly before it is executed. Smaller pushes would also save
 # iterations, but they let IPOPT stop next to the warm start, and the 0 J run then slowed down
 # in front of the bump instead of going around it.
+# fast_step_computation: no residual check of the (well-conditioned) KKT solves, hence no
+# iterative refinement; on the 3 J replay the plans differ by at most 8e-13 m/s, with the same
+# iteration counts, ~0.1 ms a step faster.
 _IPOPT_WARM = {"ipopt.warm_start_init_point": "yes", "ipopt.mu_strategy": "monotone",
                "ipopt.mu_init": 1e-5, "ipopt.mumps_permuting_scaling": 0, "ipopt.mumps_scaling": 0,
                "ipopt.acceptable_iter": 1, "ipopt.acceptable_tol": 3e-2,
-               "ipopt.acceptable_constr_viol_tol": 2e-3, "ipopt.acceptable_compl_inf_tol": 1e-3}
+               "ipopt.acceptable_constr_viol_tol": 2e-3, "ipopt.acceptable_compl_inf_tol": 1e-3,
+               "ipopt.fast_step_computation": "yes"}
 # calc_lam_p: CasADi would otherwise evaluate the constraints' Jacobian in the ~470 parameters
 # after every solve, for multipliers nobody reads (6 ms of a 10 ms solve on a free road).
 _IPOPT_OPTIONS = {
