@@ -11,7 +11,12 @@ The controller is the closed loop's, :class:`~testbed.control.corridor.CorridorN
 Its NLP functions are native code by default (``--native build`` compiles them once, about a
 minute, see :mod:`testbed.control.native`; ``nmpc_functions`` says which were used);
 ``solve_ms`` is its whole control step (map preparation, route choice, all solves, exact
-verification, fallbacks); ``solver_only_ms`` the IPOPT calls alone. ``baseline_solve_ms`` is the
+verification, fallbacks); ``solver_only_ms`` the IPOPT calls alone. Both are timed in the loop:
+the mapper runs between the steps, as it runs between control periods. ``back_to_back`` has the
+same steps run again, one after the other, on the recorded states and maps (``same_plans``: they
+gave the same commands and iteration counts); the difference is what the step loses to caches
+that went cold since the last one (on a shared virtual machine, also to the neighbours'
+work). ``baseline_solve_ms`` is the
 same NLP as a plain Opti + IPOPT formulation (every basis function summed, Opti's bookkeeping,
 ``expand``), solved on the first problem of every ``--baseline-every``-th step from the same
 initial guess and parameters. ``--patch`` adds the 2-D patch formulation (RiskNMPC) with its
@@ -164,12 +169,13 @@ def _scene(args: argparse.Namespace, scene_cls: Any) -> Any:
 class _Replay:
     """What one replay produced: every step's result, the problems kept for the baseline as
     ``(step index, problem)``, the speeds commanded while the footprint stood on a hazardous
-    cell, and the final state."""
+    cell, the final state, and each step's inputs ``(state, map, forbidden)``."""
 
     results: list[Any]
     problems: list[tuple[int, Any]]
     crossing_mps: list[float]
     final_state: np.ndarray
+    inputs: list[tuple[np.ndarray, Any, Any]] = dataclasses.field(default_factory=list)
 
 
 def _replay(ctl: Any, scene: Any, args: argparse.Namespace, dt_s: float,
@@ -181,6 +187,7 @@ def _replay(ctl: Any, scene: Any, args: argparse.Namespace, dt_s: float,
         snap, forbidden = scene.update(st)
         r = ctl.step(st, snap, scene.reference, args.threshold, forbidden)
         out.results.append(r)
+        out.inputs.append((st.copy(), snap, forbidden))
         if k % args.baseline_every == 0 and ctl.last_problem is not None:
             out.problems.append((k, ctl.last_problem))
         on = path_risk(snap, st.reshape(1, 3), [0.0], ctl.wheel, ctl.footprint)
@@ -189,6 +196,23 @@ def _replay(ctl: Any, scene: Any, args: argparse.Namespace, dt_s: float,
         st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), dt_s, wheelbase_m)[1]
     out.final_state = st
     return out
+
+
+def _back_to_back(ctl: Any, rep: _Replay, reference: np.ndarray,
+                  threshold_j: float) -> dict[str, Any]:
+    """The replay's steps again, from a reset controller, one right after the other on the
+    recorded inputs (no mapping in between): their times, and whether every step gave the
+    same command and iteration count as in the loop (the controller is deterministic)."""
+    ctl.reset()
+    solve_ms, solver_ms, same = [], [], True
+    for (st, snap, forbidden), r0 in zip(rep.inputs, rep.results, strict=True):
+        r = ctl.step(st, snap, reference, threshold_j, forbidden)
+        solve_ms.append(r.solve_ms)
+        solver_ms.append(r.solver_ms)
+        same &= (r.speed_mps, r.steer_rad, r.iterations) == (r0.speed_mps, r0.steer_rad,
+                                                              r0.iterations)
+    return {"solve_ms": _stats(solve_ms), "solver_only_ms": _stats(solver_ms),
+            "same_plans": bool(same)}
 
 
 def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> dict[str, Any]:
@@ -210,6 +234,8 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
         if r.fallback is not None:
             why = r.fallback.split(": ", 1)[-1].split(";")[0]
             reasons[why.split(" J")[0] if "exact risk" in why else why] += 1
+    back_to_back = _back_to_back(ctl, rep, scene.reference, args.threshold)
+    rep.inputs.clear()  # the maps (~1.7 MB a step) are not needed any more
     kept = rep.problems[: args.baseline_max]
     base_ms: list[float] = []
     base_ok = 0
@@ -231,6 +257,7 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
         "solve_ms": fast,
         "solver_only_ms": _stats(solver_ms),
         "iterations": _stats([float(r.iterations) for r in rep.results]),
+        "back_to_back": back_to_back,
         "baseline_solve_ms": base,
         "baseline_problems": len(base_ms),
         "baseline_converged": base_ok,
