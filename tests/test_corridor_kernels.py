@@ -208,7 +208,7 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         k.warm_up()
         kernels = (k.choose_band, k.band_around_route, k.pursuit, k.sample_grid,
                    k.footprint_free, k.route_target, k.rollout, k.hazard_rows,
-                   k.knot_windows)
+                   k.knot_windows, k.reference_states)
         print(*(len(f.signatures) for f in kernels))  # all compiled by the warm-up
         ctl = corridor.CorridorNMPC(NMPCConfig(), CAR, use_numba=True)
         snap = MapSnapshot.synthetic(np.zeros((50, 60)), 0.0, origin_xy=(-1.0, -2.5))
@@ -226,11 +226,42 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         ctl._coefficients(cor)
         plan = ctl._simulate(np.zeros(3), np.zeros((30, 2)))
         ctl._simulate(plan[-1], np.vstack([np.zeros((29, 2))[1:], np.zeros((1, 2))]))
+        ctl._reference_states(np.array([[0.0, 0.0], [5.0, 0.0]]), np.zeros(3), snap)
         print(*(len(f.signatures) for f in kernels))  # and no other signature since
     """)
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                          check=True, cwd=Path(__file__).parent).stdout.split()
-    assert out == ["1"] * 18
+    assert out == ["1"] * 20
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_compiled_reference_states_give_numpys_floats(seed: int) -> None:
+    # random polylines (repeated points, sharp turns, headings across +-pi), robots on, off,
+    # before and past the path, maps with unknown patches and edges: the same states
+    from testbed.mapping import MapSnapshot
+
+    rng = np.random.default_rng(seed)
+    py, nb = _controllers()
+    n_pts = int(rng.integers(2, 9))
+    path = np.cumsum(rng.normal(0.0, 3.0, (n_pts, 2)), axis=0)
+    if n_pts > 2 and rng.random() < 0.5:
+        path[1] = path[0]  # a repeated point
+    known = rng.random((120, 140)) > 0.02
+    for _ in range(rng.integers(0, 6)):
+        i, j = rng.integers(0, 120), rng.integers(0, 140)
+        known[i : i + rng.integers(2, 30), j : j + rng.integers(2, 30)] = False
+    origin = (float(path[:, 0].min() - rng.uniform(0, 4)), float(path[:, 1].min() - 3.0))
+    snap = MapSnapshot.synthetic(np.zeros(known.shape), 0.0, origin_xy=origin)
+    snap = snap.derive(known=known)
+    for _ in range(20):
+        s = rng.integers(0, n_pts - 1)
+        st = np.array([*(path[s] + rng.uniform(0, 1) * (path[s + 1] - path[s])
+                         + rng.normal(0, 2.0, 2)), rng.uniform(-7.0, 7.0)])
+        if rng.random() < 0.1:
+            st[:2] = path[0] - 5.0 * (path[1] - path[0])  # before the start
+        a = py._reference_states(path, st, snap)
+        b = nb._reference_states(path, st, snap)
+        np.testing.assert_array_equal(a, b)
 
 
 def test_the_route_turns_no_tighter_than_the_steering_limit() -> None:

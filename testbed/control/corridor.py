@@ -65,7 +65,12 @@ from testbed.control import map_view, route_pursuit, verify
 from testbed.control.native import native_nlp
 from testbed.control.nlp_call import BufferedNLP
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
-from testbed.control.reference import nearest_segment, path_geometry, reference_states
+from testbed.control.reference import (
+    KNOWN_SAMPLE_M,
+    nearest_segment,
+    path_geometry,
+    reference_states,
+)
 from testbed.control.verify import (
     cell_keys,
     check_step_inputs,
@@ -1015,7 +1020,7 @@ class CorridorNMPC:
         exempt, standing = start_risk(snapshot, st, self.footprint)
         now_lam = float(np.sum(standing.lambdas) * snapshot.cell_area_m2)
         now_h = float(standing.max_height_m)
-        xr, _ = reference_states(ref, tuple(st), n, self.v_max * dt, snapshot.known_at)
+        xr = self._reference_states(ref, st, snapshot)
         d0 = float((st[:2] - origin) @ np.array([-tangent[1], tangent[0]]))
         s0 = float((st[:2] - origin) @ tangent)  # in [0, _KNOT_M) inside the segment
         # heading relative to the frame's tangent
@@ -1135,6 +1140,22 @@ class CorridorNMPC:
         reason = "; ".join(r.why for r in results) or "; ".join(candidates) or "no candidate"
         return self._fallback(st, snapshot, thr, forbidden, exempt, reason, t_start, notes,
                               tuple(candidates), solver_ms, iters, xr)
+
+    def _reference_states(self, ref: np.ndarray, st: np.ndarray,
+                          snapshot: MapSnapshot) -> np.ndarray:
+        """The paper's reference states (:func:`~testbed.control.reference.reference_states`,
+        up to the known map's edge); compiled when the kernels are on: the same floats, ~0.15
+        ms less a step."""
+        n, step_m = self.config.horizon_steps, self.v_max * self.config.dt_s
+        if self._kernels_on and _ck is not None:
+            geo = path_geometry(ref)
+            xr, _ = _ck.reference_states(
+                geo.points_xy, geo.d_xy, geo.d_len2_m2, geo.d_s_cum_m, geo.d_len_m, geo.s_cum_m,
+                geo.d_heading_rad, float(st[0]), float(st[1]), float(st[2]), n, step_m,
+                KNOWN_SAMPLE_M, readonly(snapshot.known, bool), float(snapshot.origin_xy[0]),
+                float(snapshot.origin_xy[1]), float(snapshot.resolution_m))
+            return xr
+        return reference_states(ref, tuple(st), n, step_m, snapshot.known_at)[0]
 
     def _simulate(self, st: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """The model's rollout (:func:`~testbed.control.nmpc.simulate`; compiled when the

@@ -358,6 +358,63 @@ def rollout(state: np.ndarray, controls: np.ndarray, dt: float, wheelbase: float
     return out
 
 
+@numba.njit(**_JIT)
+def reference_states(
+    points: np.ndarray, d_xy: np.ndarray, d_len2: np.ndarray, d_s_cum: np.ndarray,
+    d_len: np.ndarray, s_cum: np.ndarray, d_heading: np.ndarray, x: float, y: float,
+    yaw: float, n_steps: int, step_m: float, sample_m: float, known: np.ndarray, x0: float,
+    y0: float, res: float,
+) -> tuple[np.ndarray, float]:
+    """:func:`testbed.control.reference.reference_states` with ``is_known`` the map's known
+    grid (``known``, origin ``(x0, y0)``, cell ``res``), on a
+    :class:`~testbed.control.reference.PathGeometry`'s arrays: the same floats (numpy's
+    arange included: its values are ``start + i * ((start + step) - start)``)."""
+    # the robot's projection: the nearest segment's foot point (first of equal distance)
+    best, i_best, t_best = np.inf, 0, 0.0
+    for i in range(d_xy.shape[0]):
+        t = ((x - points[i, 0]) * d_xy[i, 0] + (y - points[i, 1]) * d_xy[i, 1]) / d_len2[i]
+        t = min(max(t, 0.0), 1.0)
+        ex = points[i, 0] + t * d_xy[i, 0] - x
+        ey = points[i, 1] + t * d_xy[i, 1] - y
+        d2 = ex * ex + ey * ey
+        if d2 < best:
+            best, i_best, t_best = d2, i, t
+    s0 = d_s_cum[i_best] + t_best * np.sqrt(d_len2[i_best])
+    s_end = s_cum[-1]
+    s_far = min(s0 + n_steps * step_m, s_end)
+    n_seg = d_len.size
+    ny, nx = known.shape
+    # the known arc length: samples every sample_m from s0 (np.arange's values)
+    count = int(np.ceil((s_far + 1e-9 - s0) / sample_m))
+    delta = (s0 + sample_m) - s0
+    s_known = s_far
+    prev_s = s0
+    for j in range(max(count, 1)):
+        s = s0 if j == 0 else (s0 + sample_m if j == 1 else s0 + j * delta)
+        i = min(max(np.searchsorted(s_cum, s, side="right") - 1, 0), n_seg - 1)
+        t = (s - s_cum[i]) / d_len[i]
+        px = points[i, 0] + t * d_xy[i, 0]
+        py = points[i, 1] + t * d_xy[i, 1]
+        ix = int(np.floor((px - x0) / res))
+        iy = int(np.floor((py - y0) / res))
+        if not (0 <= iy < ny and 0 <= ix < nx and known[iy, ix]):
+            s_known = prev_s if j > 0 else s0
+            break
+        prev_s = s
+    out = np.empty((n_steps + 1, 3))
+    prev = yaw
+    two_pi = 2.0 * np.pi
+    for k in range(n_steps + 1):
+        s = min(s0 + step_m * k, s_known)
+        i = min(max(np.searchsorted(s_cum, s, side="right") - 1, 0), n_seg - 1)
+        t = (s - s_cum[i]) / d_len[i]
+        out[k, 0] = points[i, 0] + t * d_xy[i, 0]
+        out[k, 1] = points[i, 1] + t * d_xy[i, 1]
+        prev = prev + ((d_heading[i] - prev + np.pi) % two_pi - np.pi)
+        out[k, 2] = prev
+    return out, s_known - s0
+
+
 def warm_up() -> None:
     """Compile (or load from the disk cache) every kernel now, with the argument types the
     controller passes, so that the first control step does not pay for it."""
@@ -376,3 +433,8 @@ def warm_up() -> None:
     hazard_rows(grid, grid, np.arange(4.0), xs, xs, xs, 0.3, 0.5, 1)
     knot_windows(xs, xs, xs, 0.4, 0.4, True)
     rollout(np.zeros(3), np.zeros((2, 2)), 0.1, 0.9)
+    pts = np.array([[0.0, 0.0], [1.0, 0.0]])
+    arrays = [pts, pts[1:] - pts[:1], xs[1:2], xs[:2], xs[1:2], xs[:2], xs[:1]]
+    for a in arrays:  # a PathGeometry's arrays are read-only
+        a.flags.writeable = False
+    reference_states(*arrays, 0.0, 0.0, 0.0, 2, 0.1, 0.05, fixed_mask, -1.0, -1.0, 0.1)

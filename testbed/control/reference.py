@@ -25,6 +25,7 @@ class PathGeometry:
         d_s_cum_m: ``(K,)`` arc length at its vertices from ``sqrt(d_len2_m2)`` [m].
         d_len_m: ``(K - 1,)`` segment lengths by ``hypot`` [m].
         s_cum_m: ``(K,)`` arc length at the vertices from ``d_len_m`` [m].
+        d_heading_rad: ``(K - 1,)`` the segments' headings (``arctan2``) [rad].
     """
 
     start_xy: np.ndarray
@@ -36,6 +37,7 @@ class PathGeometry:
     d_s_cum_m: np.ndarray
     d_len_m: np.ndarray
     s_cum_m: np.ndarray
+    d_heading_rad: np.ndarray
 
     @property
     def length_m(self) -> float:
@@ -62,6 +64,7 @@ def _geometry(raw: bytes, n_points: int) -> PathGeometry:
         "points_xy": p, "d_xy": d, "d_len2_m2": d_len2,
         "d_s_cum_m": np.concatenate(([0.0], np.cumsum(np.sqrt(d_len2)))),
         "d_len_m": d_len, "s_cum_m": np.concatenate(([0.0], np.cumsum(d_len))),
+        "d_heading_rad": np.arctan2(d[:, 1], d[:, 0]),
     }
     for a in arrays.values():
         a.flags.writeable = False
@@ -101,13 +104,16 @@ def project_onto_path(path_xy: np.ndarray, x: float, y: float) -> float:
     return _project(path_geometry(path_xy), x, y)
 
 
+KNOWN_SAMPLE_M = 0.05  # how often reference_states checks that the path is in the known map (m)
+
+
 def reference_states(
     path_xy: np.ndarray,
     state: tuple[float, float, float],
     n_steps: int,
     step_m: float,
     is_known: Callable[[np.ndarray, np.ndarray], np.ndarray],
-    sample_m: float = 0.05,
+    sample_m: float = KNOWN_SAMPLE_M,
 ) -> tuple[np.ndarray, float]:
     """Desired states ``x^r_0 .. x^r_N`` (``(N+1, 3)``: x, y, heading) along the path.
 
@@ -125,6 +131,7 @@ def reference_states(
     """
     geo = path_geometry(path_xy)
     p, seg, seg_len, s_cum = geo.points_xy, geo.d_xy, geo.d_len_m, geo.s_cum_m
+    heading = geo.d_heading_rad
     x, y, yaw = (float(v) for v in state)
     s_end = geo.length_m
     s0 = _project(geo, x, y)
@@ -134,7 +141,7 @@ def reference_states(
         i = np.clip(np.searchsorted(s_cum, s, side="right") - 1, 0, seg_len.size - 1)
         t = (s - s_cum[i]) / seg_len[i]
         xy = p[i] + t[:, None] * seg[i]
-        return xy[:, 0], xy[:, 1], np.arctan2(seg[i, 1], seg[i, 0])
+        return xy[:, 0], xy[:, 1], heading[i]
 
     ss = np.arange(s0, s_far + 1e-9, sample_m)
     if ss.size == 0:
