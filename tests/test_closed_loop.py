@@ -134,6 +134,17 @@ def test_three_joule_crosses_the_bump_slowly_within_the_threshold(run_3j) -> Non
     _assert_no_forbidden_contacts(result, log)
 
 
+def test_the_run_reports_the_percentiles_of_the_logged_nmpc_steps(run_3j) -> None:
+    result, log = run_3j
+    ms = np.array([m.data["solve_ms"] for m in log.topic("/control")])
+    stats = result.nmpc_step_ms
+    assert stats["n"] == ms.size > 200  # one per control period of the ~25 s run
+    assert stats["p50"] == pytest.approx(np.percentile(ms, 50), rel=1e-12)
+    assert stats["p99"] == pytest.approx(np.percentile(ms, 99), rel=1e-12)
+    assert stats["max"] == ms.max() and stats["mean"] == pytest.approx(ms.mean(), rel=1e-12)
+    assert result.to_json()["nmpc_step_ms"] == stats
+
+
 def test_forty_joule_crosses_faster_and_arrives_sooner(run_3j, run_40j) -> None:
     slow, _ = run_3j
     result, log = run_40j

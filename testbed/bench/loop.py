@@ -15,7 +15,9 @@ forbidden mask of the map's window), ``nmpc`` (the planner's step), ``logging`` 
 messages to the recorder), and ``lidar`` for the PyBullet backend (its rays need the physics
 client). The worker process (:mod:`testbed.loop.worker`) runs beside the loop; its busy time
 per part is ``worker_busy_s``: ``recorder`` (log writing, contact decoding, impact detection),
-``lidar`` (Embree), ``mapping``, ``logging`` (clouds and grids).
+``lidar`` (Embree), ``mapping``, ``logging`` (clouds and grids). ``nmpc_step_ms`` are the
+percentiles of the planner's control steps in the run (each step's time is in ``/control``):
+the NMPC's cost inside the closed loop, with the physics running between its steps.
 
 The NMPC's NLP functions are native code (``--native``, default ``build``: compiled once before
 the runs when missing, see :mod:`testbed.control.native`; ``nmpc_functions`` says which were
@@ -93,6 +95,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "share": {k: v / wall for k, v in breakdown.items()},
                 "worker_busy_s": result.worker_busy_s,
                 "nmpc_functions": result.nmpc_functions,
+                "nmpc_step_ms": result.nmpc_step_ms,
                 "log_bytes": (Path(tmp) / f"bench-{backend}.mcap").stat().st_size,
             }
     first = next(iter(per_backend.values()))
@@ -105,6 +108,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "map_latency_scans": args.map_latency,
         "worker": "inline" if args.no_worker else "process",
         "breakdown_s": first["breakdown_s"],
+        "nmpc_step_ms": first["nmpc_step_ms"],
         "target_real_time_factor": 5.0,
         "nmpc_functions": first["nmpc_functions"],
         "native_build_s": native_build_s,

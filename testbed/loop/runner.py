@@ -92,6 +92,9 @@ class RunResult:
     worker_busy_s: dict[str, float] = field(default_factory=dict)
     # how the NMPC evaluated its NLP: native functions (which library) or expression graphs
     nmpc_functions: str = ""
+    # wall time of the NMPC's control steps in this run [ms]: p50, p99, max, mean, n (the
+    # per-step values are in /control)
+    nmpc_step_ms: dict[str, float] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -390,6 +393,7 @@ class ClosedLoop:
                 setup_s=state.setup_s,
                 worker_busy_s=worker_busy,
                 nmpc_functions=state.nmpc_functions,
+                nmpc_step_ms=_percentiles(state.step_ms),
             )
             try:
                 recorder.add_metadata("result", result.to_json())
@@ -427,6 +431,15 @@ class ClosedLoop:
         return None
 
 
+def _percentiles(ms: list[float]) -> dict[str, float]:
+    """p50, p99, max, mean and count of per-step times [ms] (empty without a step)."""
+    if not ms:
+        return {}
+    a = np.asarray(ms, float)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()), "mean": float(a.mean()), "n": int(a.size)}
+
+
 @dataclass
 class _RunState:
     outcome: str | None = None
@@ -441,8 +454,10 @@ class _RunState:
     last_status: str = ""
     setup_s: float = 0.0
     nmpc_functions: str = ""
+    step_ms: list[float] = field(default_factory=list)
 
     def record_control(self, result: Any) -> None:
+        self.step_ms.append(float(result.solve_ms))
         if result.exact_risk_j is not None and math.isfinite(result.exact_risk_j):
             self.max_predicted_risk_j = max(self.max_predicted_risk_j, result.exact_risk_j)
         if result.fallback:

@@ -54,6 +54,9 @@ def _summary_lines(result) -> list[str]:
         f"{result.sim_time_s / max(result.wall_time_s - result.setup_s, 1e-9):.1f}x)",
         f"max predicted risk of an executed plan: {result.max_predicted_risk_j:.3f} J",
         f"NMPC functions: {result.nmpc_functions or '-'}",
+        *([f"NMPC step: p50 {result.nmpc_step_ms['p50']:.1f} ms, p99 "
+           f"{result.nmpc_step_ms['p99']:.1f} ms, max {result.nmpc_step_ms['max']:.1f} ms "
+           f"({result.nmpc_step_ms['n']} steps)"] if result.nmpc_step_ms else []),
         f"max measured wheel energy: {result.max_wheel_energy_j:.3f} J",
     ]
     for name, speed in sorted(result.obstacle_speeds_mps.items()):
