@@ -80,7 +80,8 @@ def test_a_failed_build_falls_back_and_says_why(cache, monkeypatch) -> None:
 @pytest.mark.skipif(native.find_compiler() is None, reason="no C compiler")
 def test_a_library_that_does_not_load_falls_back(cache) -> None:
     probe = CorridorNMPC(config(horizon_steps=_HORIZON), CAR, native="off")
-    key = native.library_key(probe._nlp()[0], native._compiler_id(native.find_compiler()))
+    key = native.library_key(probe._nlp()[0], native._compiler_id(native.find_compiler()),
+                             probe.native_options)
     (cache / f"corridor_nmpc-{key}.so").write_bytes(b"not a shared library")
     c = _built("cached")
     assert c.native_library is None and "did not load" in c.native_note
@@ -97,6 +98,23 @@ def test_the_key_follows_the_nlp() -> None:
     assert key() != key(w_v=0.2)  # a cost weight is in the graph
     assert key() != native.library_key(
         CorridorNMPC(config(horizon_steps=_HORIZON), CAR, native="off")._nlp()[0], "cc 1")
+
+
+def test_the_key_follows_the_options_that_shape_the_generated_code() -> None:
+    nlp = CorridorNMPC(config(horizon_steps=_HORIZON), CAR, native="off")._nlp()[0]
+
+    def key(options: dict) -> str:
+        return native.library_key(nlp, "cc 0", options)
+
+    base = {"calc_lam_p": False, "print_time": False, "ipopt.tol": 1e-4}
+    assert key(base) == key(dict(reversed(list(base.items()))))  # order does not matter
+    # CasADi's options and the Hessian approximation decide which functions are generated
+    assert key(base) != key({**base, "calc_lam_p": True})
+    assert key(base) != key({**base, "ipopt.hessian_approximation": "limited-memory"})
+    assert key(base) != key({**base, "ipopt": {"hessian_approximation": "limited-memory"}})
+    # IPOPT's run-time options do not
+    assert key(base) == key({**base, "ipopt.tol": 1e-8, "ipopt.max_iter": 3})
+    assert key(base) == key({**base, "ipopt": {"mu_init": 1e-5}})
 
 
 def test_cache_dir_follows_the_environment(monkeypatch, tmp_path) -> None:

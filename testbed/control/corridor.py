@@ -477,10 +477,16 @@ class CorridorNMPC:
         nlp = {"x": w, "p": p, "f": J, "g": gv}
         return nlp, lbg, ubg, n
 
+    @property
+    def native_options(self) -> dict[str, Any]:
+        """The ``nlpsol`` options of the first-guess solver, which the native library's
+        functions are generated with (part of its cache key)."""
+        return {**_IPOPT_OPTIONS, "ipopt.max_iter": self.config.max_iter * 2}
+
     def _build(self) -> None:
         t0 = time.perf_counter()
         nlp, lbg, ubg, n = self._nlp()
-        opts = {**_IPOPT_OPTIONS, "ipopt.max_iter": self.config.max_iter * 2}
+        opts = self.native_options
         lib = native_nlp(nlp, opts, self.native, name="corridor_nmpc",
                          on_build=self._on_native_build)
         self.native_note, self.native_build_s = lib.note, lib.build_s

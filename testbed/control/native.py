@@ -13,7 +13,10 @@ iterates. ``tests/test_native.py`` checks solves bit for bit.
 
 **The cache.** Libraries live in ``$TESTBED_CACHE_DIR`` (default ``$XDG_CACHE_HOME/testbed`` or
 ``~/.cache/testbed``), keyed by a hash of the NLP's serialised expression graph, CasADi's
-version, the compiler and its flags: a changed NLP gets a new library, never a stale one. A
+version, the compiler and its flags, and the ``nlpsol`` options that decide which functions are
+generated (CasADi's own options, such as ``calc_lam_p``, and IPOPT's Hessian approximation;
+IPOPT's run-time options, such as its tolerances, do not): a changed NLP gets a new library,
+never a stale one. A
 library is written under a temporary name and renamed, so concurrent builds cannot leave a
 partial file. Building takes about a minute (-O1; -O2 took 80 s and was no faster).
 
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import os
 import shutil
 import subprocess
@@ -83,11 +87,33 @@ def _compiler_id(compiler: str) -> str:
         return compiler
 
 
-def library_key(nlp: dict[str, Any], compiler_id: str) -> str:
-    """The cache key: the NLP's expression graph, CasADi's version, the compiler, its flags."""
+# IPOPT options that change which functions CasADi generates (no Hessian when approximated)
+_SHAPING_IPOPT_OPTIONS = frozenset({"hessian_approximation"})
+
+
+def _shaping_options(solver_options: dict[str, Any]) -> str:
+    """The options of ``solver_options`` that shape the generated code, canonically: every
+    CasADi-level option, and the IPOPT ones in ``_SHAPING_IPOPT_OPTIONS`` (given flat as
+    ``"ipopt.name"`` or nested under ``"ipopt"``)."""
+    flat: dict[str, Any] = {}
+    for key, value in solver_options.items():
+        if key == "ipopt" and isinstance(value, dict):
+            flat.update({f"ipopt.{k}": v for k, v in value.items()})
+        else:
+            flat[key] = value
+    kept = {k: v for k, v in flat.items()
+            if not k.startswith("ipopt.") or k[len("ipopt."):] in _SHAPING_IPOPT_OPTIONS}
+    return json.dumps(kept, sort_keys=True, default=repr)
+
+
+def library_key(nlp: dict[str, Any], compiler_id: str,
+                solver_options: dict[str, Any] | None = None) -> str:
+    """The cache key: the NLP's expression graph, CasADi's version, the compiler, its flags,
+    and the options that shape the generated functions (:func:`_shaping_options`)."""
     graph = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]]).serialize()
     h = hashlib.sha256()
-    for part in (_FORMAT, ca.__version__, compiler_id, " ".join(_FLAGS), graph):
+    for part in (_FORMAT, ca.__version__, compiler_id, " ".join(_FLAGS), graph,
+                 _shaping_options(solver_options or {})):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()[:24]
@@ -116,7 +142,7 @@ def native_nlp(
     compiler = find_compiler()
     if compiler is None:
         return NativeNLP(None, "expression graphs (no C compiler: set CC or install gcc)")
-    key = library_key(nlp, _compiler_id(compiler))
+    key = library_key(nlp, _compiler_id(compiler), solver_options)
     folder = cache_dir()
     lib = folder / f"{name}-{key}.so"
     if lib.is_file():
