@@ -38,6 +38,7 @@ from testbed.cli import note
 from testbed.compiled import NATIVE_MODES
 from testbed.control import NMPCConfig, RiskNMPC, simulate
 from testbed.risk import path_risk
+from testbed.timing import step_stats
 
 NAME = "nmpc"
 HELP = "NMPC solve times (p50/p99/max) vs a plain Opti + IPOPT baseline, 3 J speed bump replay"
@@ -68,19 +69,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="NMPC time budget for the replay (the controller's default is 80 ms; over-time "
         "plans fall back, which would change the replayed trajectory on a slow machine)",
     )
-
-
-def _stats(ms: list[float]) -> dict[str, float]:
-    a = np.asarray(ms, float)
-    if a.size == 0:
-        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan"), "n": 0}
-    return {
-        "p50": float(np.percentile(a, 50)),
-        "p99": float(np.percentile(a, 99)),
-        "max": float(a.max()),
-        "mean": float(a.mean()),
-        "n": int(a.size),
-    }
 
 
 class _SyntheticBump:
@@ -211,7 +199,7 @@ def _back_to_back(ctl: Any, rep: _Replay, reference: np.ndarray,
         solver_ms.append(r.solver_ms)
         same &= (r.speed_mps, r.steer_rad, r.iterations) == (r0.speed_mps, r0.steer_rad,
                                                               r0.iterations)
-    return {"solve_ms": _stats(solve_ms), "solver_only_ms": _stats(solver_ms),
+    return {"solve_ms": step_stats(solve_ms), "solver_only_ms": step_stats(solver_ms),
             "same_plans": bool(same)}
 
 
@@ -249,14 +237,14 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
             wall_ms, ok = baseline(w0, pvec)
             base_ms.append(wall_ms)
             base_ok += ok
-    fast = _stats(solve_ms)
-    base = _stats(base_ms)
-    replayed = _stats([solver_ms[k] for k, _ in kept])
+    fast = step_stats(solve_ms)
+    base = step_stats(base_ms)
+    replayed = step_stats([solver_ms[k] for k, _ in kept])
     return {
         "controller": "corridor",
         "solve_ms": fast,
-        "solver_only_ms": _stats(solver_ms),
-        "iterations": _stats([float(r.iterations) for r in rep.results]),
+        "solver_only_ms": step_stats(solver_ms),
+        "iterations": step_stats([float(r.iterations) for r in rep.results]),
         "back_to_back": back_to_back,
         "baseline_solve_ms": base,
         "baseline_problems": len(base_ms),
@@ -299,7 +287,7 @@ def _patch_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> dict[
         out = ctl.baseline.solve(w0, p_small, coeffs)
         base_ms.append(out.wall_ms)
         base_ok += out.success
-    fast, base = _stats([r.solve_ms for r in rep.results]), _stats(base_ms)
+    fast, base = step_stats([r.solve_ms for r in rep.results]), step_stats(base_ms)
     return {
         "controller": "patch",
         "solve_ms": fast,

@@ -54,6 +54,7 @@ from testbed.robot.config import load_robot
 from testbed.robot.urdf import BASE_LINK
 from testbed.sensors import PyBulletRayBackend
 from testbed.sim.simulation import Simulation
+from testbed.timing import step_stats
 from testbed.world import build_static_objects, load_scenario
 
 #: Radius of the start-area prior (m): the VLP-16's blind disk at 1 m height is 3.7 m.
@@ -393,7 +394,7 @@ class ClosedLoop:
                 setup_s=state.setup_s,
                 worker_busy_s=worker_busy,
                 nmpc_functions=state.nmpc_functions,
-                nmpc_step_ms=_percentiles(state.step_ms),
+                nmpc_step_ms=step_stats(state.step_ms) if state.step_ms else {},
             )
             try:
                 recorder.add_metadata("result", result.to_json())
@@ -429,15 +430,6 @@ class ClosedLoop:
         else:
             state.stall_anchor = None
         return None
-
-
-def _percentiles(ms: list[float]) -> dict[str, float]:
-    """p50, p99, max, mean and count of per-step times [ms] (empty without a step)."""
-    if not ms:
-        return {}
-    a = np.asarray(ms, float)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()), "mean": float(a.mean()), "n": int(a.size)}
 
 
 @dataclass
