@@ -18,6 +18,7 @@ import pytest
 from nmpc_scene import CAR
 
 from testbed.control import NMPCConfig, corridor
+from testbed.control.reference import path_geometry
 
 pytestmark = pytest.mark.skipif(corridor._ck is None, reason="numba not importable")
 
@@ -204,6 +205,7 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         from nmpc_scene import CAR
         from testbed.control import NMPCConfig, corridor
         from testbed.control import corridor_kernels as k
+        from testbed.control.reference import path_geometry
         from testbed.mapping import MapSnapshot
         k.warm_up()
         kernels = (k.choose_band, k.band_around_route, k.pursuit, k.sample_grid,
@@ -226,7 +228,8 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         ctl._coefficients(cor)
         plan = ctl._simulate(np.zeros(3), np.zeros((30, 2)))
         ctl._simulate(plan[-1], np.vstack([np.zeros((29, 2))[1:], np.zeros((1, 2))]))
-        ctl._reference_states(np.array([[0.0, 0.0], [5.0, 0.0]]), np.zeros(3), snap)
+        ref = np.array([[0.0, 0.0], [5.0, 0.0]])
+        ctl._reference_states(ref, path_geometry(ref), np.zeros(3), snap)
         print(*(len(f.signatures) for f in kernels))  # and no other signature since
     """)
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
@@ -259,8 +262,8 @@ def test_the_compiled_reference_states_give_numpys_floats(seed: int) -> None:
                          + rng.normal(0, 2.0, 2)), rng.uniform(-7.0, 7.0)])
         if rng.random() < 0.1:
             st[:2] = path[0] - 5.0 * (path[1] - path[0])  # before the start
-        a = py._reference_states(path, st, snap)
-        b = nb._reference_states(path, st, snap)
+        a = py._reference_states(path, path_geometry(path), st, snap)
+        b = nb._reference_states(path, path_geometry(path), st, snap)
         np.testing.assert_array_equal(a, b)
 
 

@@ -263,10 +263,11 @@ def test_small_holes_take_the_worst_neighbour() -> None:
 
 def test_frame_sits_on_the_path_lattice_phased_onto_cell_centres() -> None:
     from testbed.control.corridor import _KNOT_M, _frame
+    from testbed.control.reference import path_geometry
 
     snap = _map(hazard=False)  # cells of 0.1 m from (0, 0): centres at 0.05 + 0.1 k
     for x in (10.0, 10.03, 10.07, 10.12, 10.19):
-        origin, tangent = _frame(REF, np.array([x, 4.1, 0.0]), _KNOT_M, snap)
+        origin, tangent = _frame(path_geometry(REF), np.array([x, 4.1, 0.0]), _KNOT_M, snap)
         np.testing.assert_allclose(tangent, [1.0, 0.0])
         assert origin[1] == pytest.approx(4.0)  # on the reference
         s0 = x - origin[0]

@@ -67,6 +67,7 @@ from testbed.control.nlp_call import BufferedNLP
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
 from testbed.control.reference import (
     KNOWN_SAMPLE_M,
+    PathGeometry,
     nearest_segment,
     path_geometry,
     reference_states,
@@ -1017,7 +1018,8 @@ class CorridorNMPC:
         st, thr, forbidden = check_step_inputs(state, threshold_j, snapshot, forbidden)
         snapshot, n_bad = sanitize(snapshot)
         ref = np.asarray(reference_xy, float)
-        origin, tangent = _frame(ref, st, _KNOT_M, snapshot)
+        geo = path_geometry(ref)
+        origin, tangent = _frame(geo, st, _KNOT_M, snapshot)
         snapshot = self._planner_view(snapshot, origin, tangent)
         notes = f"{n_bad} non-finite map cells treated as unknown; " if n_bad else ""
         n, dt = c.horizon_steps, c.dt_s
@@ -1026,7 +1028,7 @@ class CorridorNMPC:
         exempt, standing = start_risk(snapshot, st, self.footprint)
         now_lam = float(np.sum(standing.lambdas) * snapshot.cell_area_m2)
         now_h = float(standing.max_height_m)
-        xr = self._reference_states(ref, st, snapshot)
+        xr = self._reference_states(ref, geo, st, snapshot)
         d0 = float((st[:2] - origin) @ np.array([-tangent[1], tangent[0]]))
         s0 = float((st[:2] - origin) @ tangent)  # in [0, _KNOT_M) inside the segment
         # heading relative to the frame's tangent
@@ -1147,14 +1149,13 @@ class CorridorNMPC:
         return self._fallback(st, snapshot, thr, forbidden, exempt, reason, t_start, notes,
                               tuple(candidates), solver_ms, iters, xr)
 
-    def _reference_states(self, ref: np.ndarray, st: np.ndarray,
+    def _reference_states(self, ref: np.ndarray, geo: PathGeometry, st: np.ndarray,
                           snapshot: MapSnapshot) -> np.ndarray:
         """The paper's reference states (:func:`~testbed.control.reference.reference_states`,
-        up to the known map's edge); compiled when the kernels are on: the same floats, ~0.15
-        ms less a step."""
+        up to the known map's edge) along ``ref``, whose geometry ``geo`` is; compiled when the
+        kernels are on: the same floats, ~0.15 ms less a step."""
         n, step_m = self.config.horizon_steps, self.v_max * self.config.dt_s
         if self._kernels_on and _ck is not None:
-            geo = path_geometry(ref)
             xr, _ = _ck.reference_states(
                 geo.points_xy, geo.d_xy, geo.d_len2_m2, geo.d_s_cum_m, geo.d_len_m, geo.s_cum_m,
                 geo.d_heading_rad, float(st[0]), float(st[1]), float(st[2]), n, step_m,
@@ -1312,9 +1313,10 @@ def _runs(mask: np.ndarray) -> list[list[tuple[int, int]]]:
 
 
 def _frame(
-    ref: np.ndarray, st: np.ndarray, lattice_m: float, snapshot: MapSnapshot
+    geo: PathGeometry, st: np.ndarray, lattice_m: float, snapshot: MapSnapshot
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Origin and unit tangent of the frame: on the reference segment nearest the rear axle,
+    """Origin and unit tangent of the frame: on the segment of the reference path (geometry
+    ``geo``, :func:`~testbed.control.reference.path_geometry`) nearest the rear axle,
     on a lattice of pitch ``lattice_m`` along the segment, the last lattice point behind the
     axle's projection. Anchored to the path, not to the robot, the knots and stations stay
     where they were from one step to the next, so the profiles of an unchanged map are
@@ -1323,7 +1325,6 @@ def _frame(
     follow). The lattice's phase puts the origin on a map cell's centre along the tangent: on a
     path along the grid, stations spaced by the cell size then sample cell centres (on cell
     edges, rounding could skip a one-cell border and read its neighbour twice)."""
-    geo = path_geometry(ref)
     a, seg = geo.start_xy, geo.seg_xy
     i, t = nearest_segment(a, seg, geo.len2_m2, st[:2])
     length = math.sqrt(geo.len2_m2[i])
