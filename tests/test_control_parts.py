@@ -13,7 +13,7 @@ import pytest
 from testbed.control import simulate
 from testbed.control.fields import BLOCKED, HEIGHT, LAMBDA, evaluate_numpy, prepare_crop
 from testbed.control.reference import path_geometry, project_onto_path, reference_states
-from testbed.control.verify import sanitize, start_cells, verify_plan
+from testbed.control.verify import sanitize, start_risk, verify_plan
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk import Footprint, WheelModel
 
@@ -162,7 +162,7 @@ def test_sanitize_and_verify():
     one, bad = sanitize(MapSnapshot.synthetic(np.zeros((40, 40)), hgt))
     assert bad == 1 and not one.known[3, 4] and one.height_diff_m[3, 4] == 0.0
     st = np.array([1.0, 2.0, 0.0])
-    exempt = start_cells(snap, st, FOOT)
+    exempt, _ = start_risk(snap, st, FOOT)
     u = np.tile([1.0, 0.0], (10, 1))
     poses = simulate(st, u, 0.1, 0.9)  # front axle reaches x = 2.9 m, before column 32 (x = 3.2 m)
     ok = verify_plan(snap, poses, u[:, 0], 0.0, WHEEL, FOOT, None, exempt)
@@ -196,7 +196,7 @@ def test_the_compiled_cell_check_gives_the_numpy_verdicts(seed: int) -> None:
         st = np.array([rng.uniform(0.0, 2.0), rng.uniform(-0.5, 0.5), rng.normal(0.0, 0.3)])
         u = np.column_stack((rng.uniform(0.0, 1.5, 12), rng.uniform(-0.2, 0.2, 12)))
         poses = simulate(st, u, 0.1, 0.9)  # some run off the map's end
-        exempt = start_cells(snap, st, FOOT)
+        exempt, _ = start_risk(snap, st, FOOT)
         thr = float(rng.choice([0.0, 3.0, 40.0]))
         ref = verify_plan(snap, poses, u[:, 0], thr, WHEEL, FOOT, forbidden, exempt,
                           use_numba=False)
@@ -227,7 +227,7 @@ def test_warm_up_compiles_the_cell_check_verify_plan_calls() -> None:
         snap = MapSnapshot.synthetic(np.zeros((40, 40)), 0.0)
         st = np.array([1.0, 2.0, 0.0])
         u = np.tile([1.0, 0.0], (10, 1))
-        exempt = verify.start_cells(snap, st, foot)
+        exempt, _ = verify.start_risk(snap, st, foot)
         for forbidden in (None, np.zeros((40, 40), bool)):
             verify.verify_plan(snap, simulate(st, u, 0.1, 0.9), u[:, 0], 3.0, wheel, foot,
                                forbidden, exempt)

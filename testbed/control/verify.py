@@ -109,11 +109,6 @@ def start_risk(
     return _cell_keys(standing.cells, snapshot.shape[1]), standing
 
 
-def start_cells(snapshot: MapSnapshot, pose: np.ndarray, fp: Footprint) -> np.ndarray:
-    """Keys of the cells under the footprint at ``pose`` (exempt from the unknown check)."""
-    return start_risk(snapshot, pose, fp)[0]
-
-
 def verify_plan(
     snapshot: MapSnapshot,
     poses: np.ndarray,
