@@ -3,6 +3,7 @@ bit, as the expression graphs; and every way the build can fail falls back to th
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 from nmpc_scene import CAR, config, drive, road_map
@@ -48,6 +49,58 @@ def test_native_functions_give_the_graphs_plans_bit_for_bit(cache) -> None:
     again = _built("cached", on_native_build=notes.append)
     assert again.native_library == fast.native_library and again.native_build_s == 0.0
     assert len(notes) == 1
+
+
+@pytest.mark.skipif(native.find_compiler() is None, reason="no C compiler")
+def test_the_constraint_memo_answers_every_point_from_its_own_evaluation(cache) -> None:
+    """nlp_g and nlp_jac_g share one evaluation per (x, p) (native.memoize_constraints): each
+    call must give the graphs' floats at its own point, whatever was asked before."""
+    c = _built("build")
+    assert c.native_library is not None
+    nlp = c._nlp()[0]
+    graphs = ca.nlpsol("graphs", "ipopt", nlp, c.native_options)
+    g_vm, jac_vm = graphs.get_function("nlp_g"), graphs.get_function("nlp_jac_g")
+    g_lib = ca.external("nlp_g", c.native_library)
+    jac_lib = ca.external("nlp_jac_g", c.native_library)
+    rng = np.random.default_rng(7)
+    x1 = rng.normal(size=nlp["x"].numel())
+    p1 = rng.normal(size=nlp["p"].numel())
+    x2 = x1.copy()
+    x2[3] = np.nextafter(x2[3], np.inf)  # one ulp in one entry is another point
+    p2 = p1.copy()
+    p2[-1] += 1.0
+    n_zero = np.zeros_like(x1)
+
+    def same_g(x: np.ndarray, p: np.ndarray) -> None:
+        assert np.array_equal(np.asarray(g_lib(x, p)), np.asarray(g_vm(x, p)))
+
+    def same_jac(x: np.ndarray, p: np.ndarray) -> None:
+        g_a, j_a = jac_lib(x, p)
+        g_b, j_b = jac_vm(x, p)
+        assert np.array_equal(np.asarray(g_a), np.asarray(g_b))
+        assert j_a.sparsity() == j_b.sparsity()
+        assert np.array_equal(np.asarray(j_a.nonzeros()), np.asarray(j_b.nonzeros()))
+
+    # g then the Jacobian at the same point (the memo's hit), then every kind of change
+    for step in ((same_g, x1, p1), (same_jac, x1, p1), (same_g, x2, p1), (same_jac, x2, p1),
+                 (same_jac, x2, p2), (same_g, x2, p2), (same_g, x1, p1), (same_jac, n_zero, p1),
+                 (same_g, -n_zero, p1), (same_jac, x1, p2)):
+        check, x, p = step
+        check(x, p)
+    # and the source had the shape the memo is written for (or it would silently be gone)
+    assert native.memoize_constraints(_generated_source(graphs, cache), jac_vm) is not None
+
+
+def _generated_source(solver, folder) -> str:
+    import os
+
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        solver.generate_dependencies("probe.c", {"with_header": False})
+    finally:
+        os.chdir(cwd)
+    return (folder / "probe.c").read_text()
 
 
 def test_cached_mode_never_compiles(cache, monkeypatch) -> None:

@@ -20,6 +20,15 @@ never a stale one. A
 library is written under a temporary name and renamed, so concurrent builds cannot leave a
 partial file. Building takes about a minute (-O1; -O2 took 80 s and was no faster).
 
+**g from the Jacobian's evaluation.** IPOPT asks for the constraints and their Jacobian at the
+same points (a one-iteration warm solve: three of each), and the generated ``nlp_jac_g``
+returns both. The library's ``nlp_g`` and ``nlp_jac_g`` therefore share a one-entry memo
+(:func:`memoize_constraints`): either call evaluates ``nlp_jac_g`` at a new ``(x, p)``, keeps both
+outputs, and answers the other call at the same bytes from them. Both are the same SX nodes as
+the separate ``nlp_g`` would compute, so the floats do not change; the 3 J replay's 300 steps
+gave identical plans, with ~3 instead of ~6 evaluations a solve (IPOPT's p50 0.2-0.3 ms lower
+when the caches are cold).
+
 Everything here degrades to the virtual machine: no compiler, a failed build or a library that
 does not load gives ``None`` and a reason, never an error.
 """
@@ -45,7 +54,7 @@ from testbed.compiled import NativeMode
 # -O1: -O0 gave no gain over the virtual machine, -O2 none over -O1 for 1.8x the build time.
 # -ffp-contract=off: no fused multiply-add, so the results are the virtual machine's.
 _FLAGS = ("-O1", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
-_FORMAT = "1"  # bump when what goes into a library changes
+_FORMAT = "2"  # bump when what goes into a library changes (2: the constraint memo)
 
 
 def cache_dir() -> Path:
@@ -119,6 +128,107 @@ def library_key(nlp: dict[str, Any], compiler_id: str,
     return h.hexdigest()[:24]
 
 
+_EXPORT = "CASADI_SYMBOL_EXPORT int "
+_EVAL_ARGS = ("(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, "
+              "int mem){")
+_WORK_ARGS = "(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {"
+
+_MEMO_C = """
+/* testbed: nlp_g and nlp_jac_g share a one-entry memo (see testbed/control/native.py) */
+#include <string.h>
+#define TB_NX {nx}
+#define TB_NP {np}
+#define TB_NG {ng}
+#define TB_NJ {nj}
+#define TB_SZ_RES {sz_res}
+static _Thread_local casadi_real tb_x[TB_NX], tb_p[TB_NP], tb_g[TB_NG], tb_j[TB_NJ];
+static _Thread_local int tb_valid = 0;
+
+/* a null input is all zeros (CasADi's convention); -0.0 is not taken for 0.0 */
+static int tb_same(const casadi_real* a, const casadi_real* kept, casadi_int n) {{
+  casadi_int i;
+  if (a) return memcmp(a, kept, n * sizeof(casadi_real)) == 0;
+  for (i = 0; i < n; ++i) if (kept[i] != 0 || 1.0 / kept[i] < 0) return 0;
+  return 1;
+}}
+
+static void tb_keep(casadi_real* kept, const casadi_real* a, casadi_int n) {{
+  if (a) memcpy(kept, a, n * sizeof(casadi_real));
+  else memset(kept, 0, n * sizeof(casadi_real));
+}}
+
+static int tb_eval(const casadi_real** arg, casadi_int* iw, casadi_real* w, int mem) {{
+  casadi_real* r[TB_SZ_RES] = {{0}};
+  int flag;
+  if (tb_valid && tb_same(arg[0], tb_x, TB_NX) && tb_same(arg[1], tb_p, TB_NP)) return 0;
+  tb_valid = 0;
+  r[0] = tb_g;
+  r[1] = tb_j;
+  flag = tb_jac_g_raw(arg, r, iw, w, mem);
+  if (flag) return flag;
+  tb_keep(tb_x, arg[0], TB_NX);
+  tb_keep(tb_p, arg[1], TB_NP);
+  tb_valid = 1;
+  return 0;
+}}
+
+CASADI_SYMBOL_EXPORT int nlp_g(const casadi_real** arg, casadi_real** res, casadi_int* iw,
+                               casadi_real* w, int mem) {{
+  int flag = tb_eval(arg, iw, w, mem);
+  if (flag) return flag;
+  if (res[0]) memcpy(res[0], tb_g, TB_NG * sizeof(casadi_real));
+  return 0;
+}}
+
+CASADI_SYMBOL_EXPORT int nlp_jac_g(const casadi_real** arg, casadi_real** res, casadi_int* iw,
+                                   casadi_real* w, int mem) {{
+  int flag = tb_eval(arg, iw, w, mem);
+  if (flag) return flag;
+  if (res[0]) memcpy(res[0], tb_g, TB_NG * sizeof(casadi_real));
+  if (res[1]) memcpy(res[1], tb_j, TB_NJ * sizeof(casadi_real));
+  return 0;
+}}
+
+/* nlp_g now runs nlp_jac_g: the larger of the two work sizes */
+static void tb_max(casadi_int* a, casadi_int b) {{ if (a && b > *a) *a = b; }}
+
+#define TB_WORK(name, g_raw, jac_raw) \\
+CASADI_SYMBOL_EXPORT int name(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, \\
+                              casadi_int *sz_w) {{ \\
+  casadi_int a = 0, r = 0, i = 0, w = 0; \\
+  jac_raw(&a, &r, &i, &w); \\
+  g_raw(sz_arg, sz_res, sz_iw, sz_w); \\
+  tb_max(sz_arg, a); tb_max(sz_res, r); tb_max(sz_iw, i); tb_max(sz_w, w); \\
+  return 0; \\
+}}
+TB_WORK(nlp_g_work, tb_g_work_raw, nlp_jac_g_work)
+TB_WORK(nlp_g_work_bytes, tb_g_work_bytes_raw, nlp_jac_g_work_bytes)
+"""
+
+
+def memoize_constraints(source: str, jac_g: ca.Function) -> str | None:
+    """``source`` (CasADi's C for an ``nlpsol``) with ``nlp_g`` and ``nlp_jac_g`` answering
+    from one shared evaluation of ``nlp_jac_g`` per ``(x, p)`` (module docstring); ``jac_g``
+    is the solver's ``nlp_jac_g`` Function (its sizes). None when the source does not have
+    the expected shape (another CasADi version): the caller then builds it unchanged."""
+    renames = {
+        _EXPORT + "nlp_g" + _EVAL_ARGS: "static int tb_g_raw" + _EVAL_ARGS,
+        _EXPORT + "nlp_jac_g" + _EVAL_ARGS: "static int tb_jac_g_raw" + _EVAL_ARGS,
+        _EXPORT + "nlp_g_work" + _WORK_ARGS: "static int tb_g_work_raw" + _WORK_ARGS,
+        _EXPORT + "nlp_g_work_bytes" + _WORK_ARGS: "static int tb_g_work_bytes_raw"
+        + _WORK_ARGS,
+    }
+    if any(source.count(old) != 1 for old in renames):
+        return None
+    if jac_g.n_in() != 2 or jac_g.n_out() != 2:
+        return None
+    for old, new in renames.items():
+        source = source.replace(old, new)
+    sizes = {"nx": jac_g.nnz_in(0), "np": jac_g.nnz_in(1), "ng": jac_g.nnz_out(0),
+             "nj": jac_g.nnz_out(1), "sz_res": max(jac_g.sz_res(), 2)}
+    return source + _MEMO_C.format(**{k: max(int(v), 1) for k, v in sizes.items()})
+
+
 def native_nlp(
     nlp: dict[str, Any],
     solver_options: dict[str, Any],
@@ -166,6 +276,9 @@ def native_nlp(
                 vm.generate_dependencies(src.name, {"with_header": False})
             finally:
                 os.chdir(cwd)
+            memo = memoize_constraints(src.read_text(), vm.get_function("nlp_jac_g"))
+            if memo is not None:
+                src.write_text(memo)
             out = Path(tmp) / f"{name}.so"
             run = subprocess.run([compiler, *_FLAGS, str(src), "-o", str(out)],
                                  capture_output=True, text=True, check=False)
