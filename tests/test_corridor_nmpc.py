@@ -345,6 +345,33 @@ def test_a_warm_solve_stopped_at_the_acceptable_level_is_nearly_the_converged_pl
         assert out["f"][0] <= ref["f"][0] * 1.01 + 0.01
 
 
+@pytest.mark.parametrize("solver_options", ["first guess", "warm"])
+def test_ipopt_starts_from_a_clipped_guess_where_it_is_given(solver_options) -> None:
+    # IPOPT moves a starting point near a bound before iterating, after it has evaluated the
+    # functions at the given one; the controller clips its guesses to where IPOPT would move
+    # them (corridor._inside_ipopt_push). With no iteration allowed, IPOPT returns the point
+    # it would iterate from: the clipped guess itself, and the raw guess moved to ~it.
+    c = CorridorNMPC(_config(horizon_steps=6), CAR, native="off")
+    c.ensure_built()
+    nlp, _, _, n = c._nlp()
+    opts = {**corridor._IPOPT_OPTIONS, "ipopt.max_iter": 0}
+    if solver_options == "warm":
+        opts.update(corridor._IPOPT_WARM)
+    probe = BufferedNLP(ca.nlpsol("probe", "ipopt", nlp, opts),
+                        {"lbx": c._lbx, "ubx": c._ubx, "lbg": c._lbg, "ubg": c._ubg})
+    u0 = 3 * (n + 1)
+    w = np.random.default_rng(3).normal(scale=0.1, size=nlp["x"].numel())
+    w[u0::2] = [0.0, c.v_max, 0.7, c.v_max - 1e-3, 1e-3, c.v_max]  # speeds on, near bounds
+    w[u0 + 1::2] = [c.steer_max, -c.steer_max, 0.0, 0.19, -0.1, 0.0]
+    p = np.zeros(nlp["p"].numel())
+    clipped = np.clip(w, c._guess_lo, c._guess_hi)
+    assert np.count_nonzero(clipped != w) == 8  # the six bound-hugging controls, and 0.19 rad
+    assert np.array_equal(probe(x0=clipped, p=p)["x"], clipped)
+    moved = probe(x0=w, p=p)["x"]
+    assert np.count_nonzero(moved != w) == 8
+    assert np.max(np.abs(moved - clipped)) < 1e-8
+
+
 class _Recording:
     """A solver whose calls go through ``call``; its other attributes are the solver's."""
 

@@ -525,6 +525,7 @@ class CorridorNMPC:
         lbx[nu0::2], ubx[nu0::2] = 0.0, self.v_max
         lbx[nu0 + 1 :: 2], ubx[nu0 + 1 :: 2] = -self.steer_max, self.steer_max
         self._lbx, self._ubx = lbx, ubx
+        self._guess_lo, self._guess_hi = _inside_ipopt_push(lbx, ubx)
         # called through bound numpy buffers (testbed.control.nlp_call), the bounds, which
         # never change, set once: no conversion of the inputs and outputs in every call
         bounds = {"lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg}
@@ -1094,7 +1095,7 @@ class CorridorNMPC:
                 if time.perf_counter() > deadline:  # a late plan would be rejected anyway
                     candidates.append(f"{policy}/{gname}: skipped (time budget)")
                     break
-                w0 = make_guess()
+                w0 = np.clip(make_guess(), self._guess_lo, self._guess_hi)  # see _build
                 t0 = time.perf_counter()
                 try:
                     sol = solver(x0=w0, p=pvec, **duals)
@@ -1240,6 +1241,35 @@ class CorridorNMPC:
                     reference_xy_yaw=xr,
                 )
         raise AssertionError("unreachable: stopping is always returned")
+
+
+# IPOPT's defaults for moving a starting point away from its bounds (unchanged by the options)
+_IPOPT_BOUND_PUSH = 1e-2  # bound_push: absolute, times max(1, |bound|)
+_IPOPT_BOUND_FRAC = 1e-2  # bound_frac: of the interval between the bounds
+_IPOPT_BOUND_RELAX = 1e-8  # bound_relax_factor: bounds are first widened by this, relatively
+
+
+def _inside_ipopt_push(lbx: np.ndarray, ubx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The box a starting point must lie in for IPOPT not to move it, a hair (1e-9) inside.
+
+    IPOPT evaluates the gradients and the constraints at the point it is given (its
+    gradient-based scaling) and then, having moved a point that lies within ``bound_push`` /
+    ``bound_frac`` of a bound (the shifted plan's speeds at 0 or v_max, its steering at the
+    limit), again at the moved point: one more Jacobian a solve. Guesses clipped to this box
+    start IPOPT where it would have moved them (3 J replay: 2.26 instead of 2.97 Jacobians a
+    step, the same iterations, commands within 5.3e-10 m/s)."""
+    rl = lbx - _IPOPT_BOUND_RELAX * np.maximum(1.0, np.abs(lbx))
+    ru = ubx + _IPOPT_BOUND_RELAX * np.maximum(1.0, np.abs(ubx))
+    both = np.isfinite(lbx) & np.isfinite(ubx)
+    with np.errstate(invalid="ignore"):  # inf - inf where a side is unbounded
+        span = np.where(both, ru - rl, np.inf)
+        push_l = np.minimum(_IPOPT_BOUND_PUSH * np.maximum(1.0, np.abs(rl)),
+                            _IPOPT_BOUND_FRAC * span)
+        push_u = np.minimum(_IPOPT_BOUND_PUSH * np.maximum(1.0, np.abs(ru)),
+                            _IPOPT_BOUND_FRAC * span)
+        lo = np.where(np.isfinite(lbx), rl + push_l + 1e-9, -np.inf)
+        hi = np.where(np.isfinite(ubx), ru - push_u - 1e-9, np.inf)
+    return lo, hi
 
 
 def prebuilt_native(robot: Any, on_build: Any = None) -> CorridorNMPC:
