@@ -136,6 +136,91 @@ def occlusion_gaps(
 
 
 @numba.njit(**_JIT)
+def _unobserved(known: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of the cells of ``known`` that are False, in row-major order."""
+    ny, nx = known.shape
+    n = 0
+    for iy in range(ny):
+        for ix in range(nx):
+            n += not known[iy, ix]
+    ys = np.empty(n, np.int64)
+    xs = np.empty(n, np.int64)
+    k = 0
+    for iy in range(ny):
+        for ix in range(nx):
+            if not known[iy, ix]:
+                ys[k] = iy
+                xs[k] = ix
+                k += 1
+    return ys, xs
+
+
+@numba.njit(**_JIT)
+def _small_holes_at(
+    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, ys: np.ndarray,
+    xs: np.ndarray, h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float,
+    min_known_neighbours: int, passes: int,
+) -> bool:
+    """:func:`small_holes` visiting only the unobserved cells ``(ys, xs)`` (every unobserved
+    cell of ``known``): the same fills, each pass reading the map as it was at its start."""
+    ny, nx = known.shape
+    n = ys.size
+    open_ = np.ones(n, np.bool_)  # still unobserved
+    fill = np.zeros(n, np.bool_)
+    new_lam = np.empty(n)
+    new_h = np.empty(n)
+    new_e = np.empty(n)
+    any_fill = False
+    for _ in range(passes):
+        n_fill = 0
+        for k in range(n):
+            fill[k] = False
+            if not open_[k]:
+                continue
+            iy, ix = ys[k], xs[k]
+            count = 0
+            lmax = 0.0
+            hmax = 0.0
+            top = -np.inf
+            bottom = np.inf
+            for dy in range(-1, 2):
+                y = iy + dy
+                if y < 0 or y >= ny:
+                    continue
+                for dx in range(-1, 2):
+                    x = ix + dx
+                    if (dy == 0 and dx == 0) or x < 0 or x >= nx or not known[y, x]:
+                        continue
+                    count += 1
+                    lmax = max(lmax, lam[y, x])
+                    hmax = max(hmax, hgt[y, x])
+                    top = max(top, elev[y, x])
+                    bottom = min(bottom, elev[y, x])
+            if count < min_known_neighbours:
+                continue
+            step = top - bottom
+            if step >= h_safe_m:
+                lmax = max(lmax, lambda_max_per_m2 * min(step / wheel_radius_m, 1.0))
+            fill[k] = True
+            new_lam[k] = lmax
+            new_h[k] = max(hmax, step)
+            new_e[k] = top
+            n_fill += 1
+        if n_fill == 0:
+            break
+        any_fill = True
+        for k in range(n):
+            if fill[k]:
+                iy, ix = ys[k], xs[k]
+                lam[iy, ix] = new_lam[k]
+                hgt[iy, ix] = new_h[k]
+                elev[iy, ix] = new_e[k]
+                known[iy, ix] = True
+                open_[k] = False
+    return any_fill
+
+
+@numba.njit(**_JIT)
 def fill_window(
     known_map: np.ndarray, lam_map: np.ndarray, hgt_map: np.ndarray, elev_map: np.ndarray,
     y0: int, y1: int, x0: int, x1: int, max_gap_cells: int, h_safe_m: float,
@@ -143,39 +228,40 @@ def fill_window(
 ) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray]:
     """The occlusion gaps, then the small holes, filled on the window ``[y0:y1, x0:x1]`` of
     the map, as :func:`~testbed.control.map_view.fill_occlusion_gaps` then
-    :func:`~testbed.control.map_view.fill_small_holes` on that window would (the same two
-    kernels, the same arrays): returns whether a cell was filled, and then whole-map copies of
-    lambda, H and known with the window's filled values (the elevation is only used inside)."""
+    :func:`~testbed.control.map_view.fill_small_holes` on that window would (the same
+    arrays): returns whether a cell was filled, and then whole-map copies of lambda, H and
+    known with the window's filled values (the elevation is only used inside).
+
+    One copy of the window is filled in place: the gap fill reads observed cells only and
+    writes unobserved ones, and the hole passes visit only the unobserved cells (a few
+    percent of the window; the planner's ~140 x 120 window took ~190 us, with a pass over
+    every cell for each step and copies for the gaps' output)."""
     known = known_map[y0:y1, x0:x1].copy()
     lam = lam_map[y0:y1, x0:x1].copy()
     hgt = hgt_map[y0:y1, x0:x1].copy()
-    elev_w = elev_map[y0:y1, x0:x1].copy()
-    n_known = 0
-    for v in known.ravel():
-        n_known += v
-    out_lam, out_h, out_e = lam, hgt, elev_w
+    elev = elev_map[y0:y1, x0:x1].copy()
+    ys, xs = _unobserved(known)
     changed = False
-    if 0 < n_known < known.size and max_gap_cells > 0:
-        elev = np.where(known, elev_w, 0.0)
-        out_lam, out_h, out_e = lam.copy(), hgt.copy(), elev_w.copy()
+    if 0 < ys.size < known.size and max_gap_cells > 0:
         filled = np.zeros(known.shape, np.bool_)
         occlusion_gaps(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
-                       lambda_max_per_m2, out_lam, out_h, out_e, filled)
-        for v in filled.ravel():
-            if v:
+                       lambda_max_per_m2, lam, hgt, elev, filled)
+        for k in range(ys.size):
+            if filled[ys[k], xs[k]]:
                 changed = True
                 break
         if changed:
-            known = known | filled
-    if not known.all():
-        changed |= small_holes(known, out_lam, out_h, out_e, h_safe_m, wheel_radius_m,
-                               lambda_max_per_m2, min_known_neighbours, passes)
+            known |= filled
+            ys, xs = _unobserved(known)
+    if ys.size > 0:
+        changed |= _small_holes_at(known, lam, hgt, elev, ys, xs, h_safe_m, wheel_radius_m,
+                                   lambda_max_per_m2, min_known_neighbours, passes)
     if not changed:  # the map as it is (empty arrays: the caller keeps its own)
         return False, np.empty((0, 0)), np.empty((0, 0)), np.empty((0, 0), np.bool_)
     lam_out = lam_map.copy()
     hgt_out = hgt_map.copy()
     known_out = known_map.copy()
-    lam_out[y0:y1, x0:x1] = out_lam
-    hgt_out[y0:y1, x0:x1] = out_h
+    lam_out[y0:y1, x0:x1] = lam
+    hgt_out[y0:y1, x0:x1] = hgt
     known_out[y0:y1, x0:x1] = known
     return True, lam_out, hgt_out, known_out
