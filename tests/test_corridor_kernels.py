@@ -18,7 +18,7 @@ import pytest
 from nmpc_scene import CAR
 
 from testbed.control import NMPCConfig, corridor
-from testbed.control.reference import path_geometry
+from testbed.control.reference import nearest_segment, path_geometry
 
 pytestmark = pytest.mark.skipif(corridor._ck is None, reason="numba not importable")
 
@@ -210,7 +210,7 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         k.warm_up()
         kernels = (k.choose_band, k.band_around_route, k.pursuit, k.sample_grid,
                    k.footprint_free, k.route_target, k.rollout, k.hazard_rows,
-                   k.knot_windows, k.reference_states)
+                   k.knot_windows, k.reference_states, k.nearest_segment)
         print(*(len(f.signatures) for f in kernels))  # all compiled by the warm-up
         ctl = corridor.CorridorNMPC(NMPCConfig(), CAR, use_numba=True)
         snap = MapSnapshot.synthetic(np.zeros((50, 60)), 0.0, origin_xy=(-1.0, -2.5))
@@ -230,11 +230,12 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         ctl._simulate(plan[-1], np.vstack([np.zeros((29, 2))[1:], np.zeros((1, 2))]))
         ref = np.array([[0.0, 0.0], [5.0, 0.0]])
         ctl._reference_states(ref, path_geometry(ref), np.zeros(3), snap)
+        corridor._frame(path_geometry(ref), np.zeros(3), 0.2, snap, True)
         print(*(len(f.signatures) for f in kernels))  # and no other signature since
     """)
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                          check=True, cwd=Path(__file__).parent).stdout.split()
-    assert out == ["1"] * 20
+    assert out == ["1"] * 22
 
 
 @pytest.mark.parametrize("seed", range(12))
@@ -265,6 +266,11 @@ def test_the_compiled_reference_states_give_numpys_floats(seed: int) -> None:
         a = py._reference_states(path, path_geometry(path), st, snap)
         b = nb._reference_states(path, path_geometry(path), st, snap)
         np.testing.assert_array_equal(a, b)
+        # and the frame's nearest segment (on the polyline as given, repeats included)
+        geo = path_geometry(path)
+        i_np, t_np = nearest_segment(geo.start_xy, geo.seg_xy, geo.len2_m2, st[:2])
+        got = corridor._ck.nearest_segment(geo.start_xy, geo.seg_xy, geo.len2_m2, st[0], st[1])
+        assert got == (i_np, t_np)
 
 
 def test_the_route_turns_no_tighter_than_the_steering_limit() -> None:

@@ -1020,7 +1020,7 @@ class CorridorNMPC:
         snapshot, n_bad = sanitize(snapshot)
         ref = np.asarray(reference_xy, float)
         geo = path_geometry(ref)
-        origin, tangent = _frame(geo, st, _KNOT_M, snapshot)
+        origin, tangent = _frame(geo, st, _KNOT_M, snapshot, self._kernels_on)
         snapshot = self._planner_view(snapshot, origin, tangent)
         notes = f"{n_bad} non-finite map cells treated as unknown; " if n_bad else ""
         n, dt = c.horizon_steps, c.dt_s
@@ -1343,7 +1343,8 @@ def _runs(mask: np.ndarray) -> list[list[tuple[int, int]]]:
 
 
 def _frame(
-    geo: PathGeometry, st: np.ndarray, lattice_m: float, snapshot: MapSnapshot
+    geo: PathGeometry, st: np.ndarray, lattice_m: float, snapshot: MapSnapshot,
+    kernels: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Origin and unit tangent of the frame: on the segment of the reference path (geometry
     ``geo``, :func:`~testbed.control.reference.path_geometry`) nearest the rear axle,
@@ -1354,9 +1355,13 @@ def _frame(
     robot re-sampled every border differently each step, and IPOPT needed 20-50 iterations to
     follow). The lattice's phase puts the origin on a map cell's centre along the tangent: on a
     path along the grid, stations spaced by the cell size then sample cell centres (on cell
-    edges, rounding could skip a one-cell border and read its neighbour twice)."""
+    edges, rounding could skip a one-cell border and read its neighbour twice). ``kernels``:
+    the nearest segment found by the compiled twin (the same index and fraction)."""
     a, seg = geo.start_xy, geo.seg_xy
-    i, t = nearest_segment(a, seg, geo.len2_m2, st[:2])
+    if kernels and _ck is not None:
+        i, t = _ck.nearest_segment(a, seg, geo.len2_m2, float(st[0]), float(st[1]))
+    else:
+        i, t = nearest_segment(a, seg, geo.len2_m2, st[:2])
     length = math.sqrt(geo.len2_m2[i])
     tangent = seg[i] / length
     along = t * length

@@ -359,6 +359,24 @@ def rollout(state: np.ndarray, controls: np.ndarray, dt: float, wheelbase: float
 
 
 @numba.njit(**_JIT)
+def nearest_segment(
+    start: np.ndarray, seg: np.ndarray, len2: np.ndarray, x: float, y: float
+) -> tuple[int, float]:
+    """:func:`testbed.control.reference.nearest_segment` of the point ``(x, y)`` (segments
+    from ``start`` along ``seg``, squared lengths ``len2``): the same index and fraction."""
+    best, i_best, t_best = np.inf, 0, 0.0
+    for i in range(seg.shape[0]):
+        t = ((x - start[i, 0]) * seg[i, 0] + (y - start[i, 1]) * seg[i, 1]) / len2[i]
+        t = min(max(t, 0.0), 1.0)
+        ex = start[i, 0] + t * seg[i, 0] - x
+        ey = start[i, 1] + t * seg[i, 1] - y
+        d2 = ex * ex + ey * ey
+        if d2 < best:
+            best, i_best, t_best = d2, i, t
+    return i_best, t_best
+
+
+@numba.njit(**_JIT)
 def reference_states(
     points: np.ndarray, d_xy: np.ndarray, d_len2: np.ndarray, d_s_cum: np.ndarray,
     d_len: np.ndarray, s_cum: np.ndarray, d_heading: np.ndarray, x: float, y: float,
@@ -370,15 +388,7 @@ def reference_states(
     :class:`~testbed.control.reference.PathGeometry`'s arrays: the same floats (numpy's
     arange included: its values are ``start + i * ((start + step) - start)``)."""
     # the robot's projection: the nearest segment's foot point (first of equal distance)
-    best, i_best, t_best = np.inf, 0, 0.0
-    for i in range(d_xy.shape[0]):
-        t = ((x - points[i, 0]) * d_xy[i, 0] + (y - points[i, 1]) * d_xy[i, 1]) / d_len2[i]
-        t = min(max(t, 0.0), 1.0)
-        ex = points[i, 0] + t * d_xy[i, 0] - x
-        ey = points[i, 1] + t * d_xy[i, 1] - y
-        d2 = ex * ex + ey * ey
-        if d2 < best:
-            best, i_best, t_best = d2, i, t
+    i_best, t_best = nearest_segment(points, d_xy, d_len2, x, y)
     s0 = d_s_cum[i_best] + t_best * np.sqrt(d_len2[i_best])
     s_end = s_cum[-1]
     s_far = min(s0 + n_steps * step_m, s_end)
@@ -438,3 +448,4 @@ def warm_up() -> None:
     for a in arrays:  # a PathGeometry's arrays are read-only
         a.flags.writeable = False
     reference_states(*arrays, 0.0, 0.0, 0.0, 2, 0.1, 0.05, fixed_mask, -1.0, -1.0, 0.1)
+    nearest_segment(arrays[0], arrays[1], arrays[2], 0.0, 0.0)  # as _frame calls it
