@@ -181,12 +181,18 @@ def sample_grid(
         else:
             ey0, ey1 = min(ey0, ey), max(ey1, ey)
             ex0, ex1 = min(ex0, ex), max(ex1, ex)
+    cx = np.empty(D, np.int64)
+    cy = np.empty(D, np.int64)
     for i in range(S):
+        # the cell indices of a row first: a branch-free loop the compiler vectorises
         for j in range(D):
             x = ox + ss[i, j] * tx + dd[i, j] * nrm_x
             y = oy + ss[i, j] * ty + dd[i, j] * nrm_y
-            ix = np.int64(np.floor((x - x0) / res))
-            iy = np.int64(np.floor((y - y0) / res))
+            cx[j] = np.int64(np.floor((x - x0) / res))
+            cy[j] = np.int64(np.floor((y - y0) / res))
+        for j in range(D):
+            ix = cx[j]
+            iy = cy[j]
             inside = 0 <= iy < ny and 0 <= ix < nx
             lam = 0.0
             h = 0.0
