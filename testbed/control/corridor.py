@@ -133,10 +133,13 @@ _IPOPT_WARM = {"ipopt.warm_start_init_point": "yes", "ipopt.mu_strategy": "monot
                "ipopt.fast_step_computation": "yes"}
 # calc_lam_p: CasADi would otherwise evaluate the constraints' Jacobian in the ~470 parameters
 # after every solve, for multipliers nobody reads (6 ms of a 10 ms solve on a free road).
+# mumps_pivot_order 0: MUMPS orders the KKT matrix by AMD instead of its automatic choice (AMF
+# here), which it recomputes in every solve: on the 150 warm problems of the 3 J replay, solved
+# back to back in turns, 0.06-0.09 ms less a solve (of ~1.65 ms), plans within 5e-14 m/s.
 _IPOPT_OPTIONS = {
     "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "calc_lam_p": False,
     "ipopt.mu_strategy": "adaptive", "ipopt.tol": 1e-4, "ipopt.acceptable_tol": 1e-3,
-    "ipopt.acceptable_iter": 5, "ipopt.mu_init": 1e-2,
+    "ipopt.acceptable_iter": 5, "ipopt.mu_init": 1e-2, "ipopt.mumps_pivot_order": 0,
 }
 
 
