@@ -50,5 +50,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-if __name__ == "__main__":  # pragma: no cover
+def entry() -> None:
+    """The ``testbed`` command: :func:`main` on the process's arguments, under the tuned
+    allocator (:mod:`testbed.cli.allocator`; re-executes itself once to get it)."""
+    from testbed.cli.allocator import reexec_tuned
+
+    reexec_tuned()
     sys.exit(main())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    entry()
