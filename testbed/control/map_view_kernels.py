@@ -16,68 +16,6 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
 @numba.njit(**_JIT)
-def small_holes(
-    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, h_safe_m: float,
-    wheel_radius_m: float, lambda_max_per_m2: float, min_known_neighbours: int, passes: int,
-) -> bool:
-    """:func:`~testbed.control.map_view.fill_small_holes` in place on ``known``, ``lam``,
-    ``hgt``, ``elev`` (copies owned by the caller); returns whether any cell was filled."""
-    ny, nx = known.shape
-    any_fill = False
-    fill = np.zeros((ny, nx), np.bool_)
-    new_lam = np.empty((ny, nx))
-    new_h = np.empty((ny, nx))
-    new_e = np.empty((ny, nx))
-    for _ in range(passes):
-        n_fill = 0
-        for iy in range(ny):
-            for ix in range(nx):
-                fill[iy, ix] = False
-                if known[iy, ix]:
-                    continue
-                count = 0
-                lmax = 0.0
-                hmax = 0.0
-                top = -np.inf
-                bottom = np.inf
-                for dy in range(-1, 2):
-                    y = iy + dy
-                    if y < 0 or y >= ny:
-                        continue
-                    for dx in range(-1, 2):
-                        x = ix + dx
-                        if (dy == 0 and dx == 0) or x < 0 or x >= nx or not known[y, x]:
-                            continue
-                        count += 1
-                        lmax = max(lmax, lam[y, x])
-                        hmax = max(hmax, hgt[y, x])
-                        top = max(top, elev[y, x])
-                        bottom = min(bottom, elev[y, x])
-                if count < min_known_neighbours:
-                    continue
-                step = top - bottom
-                if step >= h_safe_m:
-                    lmax = max(lmax, lambda_max_per_m2 * min(step / wheel_radius_m, 1.0))
-                fill[iy, ix] = True
-                new_lam[iy, ix] = lmax
-                new_h[iy, ix] = max(hmax, step)
-                new_e[iy, ix] = top  # a filled cell lies at its highest known neighbour
-                n_fill += 1
-        if n_fill == 0:
-            break
-        any_fill = True
-        # the pass reads the map as it was at its start: write after the sweep
-        for iy in range(ny):
-            for ix in range(nx):
-                if fill[iy, ix]:
-                    lam[iy, ix] = new_lam[iy, ix]
-                    hgt[iy, ix] = new_h[iy, ix]
-                    elev[iy, ix] = new_e[iy, ix]
-                    known[iy, ix] = True
-    return any_fill
-
-
-@numba.njit(**_JIT)
 def _gaps_along_rows(
     known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, max_gap_cells: int,
     h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float, out_lam: np.ndarray,
@@ -161,8 +99,11 @@ def _small_holes_at(
     xs: np.ndarray, h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float,
     min_known_neighbours: int, passes: int,
 ) -> bool:
-    """:func:`small_holes` visiting only the unobserved cells ``(ys, xs)`` (every unobserved
-    cell of ``known``): the same fills, each pass reading the map as it was at its start."""
+    """The hole passes over the unobserved cells ``(ys, xs)`` (every unobserved cell of
+    ``known``), in place: a cell with at least ``min_known_neighbours`` observed neighbours
+    takes their worst lambda and H (a step between them counts as H, and as a hazard from
+    ``h_safe_m`` on) and their highest elevation. Each pass reads the map as it was at its
+    start (the fills are written after the sweep); returns whether any cell was filled."""
     ny, nx = known.shape
     n = ys.size
     open_ = np.ones(n, np.bool_)  # still unobserved
@@ -204,7 +145,7 @@ def _small_holes_at(
             fill[k] = True
             new_lam[k] = lmax
             new_h[k] = max(hmax, step)
-            new_e[k] = top
+            new_e[k] = top  # a filled cell lies at its highest known neighbour
             n_fill += 1
         if n_fill == 0:
             break
@@ -218,6 +159,20 @@ def _small_holes_at(
                 known[iy, ix] = True
                 open_[k] = False
     return any_fill
+
+
+@numba.njit(**_JIT)
+def small_holes(
+    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, h_safe_m: float,
+    wheel_radius_m: float, lambda_max_per_m2: float, min_known_neighbours: int, passes: int,
+) -> bool:
+    """:func:`~testbed.control.map_view.fill_small_holes` in place on ``known``, ``lam``,
+    ``hgt``, ``elev`` (copies owned by the caller); returns whether any cell was filled."""
+    ys, xs = _unobserved(known)
+    if ys.size == 0:
+        return False
+    return _small_holes_at(known, lam, hgt, elev, ys, xs, h_safe_m, wheel_radius_m,
+                           lambda_max_per_m2, min_known_neighbours, passes)
 
 
 @numba.njit(**_JIT)
