@@ -3,8 +3,9 @@
 Imported by :mod:`testbed.control.map_view` only when numba is importable; the numpy functions
 there stay the reference, and the kernels give identical arrays (``tests/test_map_view.py``
 checks it on random maps). The numpy code makes ~80 whole-array passes per fill on the
-planner's ~130 x 130 cell window, ~3 ms of every control step; these loops touch each cell once
-per pass. Compiled on first call and cached on disk (``cache=True``).
+planner's ~130 x 130 cell window, ~3 ms of every control step; these loops scan the window
+for the gap fill and visit only the unobserved cells in the hole passes (~0.14 ms). Compiled on
+first call and cached on disk (``cache=True``).
 """
 
 from __future__ import annotations
