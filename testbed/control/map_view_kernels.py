@@ -202,13 +202,17 @@ def fill_window(
         filled = np.zeros(known.shape, np.bool_)
         occlusion_gaps(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
                        lambda_max_per_m2, lam, hgt, elev, filled)
+        # only unobserved cells are filled: the list keeps the rest, in order, for the holes
+        n_open = 0
         for k in range(ys.size):
-            if filled[ys[k], xs[k]]:
-                changed = True
-                break
-        if changed:
-            known |= filled
-            ys, xs = _unobserved(known)
+            y, x = ys[k], xs[k]
+            if filled[y, x]:
+                known[y, x] = True
+            else:
+                ys[n_open], xs[n_open] = y, x
+                n_open += 1
+        changed = n_open < ys.size
+        ys, xs = ys[:n_open], xs[:n_open]
     if ys.size > 0:
         changed |= _small_holes_at(known, lam, hgt, elev, ys, xs, h_safe_m, wheel_radius_m,
                                    lambda_max_per_m2, min_known_neighbours, passes)
