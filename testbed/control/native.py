@@ -54,7 +54,7 @@ from testbed.compiled import NativeMode
 # -O1: -O0 gave no gain over the virtual machine, -O2 none over -O1 for 1.8x the build time.
 # -ffp-contract=off: no fused multiply-add, so the results are the virtual machine's.
 _FLAGS = ("-O1", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
-_FORMAT = "2"  # bump when what goes into a library changes (2: the constraint memo)
+_FORMAT = "3"  # bump when what goes into a library changes (2, 3: the constraint memo)
 
 
 def cache_dir() -> Path:
@@ -172,14 +172,6 @@ static int tb_eval(const casadi_real** arg, casadi_int* iw, casadi_real* w, int 
   return 0;
 }}
 
-CASADI_SYMBOL_EXPORT int nlp_g(const casadi_real** arg, casadi_real** res, casadi_int* iw,
-                               casadi_real* w, int mem) {{
-  int flag = tb_eval(arg, iw, w, mem);
-  if (flag) return flag;
-  if (res[0]) memcpy(res[0], tb_g, TB_NG * sizeof(casadi_real));
-  return 0;
-}}
-
 CASADI_SYMBOL_EXPORT int nlp_jac_g(const casadi_real** arg, casadi_real** res, casadi_int* iw,
                                    casadi_real* w, int mem) {{
   int flag = tb_eval(arg, iw, w, mem);
@@ -187,6 +179,15 @@ CASADI_SYMBOL_EXPORT int nlp_jac_g(const casadi_real** arg, casadi_real** res, c
   if (res[0]) memcpy(res[0], tb_g, TB_NG * sizeof(casadi_real));
   if (res[1]) memcpy(res[1], tb_j, TB_NJ * sizeof(casadi_real));
   return 0;
+}}
+
+/* g alone: the Jacobian's call without its second output */
+CASADI_SYMBOL_EXPORT int nlp_g(const casadi_real** arg, casadi_real** res, casadi_int* iw,
+                               casadi_real* w, int mem) {{
+  casadi_real* g_only[2];
+  g_only[0] = res[0];
+  g_only[1] = 0;
+  return nlp_jac_g(arg, g_only, iw, w, mem);
 }}
 
 /* nlp_g now runs nlp_jac_g: the larger of the two work sizes */
