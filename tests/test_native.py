@@ -88,19 +88,8 @@ def test_the_constraint_memo_answers_every_point_from_its_own_evaluation(cache) 
         check, x, p = step
         check(x, p)
     # and the source had the shape the memo is written for (or it would silently be gone)
-    assert native.memoize_constraints(_generated_source(graphs, cache), jac_vm) is not None
-
-
-def _generated_source(solver, folder) -> str:
-    import os
-
-    cwd = os.getcwd()
-    os.chdir(folder)
-    try:
-        solver.generate_dependencies("probe.c", {"with_header": False})
-    finally:
-        os.chdir(cwd)
-    return (folder / "probe.c").read_text()
+    source = native.generated_source(graphs, cache / "probe.c")
+    assert native.memoize_constraints(source, jac_vm) is not None
 
 
 def test_cached_mode_never_compiles(cache, monkeypatch) -> None:

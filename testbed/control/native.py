@@ -207,6 +207,19 @@ TB_WORK(nlp_g_work_bytes, tb_g_work_bytes_raw, nlp_jac_g_work_bytes)
 """
 
 
+def generated_source(solver: ca.Function, path: Path) -> str:
+    """CasADi's C for ``solver`` and the functions it calls (``generate_dependencies``, no
+    header), written to ``path``; returns the text."""
+    # generate_dependencies writes into the working directory
+    cwd = os.getcwd()
+    os.chdir(path.parent)
+    try:
+        solver.generate_dependencies(path.name, {"with_header": False})
+    finally:
+        os.chdir(cwd)
+    return path.read_text()
+
+
 def memoize_constraints(source: str, jac_g: ca.Function) -> str | None:
     """``source`` (CasADi's C for an ``nlpsol``) with ``nlp_g`` and ``nlp_jac_g`` answering
     from one shared evaluation of ``nlp_jac_g`` per ``(x, p)`` (module docstring); ``jac_g``
@@ -270,13 +283,7 @@ def native_nlp(
         with tempfile.TemporaryDirectory(prefix="testbed-native-", dir=folder) as tmp:
             src = Path(tmp) / f"{name}.c"
             vm = ca.nlpsol(f"{name}_source", "ipopt", nlp, solver_options)
-            # generate_dependencies writes into the working directory
-            cwd = os.getcwd()
-            os.chdir(tmp)
-            try:
-                vm.generate_dependencies(src.name, {"with_header": False})
-            finally:
-                os.chdir(cwd)
+            generated_source(vm, src)
             memo = memoize_constraints(src.read_text(), vm.get_function("nlp_jac_g"))
             if memo is not None:
                 src.write_text(memo)
