@@ -12,7 +12,6 @@ import dataclasses
 import itertools
 import math
 
-import casadi as ca
 import numpy as np
 import pytest
 from nmpc_scene import (
@@ -329,10 +328,8 @@ def test_a_warm_solve_stopped_at_the_acceptable_level_is_nearly_the_converged_pl
     stopped = [(i, o) for i, o, status in calls if status == "Solved_To_Acceptable_Level"]
     assert len(stopped) >= 10, f"{len(stopped)} of {len(calls)} warm solves stopped early"
     full = {k: v for k, v in corridor._IPOPT_WARM.items() if "acceptable" not in k}
-    problem = ctl.native_library or ctl._nlp()[0]
     converged = BufferedNLP(
-        ca.nlpsol("converged", "ipopt", problem,
-                  {**corridor._IPOPT_OPTIONS, **full, "ipopt.max_iter": 200}),
+        ctl.nlpsol("converged", {**full, "ipopt.max_iter": 200}),
         {"lbx": ctl._lbx, "ubx": ctl._ubx, "lbg": ctl._lbg, "ubg": ctl._ubg})
     u0 = 3 * (ctl._n + 1)
     for inputs, out in stopped:
@@ -354,10 +351,10 @@ def test_ipopt_starts_from_a_clipped_guess_where_it_is_given(solver_options) -> 
     c = CorridorNMPC(_config(horizon_steps=6), CAR, native="off")
     c.ensure_built()
     nlp, _, _, n = c._nlp()
-    opts = {**corridor._IPOPT_OPTIONS, "ipopt.max_iter": 0}
+    opts: dict = {"ipopt.max_iter": 0}
     if solver_options == "warm":
         opts.update(corridor._IPOPT_WARM)
-    probe = BufferedNLP(ca.nlpsol("probe", "ipopt", nlp, opts),
+    probe = BufferedNLP(c.nlpsol("probe", opts),
                         {"lbx": c._lbx, "ubx": c._ubx, "lbg": c._lbg, "ubg": c._ubg})
     u0 = 3 * (n + 1)
     w = np.random.default_rng(3).normal(scale=0.1, size=nlp["x"].numel())
@@ -418,3 +415,47 @@ def test_a_car_at_or_inside_its_bands_edge_heading_out_of_it_gets_a_plan(
         pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, _foot(ctl))
         assert not forbidden[pr.cells[:, 0], pr.cells[:, 1]].any()
     assert hist[-1][0][0] > 6.5  # and it drives on
+
+
+def test_the_nlp_reads_the_spline_and_differentiates_it_as_casadi_would() -> None:
+    # The NLP reads each spline interval's control points by index and takes its derivatives
+    # with the read points as constants (corridor._lookup_derivatives). On the problems of a
+    # drive up to and over the border at 3 J (guesses and solutions): the constraints are the
+    # textbook spline (every basis function summed, the bench's baseline), to 1e-12 relative;
+    # the gradient, Jacobian and Hessian are CasADi's own derivatives of the same graph
+    # (through the reads), to 1e-12 relative (here: bit for bit), with the same sparsity.
+    import casadi as ca
+
+    c = CorridorNMPC(_config(horizon_steps=6), CAR, native="off")
+    c.ensure_built()
+    points: list[tuple[np.ndarray, np.ndarray]] = []
+    st = np.array([BUMP_X[0] - 4.0, 4.0, 0.0])
+    for _ in range(40):
+        r = c.step(st, _map(), REF, 3.0)
+        assert c.last_problem is not None and c._last_w is not None
+        points += [c.last_problem, (c._last_w.copy(), c.last_problem[1])]
+        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
+    assert st[0] + CAR.wheelbase_m > BUMP_X[1]  # the front axle is over the border
+    nlp = c._nlp()[0]
+    naive = c._nlp(naive=True)[0]
+    g = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
+    g_sum = ca.Function("g_sum", [naive["x"], naive["p"]], [naive["g"]])
+    own = ca.nlpsol("own", "ipopt", nlp, corridor._IPOPT_OPTIONS)  # CasADi's derivatives
+    mine = c.native_options
+    rng = np.random.default_rng(5)
+    largest_hessian = 0.0
+    for w, p in points[::3]:
+        a, b = np.asarray(g(w, p)).ravel(), np.asarray(g_sum(w, p)).ravel()
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+        lam_g = rng.normal(size=a.size)
+        for option, name, args in (("grad_f", "nlp_grad_f", (w, p)), ("jac_g", "nlp_jac_g", (w, p)),
+                                   ("hess_lag", "nlp_hess_l", (w, p, 1.0, lam_g))):
+            ours, theirs = mine[option](*args), own.get_function(name)(*args)
+            for x, y in zip(ours if isinstance(ours, tuple) else (ours,),
+                            theirs if isinstance(theirs, tuple) else (theirs,), strict=True):
+                assert x.sparsity() == y.sparsity(), name
+                xv, yv = np.asarray(x.nonzeros()), np.asarray(y.nonzeros())
+                np.testing.assert_allclose(xv, yv, rtol=1e-12, atol=1e-12 * np.abs(yv).max())
+                if name == "nlp_hess_l":
+                    largest_hessian = max(largest_hessian, float(np.abs(yv).max()))
+    assert largest_hessian > 100.0  # the border's steep profiles were in the Hessian

@@ -38,13 +38,15 @@ model counts a cell once, when the front tyres sweep it, but the rear tyres hit 
 later (an addition to the paper's constraint).
 
 Each profile is a uniform cubic B-spline whose control points are solver parameters (the band
-and H dilated so that the spline is conservative), evaluated on its knot interval with the
-interval's four control points picked by piecewise-constant selection, so the derivatives see
-one cubic per evaluation. The NLP is pure SX, built once. The exact discrete model then verifies
-every plan (:func:`testbed.control.verify.verify_plan`), with the footprint rows placed at the
-tyres' contact points (``contact_lead_m`` ahead of each axle), where the wheels meet a border; a
-rejected plan is never executed (fallback: the last executed plan shifted, its longest verified
-prefix followed by a stop, or stopping here). The planner sees the map through
+and H dilated so that the spline is conservative), evaluated on its knot interval
+``i = floor(t)`` with the interval's four control points read from the parameter vector by
+index, so the derivatives see one cubic per evaluation. The NLP is SX, built once, with the
+reads as calls (CasADi has no indexing by an expression in SX) and derivative functions taken
+with the read points as constants (:func:`_lookup_derivatives`). The exact discrete model then
+verifies every plan (:func:`testbed.control.verify.verify_plan`), with the footprint rows placed
+at the tyres' contact points (``contact_lead_m`` ahead of each axle), where the wheels meet a
+border; a rejected plan is never executed (fallback: the last executed plan shifted, its longest
+verified prefix followed by a stop, or stopping here). The planner sees the map through
 :mod:`testbed.control.map_view` (isolated holes and short occlusion gaps filled conservatively).
 """
 
@@ -62,7 +64,7 @@ import numpy as np
 
 from testbed.compiled import NativeMode, readonly, use_kernels
 from testbed.control import map_view, route_pursuit, verify
-from testbed.control.native import native_nlp
+from testbed.control.native import library_options, native_nlp
 from testbed.control.nlp_call import BufferedNLP
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
 from testbed.control.reference import (
@@ -150,6 +152,50 @@ def _p_hit(mass: Any) -> Any:
     return 1.0 - ca.exp(-ca.fmax(mass, 0.0))
 
 
+def _interval_points(n_coeffs: int) -> ca.Function:
+    """``(coef[n], i) -> coef[i - 1 : i + 3]``: a cubic B-spline interval's four control points,
+    read by index (CasADi's dynamic indexing, an MX function; never inlined, so that SX graphs
+    call it and the generated C indexes the parameter vector in place)."""
+    coef = ca.MX.sym("coef", n_coeffs)
+    i = ca.MX.sym("i")
+    return ca.Function("interval_points", [coef, i], [coef[i + ca.DM([-1.0, 0.0, 1.0, 2.0])]],
+                       {"never_inline": True})
+
+
+def _lookup_derivatives(
+    w: Any, p: Any, f: Any, g: Any, lookups: list[tuple[Any, Any]]
+) -> tuple[dict[str, Any], dict[str, ca.Function]]:
+    """The NLP ``{x, p, f, g}`` and IPOPT's derivative functions for an NLP whose spline
+    control points stand as placeholders in ``f`` and ``g``: ``lookups`` pairs each placeholder
+    with the indexed read it stands for (``_interval_points`` at ``i = floor(t)``).
+
+    The interval index is piecewise constant in the variables, so the control points it reads
+    are constants to every derivative. The gradient, the Jacobian and the Lagrangian's Hessian
+    are therefore taken with the placeholders as constants, and the reads put in afterwards:
+    the derivative graphs only contain the cubics. (CasADi's own derivatives of a graph with
+    the calls in it would differentiate through the reads: the Hessian then had 120 000
+    instructions instead of 52 000.) The names and signatures are those ``nlpsol`` gives its own
+    functions, so that the native library exports them under the names IPOPT's interface loads.
+    """
+    held = ca.vertcat(*[ph for ph, _ in lookups])
+    read = ca.vertcat(*[call for _, call in lookups])
+    lam_f = ca.SX.sym("lam_f")
+    lam_g = ca.SX.sym("lam_g", g.shape[0])
+    grad_f = ca.gradient(f, w)
+    jac_g = ca.jacobian(g, w)
+    hess = ca.triu(ca.hessian(lam_f * f + ca.dot(lam_g, g), w)[0])
+    f_r, g_r, grad_r, jac_r, hess_r = ca.substitute([f, g, grad_f, jac_g, hess], [held], [read])
+    hess_r = ca.cse(hess_r)  # 9 % fewer instructions (none fewer in the others)
+    xp, names = [w, p], ["x", "p"]
+    derivatives = {
+        "grad_f": ca.Function("nlp_grad_f", xp, [f_r, grad_r], names, ["f", "grad_f_x"]),
+        "jac_g": ca.Function("nlp_jac_g", xp, [g_r, jac_r], names, ["g", "jac_g_x"]),
+        "hess_lag": ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [hess_r],
+                                [*names, "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]),
+    }
+    return {"x": w, "p": p, "f": f_r, "g": g_r}, derivatives
+
+
 def _bspline_kernel(t: Any) -> Any:
     """Uniform cubic B-spline basis centred on 0 (support [-2, 2]); C2 in t."""
     a = ca.fabs(t)
@@ -205,7 +251,7 @@ class CorridorNMPC:
             importable, False the Python reference, True requires them.
         native: the NLP's functions as a native library (:mod:`~testbed.control.native`, the
             same results, ~20 % faster solves): ``"cached"`` when one was built before,
-            ``"build"`` compiles it when missing (about a minute, once), ``"off"`` never.
+            ``"build"`` compiles it when missing (about 20 s, once), ``"off"`` never.
             Which was used is in :attr:`native_note`.
         on_native_build: called with a one-line note before a native build starts.
     """
@@ -273,6 +319,8 @@ class CorridorNMPC:
         self._last_w: np.ndarray | None = None
         self._last_duals: tuple[np.ndarray, np.ndarray] | None = None  # (lam_x, lam_g)
         self.last_problem: tuple[np.ndarray, np.ndarray] | None = None  # (guess, parameters)
+        self._derivatives: dict[str, ca.Function] | None = None  # set by _nlp
+        self._problem: tuple[Any, dict[str, Any]] | None = None  # nlpsol's (problem, options)
         self.build_s = 0.0
 
     # -- the NLP (built once) ---------------------------------------------------------------
@@ -308,6 +356,9 @@ class CorridorNMPC:
         s_lead_now = ca.dot(x0[0:2] - o, tng) + L  # as the rows are placed (below)
         end_slack = ca.fmin(s_end - s_lead_now - self.lead_m, 0.0)
 
+        points = _interval_points(nk)
+        lookups: list[tuple[Any, Any]] = []  # (placeholder, the lookup it stands for)
+
         def field(coef: Any, s: Any, s_lo: float, s_hi: float) -> Any:
             if naive:
                 lo_k = max(0, math.floor((s_lo - self._knots[0]) / _KNOT_M) - 2)
@@ -316,26 +367,26 @@ class CorridorNMPC:
                 for j in range(lo_k, hi_k + 1):
                     total += coef[j] * _bspline_kernel((s - self._knots[j]) / _KNOT_M)
                 return total
-            # The uniform cubic B-spline at s, evaluated on its knot interval: the four control
-            # points of the interval are picked by piecewise-constant selection (zero
-            # derivative), so the derivatives only see one cubic in the interval's local
-            # coordinate - far cheaper than summing every basis function the stage can reach.
+            # The uniform cubic B-spline at s, evaluated on its knot interval i = floor(t): the
+            # derivatives only see one cubic in the interval's local coordinate - far cheaper
+            # than summing every basis function the stage can reach. The interval's four
+            # control points are read from the coefficients by index (`points`, see
+            # _lookup_derivatives); here they are placeholders, constants to the derivatives.
             lo_j = max(0, math.floor((s_lo - self._knots[0]) / _KNOT_M) - 2)
             hi_j = min(nk - 1, math.ceil((s_hi - self._knots[0]) / _KNOT_M) + 2)
             i_first, i_last = lo_j + 1, hi_j - 2  # intervals whose four points are in range
             t = ca.fmin(ca.fmax((s - self._knots[0]) / _KNOT_M, i_first), i_last + 1 - 1e-9)
-            intervals = list(range(i_first, i_last + 1))
-            breaks = ca.DM([float(i) for i in intervals[1:]])
-            i = ca.pw_const(t, breaks, ca.DM([float(i) for i in intervals]))
+            i = ca.floor(t)
             u = t - i
             u2 = u * u
             u3 = u2 * u
             w = ((1 - u) ** 3 / 6, (3 * u3 - 6 * u2 + 4) / 6, (-3 * u3 + 3 * u2 + 3 * u + 1) / 6,
                  u3 / 6)
+            pts = ca.SX.sym(f"pts{len(lookups)}", 4)
+            lookups.append((pts, points(coef, i)))
             acc = 0
             for m_off in range(4):
-                pts = ca.vertcat(*[coef[i_ + m_off - 1] for i_ in intervals])
-                acc += ca.pw_const(t, breaks, pts) * w[m_off]
+                acc += pts[m_off] * w[m_off]
             return acc
 
         m, R = self.wheel.mass_kg, self.wheel.wheel_radius_m
@@ -473,19 +524,25 @@ class CorridorNMPC:
         self._row_tags = tags
         w = ca.vertcat(ca.vec(X), ca.vec(U))
         gv = ca.vertcat(*g)
-        if not naive:
-            # the profiles evaluated at the same station (4 fields at the rear axle, 3 at the
-            # lead row...) build the same knot-interval selections: merged, the constraint
-            # function has half the instructions and a solve is ~25 % faster, same results
-            J, gv = ca.cse(J), ca.cse(gv)
-        nlp = {"x": w, "p": p, "f": J, "g": gv}
+        if naive:
+            return {"x": w, "p": p, "f": J, "g": gv}, lbg, ubg, n
+        # the profiles evaluated at the same station (4 fields at the rear axle, 3 at the lead
+        # row...) share their knot-interval computations: merged
+        J, gv = ca.cse(J), ca.cse(gv)
+        nlp, self._derivatives = _lookup_derivatives(w, p, J, gv, lookups)
         return nlp, lbg, ubg, n
 
     @property
     def native_options(self) -> dict[str, Any]:
         """The ``nlpsol`` options of the first-guess solver, which the native library's
-        functions are generated with (part of its cache key)."""
-        return {**_IPOPT_OPTIONS, "ipopt.max_iter": self.config.max_iter * 2}
+        functions are generated with (part of its cache key): IPOPT's, and the NLP's
+        derivative functions (``grad_f``, ``jac_g``, ``hess_lag``, see
+        :func:`_lookup_derivatives`)."""
+        if self._derivatives is None:
+            self._nlp()
+        assert self._derivatives is not None
+        return {**_IPOPT_OPTIONS, "ipopt.max_iter": self.config.max_iter * 2,
+                **self._derivatives}
 
     def _build(self) -> None:
         t0 = time.perf_counter()
@@ -494,20 +551,22 @@ class CorridorNMPC:
         lib = native_nlp(nlp, opts, self.native, name="corridor_nmpc",
                          on_build=self._on_native_build)
         self.native_note, self.native_build_s = lib.note, lib.build_s
-        problem: Any = nlp
+        self._problem = (nlp, opts)
         if lib.library is not None:
             try:
-                self._solver = ca.nlpsol("corridor_nmpc", "ipopt", str(lib.library), opts)
-                problem = self.native_library = str(lib.library)
+                # the library exports its own derivative functions: not the graphs' options
+                self._problem = (str(lib.library), library_options(opts))
+                self._solver = self.nlpsol("corridor_nmpc", {})
+                self.native_library = str(lib.library)
             except RuntimeError as exc:  # a library that does not load: the graphs then
                 first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "?"
                 self.native_note = f"expression graphs ({lib.library} did not load: {first})"
-        if problem is nlp:
-            self._solver = ca.nlpsol("corridor_nmpc", "ipopt", nlp, opts)
+                self._problem = (nlp, opts)
+        if self.native_library is None:
+            self._solver = self.nlpsol("corridor_nmpc", {})
         # the monotone barrier at a tight tolerance: slower, but it converges on the few
         # problems where the adaptive one fails (tried last, only when the others failed)
-        self._solver_robust = ca.nlpsol("corridor_nmpc_monotone", "ipopt", problem, {
-            **opts, **_IPOPT_MONOTONE})
+        self._solver_robust = self.nlpsol("corridor_nmpc_monotone", _IPOPT_MONOTONE)
         # the shifted last plan with its shifted duals: IPOPT starts from both instead of
         # estimating the multipliers (replayed steps: about a quarter fewer iterations). It
         # gives up after 50 iterations: a shifted plan that needs more is far from the new
@@ -515,8 +574,8 @@ class CorridorNMPC:
         # fraction of the 120 the warm start would still spend (replayed closed-loop 3 J run:
         # slowest step 313 -> 211 ms, same plans; on 673 warm solves of three closed-loop runs
         # the slowest took 40 iterations)
-        self._solver_warm = ca.nlpsol("corridor_nmpc_warm", "ipopt", problem, {
-            **opts, **_IPOPT_WARM, "ipopt.max_iter": min(50, opts["ipopt.max_iter"])})
+        self._solver_warm = self.nlpsol("corridor_nmpc_warm", {
+            **_IPOPT_WARM, "ipopt.max_iter": min(50, opts["ipopt.max_iter"])})
         where = {tag: i for i, tag in enumerate(self._row_tags)}
         self._g_shift = np.array([where.get((k + 1, kind), i)
                                   for i, (k, kind) in enumerate(self._row_tags)])
@@ -547,6 +606,16 @@ class CorridorNMPC:
     def ensure_built(self) -> None:
         if self._solver is None:
             self._build()
+
+    def nlpsol(self, name: str, options: dict[str, Any]) -> ca.Function:
+        """An IPOPT solver of the controller's NLP as its own solvers have it (the native
+        library when one was loaded, else the expression graphs with their derivative
+        functions), with ``options`` over the first-guess solver's. Built on first use."""
+        if self._problem is None:
+            self.ensure_built()
+        assert self._problem is not None
+        problem, base = self._problem
+        return ca.nlpsol(name, "ipopt", problem, {**base, **options})
 
     def baseline_solver(self) -> Any:
         """The same NLP as a plain Opti + IPOPT formulation (basis-function sums, Opti's own

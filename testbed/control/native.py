@@ -2,9 +2,11 @@
 
 IPOPT spends about half of a warm solve evaluating the constraints, their Jacobian and the
 Lagrangian's Hessian. CasADi evaluates them in its virtual machine; here CasADi writes them as C
-(``generate_dependencies``), the C compiler builds a shared library, and IPOPT is given the
-library instead of the expression graphs (``casadi.nlpsol(name, "ipopt", "lib.so", options)``).
-On the 3 J replay a solve is ~20 % faster (``testbed bench nmpc``).
+(:func:`generated_source`: the oracle and every function IPOPT's interface loads, including
+derivative functions given to ``nlpsol`` as options), the C compiler builds a shared library,
+and IPOPT is given the library instead of the expression graphs
+(``casadi.nlpsol(name, "ipopt", "lib.so", options)``, without the derivative options:
+:func:`library_options`). On the 3 J replay a solve is ~20 % faster (``testbed bench nmpc``).
 
 **Same numbers.** The generated C performs the virtual machine's operations in the same order
 on IEEE doubles; it is compiled without fast-math and with floating-point contraction off (no
@@ -18,7 +20,8 @@ generated (CasADi's own options, such as ``calc_lam_p``, and IPOPT's Hessian app
 IPOPT's run-time options, such as its tolerances, do not): a changed NLP gets a new library,
 never a stale one. A
 library is written under a temporary name and renamed, so concurrent builds cannot leave a
-partial file. Building takes about a minute (-O1; -O2 took 80 s and was no faster).
+partial file. Building takes about 20 s (-O1; when the functions were twice as large, -O2 took
+80 s instead of 60 s and was no faster).
 
 **g from the Jacobian's evaluation.** IPOPT asks for the constraints and their Jacobian at the
 same points (a one-iteration warm solve: three of each), and the generated ``nlp_jac_g``
@@ -54,7 +57,9 @@ from testbed.compiled import NativeMode
 # -O1: -O0 gave no gain over the virtual machine, -O2 none over -O1 for 1.8x the build time.
 # -ffp-contract=off: no fused multiply-add, so the results are the virtual machine's.
 _FLAGS = ("-O1", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
-_FORMAT = "3"  # bump when what goes into a library changes (2, 3: the constraint memo)
+# bump when what goes into a library changes (2, 3: the constraint memo; 4: the derivative
+# functions given as options)
+_FORMAT = "4"
 
 
 def cache_dir() -> Path:
@@ -112,7 +117,22 @@ def _shaping_options(solver_options: dict[str, Any]) -> str:
             flat[key] = value
     kept = {k: v for k, v in flat.items()
             if not k.startswith("ipopt.") or k[len("ipopt."):] in _SHAPING_IPOPT_OPTIONS}
-    return json.dumps(kept, sort_keys=True, default=repr)
+    return json.dumps(kept, sort_keys=True, default=_option_text)
+
+
+def _option_text(value: Any) -> str:
+    """An option's text for the key: a Function (a derivative given as an option) by its whole
+    serialised graph, anything else by its repr."""
+    if isinstance(value, ca.Function):
+        return hashlib.sha256(value.serialize().encode()).hexdigest()
+    return repr(value)
+
+
+def library_options(solver_options: dict[str, Any]) -> dict[str, Any]:
+    """``solver_options`` for an ``nlpsol`` loaded from a library: without the derivative
+    functions given as options (``grad_f``, ``jac_g``, ``hess_lag``), which the library
+    exports itself (:func:`generated_source`) and which would otherwise be evaluated instead."""
+    return {k: v for k, v in solver_options.items() if not isinstance(v, ca.Function)}
 
 
 def library_key(nlp: dict[str, Any], compiler_id: str,
@@ -207,16 +227,22 @@ TB_WORK(nlp_g_work_bytes, tb_g_work_bytes_raw, nlp_jac_g_work_bytes)
 """
 
 
+# what IPOPT's interface loads from a library besides the oracle (``nlp``): the functions
+# ``nlpsol`` creates, or was given as options (``grad_f``, ``jac_g``, ``hess_lag``)
+_LIBRARY_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
+
+
 def generated_source(solver: ca.Function, path: Path) -> str:
-    """CasADi's C for ``solver`` and the functions it calls (``generate_dependencies``, no
-    header), written to ``path``; returns the text."""
-    # generate_dependencies writes into the working directory
-    cwd = os.getcwd()
-    os.chdir(path.parent)
-    try:
-        solver.generate_dependencies(path.name, {"with_header": False})
-    finally:
-        os.chdir(cwd)
+    """The C of ``solver``'s oracle and of the functions its IPOPT interface loads from a
+    library, written to ``path`` (no header); returns the text. Each is exported under its own
+    name, so derivative functions given as options must be named as ``nlpsol`` names its own
+    (``nlp_jac_g``...). ``generate_dependencies`` would leave them out."""
+    gen = ca.CodeGenerator(path.name, {"with_header": False})
+    gen.add(solver.oracle())
+    for name in _LIBRARY_FUNCTIONS:
+        if solver.has_function(name):  # no Hessian when IPOPT approximates it
+            gen.add(solver.get_function(name))
+    gen.generate(f"{path.parent}{os.sep}")
     return path.read_text()
 
 
@@ -257,7 +283,7 @@ def native_nlp(
         nlp: ``{x, p, f, g}`` of SX expressions (what ``nlpsol`` is given).
         solver_options: the ``nlpsol`` options the functions are generated with.
         mode: ``"off"`` (never), ``"cached"`` (use a library built before, never compile),
-            ``"build"`` (compile when missing; about a minute).
+            ``"build"`` (compile when missing; about 20 s).
         name: the library's file-name prefix.
         on_build: called with a one-line message before compiling (a progress note).
     """
@@ -275,7 +301,7 @@ def native_nlp(
         return NativeNLP(None, "expression graphs (no native library built yet: "
                                "`testbed compile` builds it)")
     if on_build is not None:
-        on_build(f"compiling the NMPC's functions with {compiler} (once, about a minute) "
+        on_build(f"compiling the NMPC's functions with {compiler} (once, about 20 s) "
                  f"into {folder}")
     t0 = time.perf_counter()
     try:
