@@ -357,7 +357,7 @@ class CorridorNMPC:
         end_slack = ca.fmin(s_end - s_lead_now - self.lead_m, 0.0)
 
         points = _interval_points(nk)
-        lookups: list[tuple[Any, Any]] = []  # (placeholder, the lookup it stands for)
+        lookups: list[tuple[Any, Any, Any]] = []  # (placeholder, coefficients, interval)
 
         def field(coef: Any, s: Any, s_lo: float, s_hi: float) -> Any:
             if naive:
@@ -383,7 +383,7 @@ class CorridorNMPC:
             w = ((1 - u) ** 3 / 6, (3 * u3 - 6 * u2 + 4) / 6, (-3 * u3 + 3 * u2 + 3 * u + 1) / 6,
                  u3 / 6)
             pts = ca.SX.sym(f"pts{len(lookups)}", 4)
-            lookups.append((pts, points(coef, i)))
+            lookups.append((pts, coef, i))
             acc = 0
             for m_off in range(4):
                 acc += pts[m_off] * w[m_off]
@@ -527,9 +527,13 @@ class CorridorNMPC:
         if naive:
             return {"x": w, "p": p, "f": J, "g": gv}, lbg, ubg, n
         # the profiles evaluated at the same station (4 fields at the rear axle, 3 at the lead
-        # row...) share their knot-interval computations: merged
-        J, gv = ca.cse(J), ca.cse(gv)
-        nlp, self._derivatives = _lookup_derivatives(w, p, J, gv, lookups)
+        # row...) share their knot-interval computations: merged, with the intervals read
+        n_g = gv.shape[0]
+        merged = ca.cse(ca.vertcat(J, gv, *[i for _, _, i in lookups]))
+        J, gv = merged[0], merged[1 : 1 + n_g]
+        reads = [(ph, points(coef, merged[1 + n_g + k]))
+                 for k, (ph, coef, _) in enumerate(lookups)]
+        nlp, self._derivatives = _lookup_derivatives(w, p, J, gv, reads)
         return nlp, lbg, ubg, n
 
     @property
