@@ -172,10 +172,12 @@ def _lookup_derivatives(
     The interval index is piecewise constant in the variables, so the control points it reads
     are constants to every derivative. The gradient, the Jacobian and the Lagrangian's Hessian
     are therefore taken with the placeholders as constants, and the reads put in afterwards:
-    the derivative graphs only contain the cubics. (CasADi's own derivatives of a graph with
-    the calls in it would differentiate through the reads: the Hessian then had 120 000
-    instructions instead of 52 000.) The names and signatures are those ``nlpsol`` gives its own
-    functions, so that the native library exports them under the names IPOPT's interface loads.
+    the derivative graphs only contain the cubics. (CasADi's own derivatives of the graph with
+    the calls in it differentiate through the reads: a Hessian of 110 000 instructions with
+    2 600 calls of the reads' derivatives, against 47 000 here; declaring the reads not
+    differentiable makes CasADi put NaN there.) The names and signatures are those ``nlpsol``
+    gives its own functions, so that the native library exports them under the names IPOPT's
+    interface loads.
     """
     held = ca.vertcat(*[ph for ph, _ in lookups])
     read = ca.vertcat(*[call for _, call in lookups])
