@@ -12,6 +12,7 @@ import dataclasses
 import itertools
 import math
 
+import casadi as ca
 import numpy as np
 import pytest
 from nmpc_scene import (
@@ -424,8 +425,6 @@ def test_the_nlp_reads_the_spline_and_differentiates_it_as_casadi_would() -> Non
     # textbook spline (every basis function summed, the bench's baseline), to 1e-12 relative;
     # the gradient, Jacobian and Hessian are CasADi's own derivatives of the same graph
     # (through the reads), to 1e-12 relative (here: bit for bit), with the same sparsity.
-    import casadi as ca
-
     c = CorridorNMPC(_config(horizon_steps=6), CAR, native="off")
     c.ensure_built()
     points: list[tuple[np.ndarray, np.ndarray]] = []
