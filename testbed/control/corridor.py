@@ -559,15 +559,15 @@ class CorridorNMPC:
         self.native_note, self.native_build_s = lib.note, lib.build_s
         self._problem = (nlp, opts)
         if lib.library is not None:
+            # the library exports its own derivative functions: not the graphs' options
+            library = (str(lib.library), library_options(opts))
             try:
-                # the library exports its own derivative functions: not the graphs' options
-                self._problem = (str(lib.library), library_options(opts))
-                self._solver = self.nlpsol("corridor_nmpc", {})
-                self.native_library = str(lib.library)
+                self._solver = ca.nlpsol("corridor_nmpc", "ipopt", *library)
             except RuntimeError as exc:  # a library that does not load: the graphs then
                 first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "?"
                 self.native_note = f"expression graphs ({lib.library} did not load: {first})"
-                self._problem = (nlp, opts)
+            else:
+                self._problem, self.native_library = library, library[0]
         if self.native_library is None:
             self._solver = self.nlpsol("corridor_nmpc", {})
         # the monotone barrier at a tight tolerance: slower, but it converges on the few
