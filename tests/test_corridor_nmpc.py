@@ -420,11 +420,14 @@ def test_a_car_at_or_inside_its_bands_edge_heading_out_of_it_gets_a_plan(
 
 def test_the_nlp_reads_the_spline_and_differentiates_it_as_casadi_would() -> None:
     # The NLP reads each spline interval's control points by index and takes its derivatives
-    # with the read points as constants (corridor._lookup_derivatives). On the problems of a
-    # drive up to and over the border at 3 J (guesses and solutions): the constraints are the
-    # textbook spline (every basis function summed, the bench's baseline), to 1e-12 relative;
-    # the gradient, Jacobian and Hessian are CasADi's own derivatives of the same graph
-    # (through the reads), to 1e-12 relative (here: bit for bit), with the same sparsity.
+    # with the read points as constants; the controller's NLP is written stage by stage
+    # (testbed.control.staged_nlp), with derivative functions assembled from the stages'.
+    # On the problems of a drive up to and over the border at 3 J (guesses and solutions):
+    # - the constraints are the textbook spline (every basis function summed, the bench's
+    #   baseline), to 1e-12 relative, and the whole-horizon graph's bit for bit;
+    # - the gradient, Jacobian and Hessian, of the whole-horizon graph
+    #   (corridor._lookup_derivatives) and of the stages, are CasADi's own derivatives of the
+    #   whole-horizon graph (through the reads), to 1e-12 relative, with the same sparsity.
     c = CorridorNMPC(_config(horizon_steps=6), CAR, native="off")
     c.ensure_built()
     points: list[tuple[np.ndarray, np.ndarray]] = []
@@ -436,25 +439,30 @@ def test_the_nlp_reads_the_spline_and_differentiates_it_as_casadi_would() -> Non
         st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
     assert st[0] + CAR.wheelbase_m > BUMP_X[1]  # the front axle is over the border
     nlp = c._nlp()[0]
+    whole = c._nlp(staged=False)[0]
     naive = c._nlp(naive=True)[0]
     g = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
+    g_whole = ca.Function("g_whole", [whole["x"], whole["p"]], [whole["g"]])
     g_sum = ca.Function("g_sum", [naive["x"], naive["p"]], [naive["g"]])
-    own = ca.nlpsol("own", "ipopt", nlp, corridor._IPOPT_OPTIONS)  # CasADi's derivatives
-    mine = c.native_options
+    own = ca.nlpsol("own", "ipopt", whole, corridor._IPOPT_OPTIONS)  # CasADi's derivatives
+    assert c.reference_derivatives is not None
     rng = np.random.default_rng(5)
     largest_hessian = 0.0
     for w, p in points[::3]:
         a, b = np.asarray(g(w, p)).ravel(), np.asarray(g_sum(w, p)).ravel()
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+        assert np.array_equal(a, np.asarray(g_whole(w, p)).ravel())
         lam_g = rng.normal(size=a.size)
-        for option, name, args in (("grad_f", "nlp_grad_f", (w, p)), ("jac_g", "nlp_jac_g", (w, p)),
-                                   ("hess_lag", "nlp_hess_l", (w, p, 1.0, lam_g))):
-            ours, theirs = mine[option](*args), own.get_function(name)(*args)
-            for x, y in zip(ours if isinstance(ours, tuple) else (ours,),
-                            theirs if isinstance(theirs, tuple) else (theirs,), strict=True):
-                assert x.sparsity() == y.sparsity(), name
-                xv, yv = np.asarray(x.nonzeros()), np.asarray(y.nonzeros())
-                np.testing.assert_allclose(xv, yv, rtol=1e-12, atol=1e-12 * np.abs(yv).max())
-                if name == "nlp_hess_l":
-                    largest_hessian = max(largest_hessian, float(np.abs(yv).max()))
+        for mine in (c.reference_derivatives, c.native_options):
+            for option, name, args in (("grad_f", "nlp_grad_f", (w, p)),
+                                       ("jac_g", "nlp_jac_g", (w, p)),
+                                       ("hess_lag", "nlp_hess_l", (w, p, 1.0, lam_g))):
+                ours, theirs = mine[option](*args), own.get_function(name)(*args)
+                for x, y in zip(ours if isinstance(ours, tuple) else (ours,),
+                                theirs if isinstance(theirs, tuple) else (theirs,), strict=True):
+                    assert x.sparsity() == y.sparsity(), name
+                    xv, yv = np.asarray(x.nonzeros()), np.asarray(y.nonzeros())
+                    np.testing.assert_allclose(xv, yv, rtol=1e-12, atol=1e-12 * np.abs(yv).max())
+                    if name == "nlp_hess_l":
+                        largest_hessian = max(largest_hessian, float(np.abs(yv).max()))
     assert largest_hessian > 100.0  # the border's steep profiles were in the Hessian

@@ -56,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--native", choices=NATIVE_MODES, default="build",
         help="the NMPC's NLP functions as native code (default: built before the runs when "
-        "missing, ~20 s once; not part of the runs' setup)",
+        "missing, ~10 s once; not part of the runs' setup)",
     )
 
 
@@ -118,7 +118,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def _prebuild_native(scenario: Path) -> float:
     """Build the NMPC's native library for the scenario's robot when it is not cached yet, so
-    that a first benchmark does not count ~20 s of compiling as a run's setup (seconds)."""
+    that a first benchmark does not count ~10 s of compiling as a run's setup (seconds)."""
     from testbed.control.corridor import prebuilt_native
     from testbed.robot import load_robot
     from testbed.world import load_scenario

@@ -9,7 +9,7 @@ says which (``map_source``).
 
 The controller is the closed loop's, :class:`~testbed.control.corridor.CorridorNMPC`.
 Its NLP functions are native code by default (``--native build`` compiles them once, about
-20 s, see :mod:`testbed.control.native`; ``nmpc_functions`` says which were used);
+10 s, see :mod:`testbed.control.native`; ``nmpc_functions`` says which were used);
 ``solve_ms`` is its whole control step (map preparation, route choice, all solves, exact
 verification, fallbacks); ``solver_only_ms`` the IPOPT calls alone. Both are timed in the loop:
 the mapper runs between the steps, as it runs between control periods. ``back_to_back`` has the
@@ -59,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--native", choices=NATIVE_MODES, default="build",
-        help="the NLP's functions as native code (default: build them when missing, ~20 s once)",
+        help="the NLP's functions as native code (default: build them when missing, ~10 s once)",
     )
     parser.add_argument("--point-spacing", type=float, default=0.04, help="terrain sampling [m]")
     parser.add_argument(

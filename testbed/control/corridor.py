@@ -40,14 +40,20 @@ later (an addition to the paper's constraint).
 Each profile is a uniform cubic B-spline whose control points are solver parameters (the band
 and H dilated so that the spline is conservative), evaluated on its knot interval
 ``i = floor(t)`` with the interval's four control points read from the parameter vector by
-index, so the derivatives see one cubic per evaluation. The NLP is SX, built once, with the
-reads as calls (CasADi has no indexing by an expression in SX) and derivative functions taken
-with the read points as constants (:func:`_lookup_derivatives`). The exact discrete model then
-verifies every plan (:func:`testbed.control.verify.verify_plan`), with the footprint rows placed
-at the tyres' contact points (``contact_lead_m`` ahead of each axle), where the wheels meet a
-border; a rejected plan is never executed (fallback: the last executed plan shifted, its longest
-verified prefix followed by a stop, or stopping here). The planner sees the map through
-:mod:`testbed.control.map_view` (isolated holes and short occlusion gaps filled conservatively).
+index, so the derivatives see one cubic per evaluation. The NLP is built once, stage by stage
+(:mod:`testbed.control.staged_nlp`): one SX function per kind of stage (the first, the second,
+the 28 in between, the last), with the reads as calls (CasADi has no indexing by an expression
+in SX), called in a loop from an MX graph, and IPOPT's derivative functions assembled from each
+stage's own, taken with the read points as constants. The same NLP as one SX graph of the whole
+horizon (``_nlp(staged=False)``, derivatives by :func:`_lookup_derivatives`) is the reference
+it is tested against: the same constraints bit for bit, derivatives within 5e-13 relative.
+
+The exact discrete model then verifies every plan (:func:`testbed.control.verify.verify_plan`),
+with the footprint rows placed at the tyres' contact points (``contact_lead_m`` ahead of each
+axle), where the wheels meet a border; a rejected plan is never executed (fallback: the last
+executed plan shifted, its longest verified prefix followed by a stop, or stopping here). The
+planner sees the map through :mod:`testbed.control.map_view` (isolated holes and short
+occlusion gaps filled conservatively).
 """
 
 from __future__ import annotations
@@ -64,6 +70,7 @@ import numpy as np
 
 from testbed.compiled import NativeMode, readonly, use_kernels
 from testbed.control import map_view, route_pursuit, verify
+from testbed.control import staged_nlp as staged
 from testbed.control.native import library_options, native_nlp
 from testbed.control.nlp_call import BufferedNLP
 from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
@@ -101,6 +108,8 @@ _HALF_WIDTH_M = 6.0  # lateral extent of the sampled corridor (m)
 _LOOKAHEAD_M = 9.5  # stations sampled ahead of the rear axle (the map reaches 10 m)
 _BAND_GRACE_SHARE = 0.5  # of the lateral margin, usable at the first stage (see _nlp)
 _BAND_RECOVERY_STEPS = 10  # stages over which that grace fades out
+# the profiles' control points in the parameters: free band, rear-axle band, Lam, H, H span
+_PROFILES = ("c_lo", "c_hi", "c_los", "c_his", "c_lam", "c_h", "c_hs")
 # Adaptive barrier and a 1e-4 optimality tolerance: half the iterations of the defaults on
 # replayed closed-loop problems (p50 12 -> 6). Feasibility keeps IPOPT's own tolerance, the
 # solver threshold a 5 % margin, and every plan is verified exactly before it is executed.
@@ -232,6 +241,77 @@ class _Corridor:
     name: str
 
 
+class _Stage(NamedTuple):
+    """One stage's part of the NLP (:meth:`CorridorNMPC._stage_terms`)."""
+
+    rows: list[Any]  # constraint rows, in order
+    bounds: list[tuple[float, float]]  # (lbg, ubg) of each
+    kinds: list[str]  # what each is (with the stage: the rows' tags)
+    cost: list[Any]  # cost terms, added in order
+    risk: Any  # the stage's term of the expected-risk sum
+
+
+class _StageView:
+    """The symbols a stage's terms are written in: ``x(j)``, ``u(j)``, ``xr(j)`` of stage j
+    (the whole horizon's variables, or a stage function's own), the profiles' interval
+    ``clamp(kind, j)`` and the grace's ``fade(k)``; each station and profile is evaluated once
+    (a stage reads its predecessor's and the first stage's too)."""
+
+    def __init__(self, nmpc: CorridorNMPC, x: Any, u: Any, xr: Any, P: dict[str, Any],
+                 clamp: Any, fade: Any, lookups: list | None) -> None:
+        self.x, self.u, self.xr, self.fade = x, u, xr, fade
+        self._nmpc, self._P, self._clamp, self._lookups = nmpc, P, clamp, lookups
+        self._geometry: dict[int, tuple[Any, Any, Any, Any]] = {}
+        self._stations: dict[tuple[str, int], Any] = {}
+        self._fields: dict[tuple[str, str, int], Any] = {}
+
+    def geometry(self, j: int) -> tuple[Any, Any, Any, Any]:
+        """(s, d) of the rear and of the front axle of stage j in the frame."""
+        if j not in self._geometry:
+            frame, L = self._P["frame"], self._nmpc.wheelbase
+            o, tng = frame[0:2], frame[2:4]
+            nrm = ca.vertcat(-tng[1], tng[0])
+            xj = self.x(j)
+            pos = xj[0:2]
+            head = ca.vertcat(ca.cos(xj[2]), ca.sin(xj[2]))
+            self._geometry[j] = (ca.dot(pos - o, tng), ca.dot(pos - o, nrm),
+                                 ca.dot(pos + L * head - o, tng), ca.dot(pos + L * head - o, nrm))
+        return self._geometry[j]
+
+    def station(self, kind: str, j: int) -> Any:
+        """Where the ``kind`` row of stage j reads the profiles: the rear or front tyres'
+        contact ("rear", "lead"; a wheelbase ahead of the rear axle's station, whatever the
+        heading), the front axle ("front") or the rear axle ("axle")."""
+        if (kind, j) not in self._stations:
+            s_r, _, s_f, _ = self.geometry(j)
+            L, lead = self._nmpc.wheelbase, self._nmpc.lead_m
+            self._stations[(kind, j)] = {"rear": lambda: s_r + lead, "front": lambda: s_f,
+                                         "lead": lambda: s_r + L + lead,
+                                         "axle": lambda: s_r}[kind]()
+        return self._stations[(kind, j)]
+
+    def field(self, name: str, kind: str, j: int) -> Any:
+        """Profile ``name`` at the ``kind`` station of stage j."""
+        key = (name, kind, j)
+        if key not in self._fields:
+            self._fields[key] = self._nmpc._profile(
+                self._P[name], self.station(kind, j), self._nmpc._span(kind, j),
+                self._clamp(kind, j), self._lookups)
+        return self._fields[key]
+
+
+def _with_reads(expr: Any, lookups: list[tuple[Any, Any, Any]], points: ca.Function) -> Any:
+    """``expr`` with its placeholders replaced by the reads they stand for (the intervals'
+    computations merged first)."""
+    if not lookups:
+        return expr
+    n = expr.numel()
+    merged = ca.cse(ca.vertcat(expr, *[i for _, _, i in lookups]))
+    held = ca.vertcat(*[ph for ph, _, _ in lookups])
+    read = ca.vertcat(*[points(coef, merged[n + k]) for k, (_, coef, _) in enumerate(lookups)])
+    return ca.substitute(merged[:n], held, read)
+
+
 class CorridorNMPC:
     """Risk-constrained NMPC with corridor profiles (see the module docstring).
 
@@ -253,7 +333,7 @@ class CorridorNMPC:
             importable, False the Python reference, True requires them.
         native: the NLP's functions as a native library (:mod:`~testbed.control.native`, the
             same results, ~20 % faster solves): ``"cached"`` when one was built before,
-            ``"build"`` compiles it when missing (about 20 s, once), ``"off"`` never.
+            ``"build"`` compiles it when missing (about 10 s, once), ``"off"`` never.
             Which was used is in :attr:`native_note`.
         on_native_build: called with a one-line note before a native build starts.
     """
@@ -322,221 +402,380 @@ class CorridorNMPC:
         self._last_duals: tuple[np.ndarray, np.ndarray] | None = None  # (lam_x, lam_g)
         self.last_problem: tuple[np.ndarray, np.ndarray] | None = None  # (guess, parameters)
         self._derivatives: dict[str, ca.Function] | None = None  # set by _nlp
+        # the whole-horizon graph's (_nlp(staged=False)): what the staged ones are tested against
+        self.reference_derivatives: dict[str, ca.Function] | None = None
         self._problem: tuple[Any, dict[str, Any]] | None = None  # nlpsol's (problem, options)
         self.build_s = 0.0
 
     # -- the NLP (built once) ---------------------------------------------------------------
-    def _nlp(self, naive: bool = False) -> tuple[dict, list, list, float]:
-        """The NLP ``{x, p, f, g}`` with its row bounds (lbg, ubg) and options.
+    def _parameters(self) -> tuple[Any, dict[str, Any]]:
+        """The parameter vector (the order of ``pvec`` in :meth:`step`) and its named parts."""
+        n, nk = self.config.horizon_steps, self._knots.size
+        P: dict[str, Any] = {"x0": ca.SX.sym("x0", 3), "xr": ca.SX.sym("xr", 3, n + 1),
+                             "frame": ca.SX.sym("frame", 4)}  # origin (2), tangent (2)
+        P.update({nm: ca.SX.sym(nm, nk) for nm in _PROFILES})
+        # now_lam, now_h: da*lambda of the cells under the car now, their largest H;
+        # risk_on: 0 at a zero threshold (the risk row is then 0 <= thr)
+        P.update({nm: ca.SX.sym(nm) for nm in ("s_end", "thr", "now_lam", "now_h", "risk_on")})
+        p = ca.vertcat(P["x0"], ca.vec(P["xr"]), P["frame"], *(P[nm] for nm in _PROFILES),
+                       P["s_end"], P["thr"], P["now_lam"], P["now_h"], P["risk_on"])
+        return p, P
 
-        ``naive``: evaluate the profiles as plain sums of every basis function a stage can
-        reach (the same spline, the textbook way): the baseline of ``testbed bench nmpc``.
-        """
-        c = self.config
-        n, dt, L = c.horizon_steps, c.dt_s, self.wheelbase
+    def _span(self, kind: str, j: int) -> tuple[float, float]:
+        """The stations (relative to the frame's origin) that the ``kind`` row of stage ``j``
+        can reach: the rear axle starts up to one knot ahead of the origin (see _frame)."""
+        L, lead = self.wheelbase, self.lead_m
+        s_reach = self.v_max * self.config.dt_s * j + _KNOT_M
+        off = {"rear": lead, "front": L, "lead": L + lead, "axle": 0.0}[kind]
+        return off - 0.5, off + s_reach + 0.1
+
+    def _basis_range(self, s_lo: float, s_hi: float) -> tuple[int, int]:
+        """The first and last control point whose basis function is non-zero on [s_lo, s_hi]."""
         nk = self._knots.size
-        X = ca.SX.sym("X", 3, n + 1)
-        U = ca.SX.sym("U", 2, n)
-        x0 = ca.SX.sym("x0", 3)
-        xr = ca.SX.sym("xr", 3, n + 1)
-        frame = ca.SX.sym("frame", 4)  # origin (2), tangent (2)
-        c_lo, c_hi, c_los, c_his, c_lam, c_h, c_hs = (
-            ca.SX.sym(nm, nk)
-            for nm in ("c_lo", "c_hi", "c_los", "c_his", "c_lam", "c_h", "c_hs")
-        )
-        s_end = ca.SX.sym("s_end")
-        thr = ca.SX.sym("thr")
-        now_lam = ca.SX.sym("now_lam")  # da*lambda of the cells under the car now
-        now_h = ca.SX.sym("now_h")  # their largest H
-        risk_on = ca.SX.sym("risk_on")  # 0 at a zero threshold: the risk row is 0 <= thr
-        p = ca.vertcat(x0, ca.vec(xr), frame, c_lo, c_hi, c_los, c_his, c_lam, c_h, c_hs, s_end,
-                       thr, now_lam, now_h, risk_on)
+        lo_j = max(0, math.floor((s_lo - self._knots[0]) / _KNOT_M) - 2)
+        hi_j = min(nk - 1, math.ceil((s_hi - self._knots[0]) / _KNOT_M) + 2)
+        return lo_j, hi_j
+
+    def _interval_clamp(self, s_lo: float, s_hi: float) -> tuple[float, float]:
+        """The knot coordinate's clamp: the intervals whose four points are in range."""
+        lo_j, hi_j = self._basis_range(s_lo, s_hi)
+        return float(lo_j + 1), hi_j - 2 + 1 - 1e-9
+
+    def _profile(self, coef: Any, s: Any, span: tuple[float, float], clamp: tuple[Any, Any],
+                 lookups: list | None) -> Any:
+        """A profile (uniform cubic B-spline of control points ``coef``) at station ``s``.
+
+        ``lookups`` None: the textbook sum of every basis function non-zero on ``span`` (the
+        bench's baseline). Otherwise the spline on its knot interval ``i = floor(t)``, ``t``
+        clamped to ``clamp`` (floats, or symbols of a stage function): the derivatives then see
+        one cubic in the interval's local coordinate - far cheaper than summing every basis
+        function the stage can reach. The interval's four control points are a placeholder,
+        appended to ``lookups`` with the coefficients and the interval they are read from
+        (:func:`_interval_points`); derivatives treat them as constants.
+        """
+        if lookups is None:
+            lo_k, hi_k = self._basis_range(*span)
+            total = 0
+            for j in range(lo_k, hi_k + 1):
+                total += coef[j] * _bspline_kernel((s - self._knots[j]) / _KNOT_M)
+            return total
+        t = ca.fmin(ca.fmax((s - self._knots[0]) / _KNOT_M, clamp[0]), clamp[1])
+        i = ca.floor(t)
+        u = t - i
+        u2 = u * u
+        u3 = u2 * u
+        w = ((1 - u) ** 3 / 6, (3 * u3 - 6 * u2 + 4) / 6, (-3 * u3 + 3 * u2 + 3 * u + 1) / 6,
+             u3 / 6)
+        pts = ca.SX.sym(f"pts{len(lookups)}", 4)
+        lookups.append((pts, coef, i))
+        acc = 0
+        for m_off in range(4):
+            acc += pts[m_off] * w[m_off]
+        return acc
+
+    def _shared_terms(self, P: dict[str, Any], lookups: list | None) -> Any:
+        """What every stage uses and only the parameters decide: the band grace of the first
+        stages (4) and the corridor end's slack, as one column.
+
+        Grace at the bands' edges. The bands are conservative splines and plans run along their
+        edges, so after the frame moves on a lattice step or the map changes, the car can stand
+        at an edge heading out of the band (or a few mm outside it). A kinematic car cannot
+        turn back without moving on (psi^2 / (2 kappa_max): 2 cm at 0.1 rad), so with the
+        bands hard from the first stage on, only standing still would be feasible and IPOPT
+        reports the problem infeasible (the 0 J lane change ended in a fallback so). The first
+        stages may therefore use half the lateral margin, plus what the car is outside now,
+        fading to nothing after _BAND_RECOVERY_STEPS; the exact check still requires a
+        footprint clear of every blocked cell.
+        """
+        L = self.wheelbase
+        x0, frame = P["x0"], P["frame"]
         o, tng = frame[0:2], frame[2:4]
         nrm = ca.vertcat(-tng[1], tng[0])
         # where the front tyres are now (from the parameters): a car already standing at or
         # past the corridor's end (braking overshoot) may stay there, but not go further
         s_lead_now = ca.dot(x0[0:2] - o, tng) + L  # as the rows are placed (below)
-        end_slack = ca.fmin(s_end - s_lead_now - self.lead_m, 0.0)
-
-        points = _interval_points(nk)
-        lookups: list[tuple[Any, Any, Any]] = []  # (placeholder, coefficients, interval)
-
-        def field(coef: Any, s: Any, s_lo: float, s_hi: float) -> Any:
-            if naive:
-                lo_k = max(0, math.floor((s_lo - self._knots[0]) / _KNOT_M) - 2)
-                hi_k = min(nk - 1, math.ceil((s_hi - self._knots[0]) / _KNOT_M) + 2)
-                total = 0
-                for j in range(lo_k, hi_k + 1):
-                    total += coef[j] * _bspline_kernel((s - self._knots[j]) / _KNOT_M)
-                return total
-            # The uniform cubic B-spline at s, evaluated on its knot interval i = floor(t): the
-            # derivatives only see one cubic in the interval's local coordinate - far cheaper
-            # than summing every basis function the stage can reach. The interval's four
-            # control points are read from the coefficients by index (`points`, see
-            # _lookup_derivatives); here they are placeholders, constants to the derivatives.
-            lo_j = max(0, math.floor((s_lo - self._knots[0]) / _KNOT_M) - 2)
-            hi_j = min(nk - 1, math.ceil((s_hi - self._knots[0]) / _KNOT_M) + 2)
-            i_first, i_last = lo_j + 1, hi_j - 2  # intervals whose four points are in range
-            t = ca.fmin(ca.fmax((s - self._knots[0]) / _KNOT_M, i_first), i_last + 1 - 1e-9)
-            i = ca.floor(t)
-            u = t - i
-            u2 = u * u
-            u3 = u2 * u
-            w = ((1 - u) ** 3 / 6, (3 * u3 - 6 * u2 + 4) / 6, (-3 * u3 + 3 * u2 + 3 * u + 1) / 6,
-                 u3 / 6)
-            pts = ca.SX.sym(f"pts{len(lookups)}", 4)
-            lookups.append((pts, coef, i))
-            acc = 0
-            for m_off in range(4):
-                acc += pts[m_off] * w[m_off]
-            return acc
-
-        m, R = self.wheel.mass_kg, self.wheel.wheel_radius_m
-
-        def energy(v: Any, h: Any) -> Any:
-            hc = ca.fmin(ca.fmax(h, 0.0), R)
-            return 0.5 * m * v * v * (2.0 * R * hc - hc * hc) / (R * R)
-
-        # Grace at the bands' edges. The bands are conservative splines and plans run along
-        # their edges, so after the frame moves on a lattice step or the map changes, the car
-        # can stand at an edge heading out of the band (or a few mm outside it). A kinematic car
-        # cannot turn back without moving on (psi^2 / (2 kappa_max): 2 cm at 0.1 rad), so with
-        # the bands hard from the first stage on, only standing still would be feasible and
-        # IPOPT reports the problem infeasible (the 0 J lane change ended in a fallback so).
-        # The first stages may therefore use half the lateral margin, plus what the car is
-        # outside now, fading to nothing after _BAND_RECOVERY_STEPS; the exact check still
-        # requires a footprint clear of every blocked cell.
+        end_slack = ca.fmin(P["s_end"] - s_lead_now - self.lead_m, 0.0)
         head0 = ca.vertcat(ca.cos(x0[2]), ca.sin(x0[2]))
         s_r0, d_r0 = ca.dot(x0[0:2] - o, tng), ca.dot(x0[0:2] - o, nrm)
         s_f0 = ca.dot(x0[0:2] + L * head0 - o, tng)
         d_f0 = ca.dot(x0[0:2] + L * head0 - o, nrm)
         reach0 = _KNOT_M + 0.1
         grace_m = _BAND_GRACE_SHARE * self.lateral_margin_m
-        grace = (
-            ca.fmax(field(c_los, s_r0, -0.5, reach0) - d_r0, 0.0) + grace_m,
-            ca.fmax(d_r0 - field(c_his, s_r0, -0.5, reach0), 0.0) + grace_m,
-            ca.fmax(field(c_lo, s_f0, L - 0.5, L + reach0) - d_f0, 0.0) + grace_m,
-            ca.fmax(d_f0 - field(c_hi, s_f0, L - 0.5, L + reach0), 0.0) + grace_m,
+
+        def at(name: str, s: Any, span: tuple[float, float]) -> Any:
+            return self._profile(P[name], s, span, self._interval_clamp(*span), lookups)
+
+        rear_span, front_span = (-0.5, reach0), (L - 0.5, L + reach0)
+        return ca.vertcat(
+            ca.fmax(at("c_los", s_r0, rear_span) - d_r0, 0.0) + grace_m,
+            ca.fmax(d_r0 - at("c_his", s_r0, rear_span), 0.0) + grace_m,
+            ca.fmax(at("c_lo", s_f0, front_span) - d_f0, 0.0) + grace_m,
+            ca.fmax(d_f0 - at("c_hi", s_f0, front_span), 0.0) + grace_m,
+            end_slack,
         )
 
-        g, lbg, ubg = [X[:, 0] - x0], [0.0] * 3, [0.0] * 3
+    def _stage_terms(self, k: int, view: _StageView, P: dict[str, Any], shared: Any) -> _Stage:
+        """Stage ``k``'s rows (with bounds and kinds), cost terms and term of the risk sum, in
+        the variables and profiles of ``view`` (the whole horizon's, or a stage function's)."""
+        c = self.config
+        n, dt, L = c.horizon_steps, c.dt_s, self.wheelbase
+        m, R = self.wheel.mass_kg, self.wheel.wheel_radius_m
+        thr, risk_on = P["thr"], P["risk_on"]
+        now_lam, now_h = P["now_lam"], P["now_h"]
+        grace, end_slack = shared[0:4], shared[4]
+
+        def energy(v: Any, h: Any) -> Any:
+            hc = ca.fmin(ca.fmax(h, 0.0), R)
+            return 0.5 * m * v * v * (2.0 * R * hc - hc * hc) / (R * R)
+
+        rows: list[Any] = []
+        bounds: list[tuple[float, float]] = []
+        kinds: list[str] = []
+
+        def row(expr: Any, lo: float, hi: float, kind: str) -> None:
+            rows.append(expr)
+            bounds.append((lo, hi))
+            kinds.append(kind)
+
+        xk = view.x(k)
+        if k == 0:
+            for i in range(3):
+                row(xk[i] - P["x0"][i], 0.0, 0.0, f"x0.{i}")
+        _, d_r, _, d_f = view.geometry(k)
+        s_r = view.station("axle", k)
+        # The rows' stations ignore the heading: the front row is a wheelbase ahead of the
+        # rear axle's station, not L cos(yaw). With the heading in, a plan could hold the
+        # front row back by yawing (L (1 - cos) = 4.5 mm at 0.1 rad, worth a lot on a
+        # border's steep profile) and the plans swerved before every border to use it.
+        lam_rr = view.field("c_lam", "rear", k)
+        lo_f = view.field("c_lo", "front", k)
+        hi_f = view.field("c_hi", "front", k)
+        lam_f = view.field("c_lam", "lead", k)
+        if k < n:
+            # While a hazard lies between the rear and the front tyres the car is in the act
+            # of crossing it (front over, rear still to come): the speed of this step keeps
+            # within the threshold for the largest H in between. Without it the car speeds up
+            # on a bump's flat top between its axles' crossings and its tyres bounce onto the
+            # top (an addition to the paper's constraint).
+            h_span = view.field("c_hs", "lead", k)
+            straddle = _p_hit(lam_f - lam_rr) * energy(view.u(k)[0], h_span)
+            row(risk_on * straddle - thr, -ca.inf, 0.0, "straddle")
+        if k == 0:
+            risk = (1.0 - ca.exp(-now_lam)) * energy(view.u(0)[0], now_h)
+        else:
+            # the rear axle keeps to the band around the chosen route, inside the free band
+            # (one profile: see _coefficients), the front axle to the free band
+            lo_r = view.field("c_los", "axle", k)
+            hi_r = view.field("c_his", "axle", k)
+            fade = view.fade(k)
+            s_lead = view.station("lead", k)
+            for i, (expr, lo) in enumerate((
+                    (d_r - lo_r + fade * grace[0], 0.0), (hi_r - d_r + fade * grace[1], 0.0),
+                    (d_f - lo_f + fade * grace[2], 0.0), (hi_f - d_f + fade * grace[3], 0.0),
+                    (P["s_end"] - s_lead - end_slack, 0.0), (s_r, -0.5))):
+                row(expr, lo, ca.inf, f"band.{i}")
+            step = xk - _step(view.x(k - 1), view.u(k - 1), dt, L)
+            for i in range(3):
+                row(step[i], 0.0, 0.0, f"dyn.{i}")
+            h_f = view.field("c_h", "lead", k)
+            # survival includes the cells under the car now (counted once, as the exact model
+            # does: otherwise a hazard under the car counts again as the row goes on)
+            lam_prev = view.field("c_lam", "lead", k - 1)
+            survive = 1.0 - _p_hit(now_lam + lam_prev - view.field("c_lam", "lead", 0))
+            hit = _p_hit(lam_f - lam_prev) * energy(view.u(k - 1)[0], h_f)
+            risk = survive * hit
+            # The spline spreads a hazard over ~0.8 m of stations and starts it early, so in
+            # the sum its first collision can fall on a slow stage before the real border,
+            # with survival ~0 afterwards: a plan could speed up over the border itself.
+            # Each stage's own collision term must therefore also stay within the threshold
+            # (E[r] <= max_i r_i, so this alone is a sufficient bound for a hazard met with
+            # certainty, as a bump border is).
+            row(risk_on * hit - thr, -ca.inf, 0.0, "hit")
+            # The exact model counts a cell once, when the footprint's leading row first
+            # sweeps it, so the rear wheels that cross the same border afterwards add nothing
+            # to E[r] - but they do hit it. Their own collision term is bounded by the
+            # threshold too (an addition to the paper's constraint).
+            h_rr = view.field("c_h", "rear", k)
+            lam_rr_prev = view.field("c_lam", "rear", k - 1)
+            hit_rear = _p_hit(lam_rr - lam_rr_prev) * energy(view.u(k - 1)[0], h_rr)
+            row(risk_on * hit_rear - thr, -ca.inf, 0.0, "hit_rear")
+        e = xk - view.xr(k)
+        if k < n:
+            uk = view.u(k)
+            cost = [ca.mtimes([e.T, np.diag(c.q_diag), e]) + c.w_v * (uk[0] - self.v_max) ** 2]
+            if c.w_dv > 0 and k > 0:
+                cost.append(c.w_dv * (uk[0] - view.u(k - 1)[0]) ** 2)
+            if c.w_ddelta > 0 and k > 0:
+                cost.append(c.w_ddelta * (uk[1] - view.u(k - 1)[1]) ** 2)
+        else:
+            cost = [ca.mtimes([e.T, np.diag(c.qn_diag), e])]
+        return _Stage(rows, bounds, kinds, cost, risk)
+
+    def _risk_row(self, P: dict[str, Any], risk: Any) -> Any:
+        """The expected-risk row from the sum; at a zero threshold hazards are blocked instead,
+        and the row is a constant, satisfied one."""
+        return P["risk_on"] * risk - P["thr"] - (1.0 - P["risk_on"])
+
+    def _nlp(self, naive: bool = False, staged: bool = True) -> tuple[dict, list, list, float]:
+        """The NLP ``{x, p, f, g}`` with its row bounds (lbg, ubg) and the horizon.
+
+        ``staged``: one function per kind of stage, called in a loop, with derivative
+        functions assembled from theirs (:mod:`testbed.control.staged_nlp`; MX; what the
+        controller solves). Otherwise one SX graph of the whole horizon, with derivative
+        functions taken with the read points as constants (:func:`_lookup_derivatives`; the
+        reference the staged one is tested against). ``naive``: the whole horizon with the
+        profiles evaluated as plain sums of every basis function a stage can reach (the same
+        spline, the textbook way): the baseline of ``testbed bench nmpc``. The derivative
+        functions go to ``_derivatives`` (staged; the ones :attr:`native_options` gives IPOPT)
+        or to :attr:`reference_derivatives` (the whole-horizon graph's).
+        """
+        n = self.config.horizon_steps
+        if staged and not naive:
+            return self._staged_nlp()
+        p, P = self._parameters()
+        X = ca.SX.sym("X", 3, n + 1)
+        U = ca.SX.sym("U", 2, n)
+        lookups: list[tuple[Any, Any, Any]] | None = None if naive else []
+
+        def clamp(kind: str, j: int) -> tuple[float, float]:
+            return self._interval_clamp(*self._span(kind, j))
+
+        view = _StageView(self, lambda j: X[:, j], lambda j: U[:, j], lambda j: P["xr"][:, j],
+                          P, clamp, lambda k: max(0.0, 1.0 - (k - 1) / _BAND_RECOVERY_STEPS),
+                          lookups)
+        shared = self._shared_terms(P, lookups)
+        g: list[Any] = []
+        lbg: list[float] = []
+        ubg: list[float] = []
         # (stage, kind) of every row: how the duals of the last solve are shifted one stage on
         # to warm-start the next (see _shifted_duals)
-        tags: list[tuple[int, str]] = [(0, f"x0.{i}") for i in range(3)]
-        J = 0
-        Q, QN = np.diag(c.q_diag), np.diag(c.qn_diag)
-        risk = (1.0 - ca.exp(-now_lam)) * energy(U[0, 0], now_h)
-        lead = self.lead_m
-        lam_prev: Any = None
-        lam_front0: Any = None
-        lam_rr_prev: Any = None
+        tags: list[tuple[int, str]] = []
+        J: Any = 0
+        risk: Any = None
         for k in range(n + 1):
-            xk = X[:, k]
-            # how far the stage can be ahead of the frame's origin (the rear axle starts up to
-            # one lattice step ahead of it, see _frame)
-            s_reach = self.v_max * dt * k + _KNOT_M
-            pos = xk[0:2]
-            head = ca.vertcat(ca.cos(xk[2]), ca.sin(xk[2]))
-            s_r = ca.dot(pos - o, tng)
-            d_r = ca.dot(pos - o, nrm)
-            s_f = ca.dot(pos + L * head - o, tng)
-            d_f = ca.dot(pos + L * head - o, nrm)
-            # The rows' stations ignore the heading: the front row is a wheelbase ahead of the
-            # rear axle's station, not L cos(yaw). With the heading in, a plan could hold the
-            # front row back by yawing (L (1 - cos) = 4.5 mm at 0.1 rad, worth a lot on a
-            # border's steep profile) and the plans swerved before every border to use it.
-            s_lead = s_r + L + lead
-            s_rear = s_r + lead
-            lam_rr = field(c_lam, s_rear, lead - 0.5, lead + s_reach + 0.1)
-            lo_f = field(c_lo, s_f, L - 0.5, L + s_reach + 0.1)
-            hi_f = field(c_hi, s_f, L - 0.5, L + s_reach + 0.1)
-            lam_f = field(c_lam, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
-            if k < n:
-                # While a hazard lies between the rear and the front tyres the car is in the
-                # act of crossing it (front over, rear still to come): the speed of this step
-                # keeps within the threshold for the largest H in between. Without it the car
-                # speeds up on a bump's flat top between its axles' crossings and its tyres
-                # bounce onto the top (an addition to the paper's constraint).
-                h_span = field(c_hs, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
-                straddle = _p_hit(lam_f - lam_rr) * energy(U[0, k], h_span)
-                g.append(risk_on * straddle - thr)
-                lbg.append(-ca.inf)
-                ubg.append(0.0)
-                tags.append((k, "straddle"))
-            if k > 0:
-                # the rear axle keeps to the band around the chosen route, inside the free band
-                # (one profile: see _coefficients), the front axle to the free band
-                lo_r = field(c_los, s_r, -0.5, s_reach + 0.1)
-                hi_r = field(c_his, s_r, -0.5, s_reach + 0.1)
-                fade = max(0.0, 1.0 - (k - 1) / _BAND_RECOVERY_STEPS)
-                g += [d_r - lo_r + fade * grace[0], hi_r - d_r + fade * grace[1],
-                      d_f - lo_f + fade * grace[2], hi_f - d_f + fade * grace[3],
-                      s_end - s_lead - end_slack, s_r]
-                lbg += [0.0, 0.0, 0.0, 0.0, 0.0, -0.5]
-                ubg += [ca.inf] * 6
-                g.append(X[:, k] - _step(X[:, k - 1], U[:, k - 1], dt, L))
-                lbg += [0.0] * 3
-                ubg += [0.0] * 3
-                tags += [(k, f"band.{i}") for i in range(6)] + [(k, f"dyn.{i}") for i in range(3)]
-                h_f = field(c_h, s_lead, L + lead - 0.5, L + lead + s_reach + 0.1)
-                # survival includes the cells under the car now (counted once, as the exact
-                # model does: otherwise a hazard under the car counts again as the row goes on)
-                survive = 1.0 - _p_hit(now_lam + lam_prev - lam_front0)
-                hit = _p_hit(lam_f - lam_prev) * energy(U[0, k - 1], h_f)
-                risk += survive * hit
-                # The spline spreads a hazard over ~0.8 m of stations and starts it early, so in
-                # the sum above its first collision can fall on a slow stage before the real
-                # border, with survival ~0 afterwards: a plan could speed up over the border
-                # itself. Each stage's own collision term must therefore also stay within the
-                # threshold (E[r] <= max_i r_i, so this alone is a sufficient bound for a
-                # hazard met with certainty, as a bump border is).
-                g.append(risk_on * hit - thr)
-                lbg.append(-ca.inf)
-                ubg.append(0.0)
-                tags.append((k, "hit"))
-                # The exact model counts a cell once, when the footprint's leading row first
-                # sweeps it, so the rear wheels that cross the same border afterwards add
-                # nothing to E[r] - but they do hit it. Their own collision term is bounded
-                # by the threshold too (an addition to the paper's constraint).
-                h_rr = field(c_h, s_rear, lead - 0.5, lead + s_reach + 0.1)
-                hit_rear = _p_hit(lam_rr - lam_rr_prev) * energy(U[0, k - 1], h_rr)
-                g.append(risk_on * hit_rear - thr)
-                lbg.append(-ca.inf)
-                ubg.append(0.0)
-                tags.append((k, "hit_rear"))
-            else:
-                lam_front0 = lam_f
-            lam_prev = lam_f
-            lam_rr_prev = lam_rr
-            e = xk - xr[:, k]
-            if k < n:
-                J += ca.mtimes([e.T, Q, e]) + c.w_v * (U[0, k] - self.v_max) ** 2
-                if c.w_dv > 0 and k > 0:
-                    J += c.w_dv * (U[0, k] - U[0, k - 1]) ** 2
-                if c.w_ddelta > 0 and k > 0:
-                    J += c.w_ddelta * (U[1, k] - U[1, k - 1]) ** 2
-            else:
-                J += ca.mtimes([e.T, QN, e])
-        # at a zero threshold hazards are blocked instead; keep a constant, satisfied row
-        g.append(risk_on * risk - thr - (1.0 - risk_on))
+            stage = self._stage_terms(k, view, P, shared)
+            g += stage.rows
+            lbg += [lo for lo, _ in stage.bounds]
+            ubg += [hi for _, hi in stage.bounds]
+            tags += [(k, kind) for kind in stage.kinds]
+            for term in stage.cost:
+                J += term
+            risk = stage.risk if risk is None else risk + stage.risk
+        g.append(self._risk_row(P, risk))
         lbg.append(-ca.inf)
         ubg.append(0.0)
         tags.append((n, "risk"))
-        assert len(tags) == len(lbg)
         self._row_tags = tags
         w = ca.vertcat(ca.vec(X), ca.vec(U))
         gv = ca.vertcat(*g)
-        if naive:
+        if lookups is None:
             return {"x": w, "p": p, "f": J, "g": gv}, lbg, ubg, n
         # the profiles evaluated at the same station (4 fields at the rear axle, 3 at the lead
         # row...) share their knot-interval computations: merged, with the intervals read
+        points = _interval_points(self._knots.size)
         n_g = gv.shape[0]
         merged = ca.cse(ca.vertcat(J, gv, *[i for _, _, i in lookups]))
         J, gv = merged[0], merged[1 : 1 + n_g]
         reads = [(ph, points(coef, merged[1 + n_g + k]))
                  for k, (ph, coef, _) in enumerate(lookups)]
-        nlp, self._derivatives = _lookup_derivatives(w, p, J, gv, reads)
+        nlp, self.reference_derivatives = _lookup_derivatives(w, p, J, gv, reads)
         return nlp, lbg, ubg, n
+
+    def _staged_nlp(self) -> tuple[dict, list, list, float]:
+        """:meth:`_nlp` as stage functions (:mod:`testbed.control.staged_nlp`): stage 0, stage
+        1 (whose previous stage is the first), stages 2 to n - 1 (one function, called in a
+        loop, with the profiles' interval clamps and the grace's fade as per-stage constants)
+        and stage n."""
+        n = self.config.horizon_steps
+        p, P = self._parameters()
+        points = _interval_points(self._knots.size)
+        shared_sym = ca.SX.sym("shared", 5)
+        shared_lookups: list[tuple[Any, Any, Any]] = []
+        shared = _with_reads(self._shared_terms(P, shared_lookups), shared_lookups, points)
+        groups = [[0]] + ([[1]] if n > 1 else []) + ([list(range(2, n))] if n > 2 else []) + \
+            [[n]]
+        blocks, kinds, bounds = [], [], []
+        for stages in groups:
+            block, stage = self._stage_block(stages, P, shared_sym, points)
+            blocks.append(block)
+            kinds += [(s, kind) for s in stages for kind in stage.kinds]
+            bounds += [b for _ in stages for b in stage.bounds]
+        s_sym = ca.SX.sym("S")
+        nlp, self._derivatives = staged.staged_nlp(
+            3 * (n + 1) + 2 * n, p.numel(), p, blocks, (shared_sym, shared),
+            (s_sym, self._risk_row(P, s_sym)))
+        self._row_tags = [*kinds, (n, "risk")]
+        bounds.append((-ca.inf, 0.0))
+        return nlp, [lo for lo, _ in bounds], [hi for _, hi in bounds], n
+
+    def _stage_block(self, stages: list[int], P: dict[str, Any], shared: Any,
+                     points: ca.Function) -> tuple[staged.StageBlock, _Stage]:
+        """The stage function of ``stages`` (consecutive, the same kind): written for the
+        first of them in its own symbols, with the profiles' clamps of the stage and of its
+        predecessor as constants (the first stage's are the same for all)."""
+        n = self.config.horizon_steps
+        k = stages[0]
+        # the stages it refers to: itself, its predecessor, the first
+        refs = sorted({k, max(k - 1, 0), 0})
+        slots = [("x", j) for j in refs] + [("u", j) for j in refs
+                                            if j < n and j in (k, k - 1)]
+        z = {slot: ca.SX.sym(f"{slot[0]}{slot[1]}", 3 if slot[0] == "x" else 2)
+             for slot in slots}
+        clamps: dict[tuple[str, int], Any] = {}  # (kind, offset to k): its two constants
+        fade = ca.SX.sym("fade")
+        fades: list[Any] = []
+        xr = ca.SX.sym("xr", 3)
+        lookups: list[tuple[Any, Any, Any]] = []
+
+        def clamp(kind: str, j: int) -> tuple[Any, Any]:
+            if j == 0:
+                return self._interval_clamp(*self._span(kind, 0))
+            if (kind, j - k) not in clamps:
+                clamps[(kind, j - k)] = ca.SX.sym(f"clamp_{kind}{j - k}", 2)
+            sym = clamps[(kind, j - k)]
+            return sym[0], sym[1]
+
+        def fade_of(_k: int) -> Any:
+            fades[:] = [fade]
+            return fade
+
+        view = _StageView(self, lambda j: z[("x", j)], lambda j: z[("u", j)], lambda _j: xr,
+                          P, clamp, fade_of, lookups)
+        stage = self._stage_terms(k, view, P, shared)
+        cost: Any = 0
+        for term in stage.cost:
+            cost += term
+        rows = ca.vertcat(*stage.rows)
+        n_r = rows.shape[0]
+        exprs = ca.cse(ca.vertcat(cost, rows, stage.risk, *[i for _, _, i in lookups]))
+        reads = tuple((ph, points(coef, exprs[2 + n_r + j]))
+                      for j, (ph, coef, _) in enumerate(lookups))
+        nu0 = 3 * (n + 1)  # where the controls start in the variables
+
+        def var_index(s: int) -> list[int]:
+            idx: list[int] = []
+            for kind, j in slots:
+                jj = j if j == 0 else j - k + s
+                idx += ([3 * jj + i for i in range(3)] if kind == "x"
+                        else [nu0 + 2 * jj + i for i in range(2)])
+            return idx
+
+        def constants(s: int) -> list[float]:
+            vals = [v for kind, off in clamps for v in self._interval_clamp(
+                *self._span(kind, s + off))]
+            return vals + [max(0.0, 1.0 - (s - 1) / _BAND_RECOVERY_STEPS)] * len(fades)
+
+        c_all = ca.vertcat(*clamps.values(), *fades)
+        block = staged.StageBlock(
+            name="corridor_stages" if len(stages) > 1 else f"corridor_stage{k}",
+            z=ca.vertcat(*[z[s] for s in slots]), c=c_all, q=xr, f=exprs[0],
+            rows=exprs[1 : 1 + n_r], sums=exprs[1 + n_r], lookups=reads,
+            var_index=np.array([var_index(s) for s in stages], int),
+            # the reference states follow x0 (3) in the parameters
+            param_index=np.array([[3 + 3 * s + i for i in range(3)] for s in stages], int),
+            consts=np.array([constants(s) for s in stages], float).reshape(
+                len(stages), c_all.numel()))
+        return block, stage
 
     @property
     def native_options(self) -> dict[str, Any]:

@@ -20,8 +20,9 @@ generated (CasADi's own options, such as ``calc_lam_p``, and IPOPT's Hessian app
 IPOPT's run-time options, such as its tolerances, do not): a changed NLP gets a new library,
 never a stale one. A
 library is written under a temporary name and renamed, so concurrent builds cannot leave a
-partial file. Building takes about 20 s (-O1; when the functions were twice as large, -O2 took
-80 s instead of 60 s and was no faster).
+partial file. Building takes about 10 s (-O1; the corridor NMPC's C is 0.9 MB since its NLP is
+written stage by stage, :mod:`testbed.control.staged_nlp`; when its functions were 2-4x larger,
+-O2 took 1.8x as long and was no faster).
 
 **g from the Jacobian's evaluation.** IPOPT asks for the constraints and their Jacobian at the
 same points (a one-iteration warm solve: three of each), and the generated ``nlp_jac_g``
@@ -280,10 +281,10 @@ def native_nlp(
     """The shared library of ``nlp``'s IPOPT functions, from the cache or built now.
 
     Args:
-        nlp: ``{x, p, f, g}`` of SX expressions (what ``nlpsol`` is given).
+        nlp: ``{x, p, f, g}`` of SX or MX expressions (what ``nlpsol`` is given).
         solver_options: the ``nlpsol`` options the functions are generated with.
         mode: ``"off"`` (never), ``"cached"`` (use a library built before, never compile),
-            ``"build"`` (compile when missing; about 20 s).
+            ``"build"`` (compile when missing; about 10 s).
         name: the library's file-name prefix.
         on_build: called with a one-line message before compiling (a progress note).
     """
@@ -301,7 +302,7 @@ def native_nlp(
         return NativeNLP(None, "expression graphs (no native library built yet: "
                                "`testbed compile` builds it)")
     if on_build is not None:
-        on_build(f"compiling the NMPC's functions with {compiler} (once, about 20 s) "
+        on_build(f"compiling the NMPC's functions with {compiler} (once, about 10 s) "
                  f"into {folder}")
     t0 = time.perf_counter()
     try:

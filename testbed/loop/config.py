@@ -66,7 +66,7 @@ class RunOptions:
         nmpc_native: the corridor NMPC's NLP functions as a native library
             (:mod:`testbed.control.native`; the same plans, ~20 % faster solves): ``"cached"``
             (default) when ``testbed compile`` or a benchmark built it before, ``"build"``
-            compiles it first when missing (about 20 s, once), ``"off"`` never.
+            compiles it first when missing (about 10 s, once), ``"off"`` never.
     """
 
     scenario_path: Path

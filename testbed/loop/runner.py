@@ -119,7 +119,7 @@ class ClosedLoop:
         progress: optional callback ``progress(sim_time_s, duration_s, status_text)`` called a few
             times per simulated second (the CLI draws a progress bar with it).
         on_note: optional callback for one-line notes during the set-up (a native NMPC build
-            that is about to take ~20 s).
+            that is about to take ~10 s).
     """
 
     def __init__(

@@ -2,7 +2,7 @@
 
 For each scenario's robot (default: the speed-bump scenario's), the corridor NMPC's NLP
 functions are written as C and compiled with the system's C compiler into the cache
-(:mod:`testbed.control.native`; about 20 s each). Later runs load them (``testbed run``'s
+(:mod:`testbed.control.native`; about 10 s each). Later runs load them (``testbed run``'s
 default ``--native cached``): the same plans, ~20 % faster solves. Exit code 1 when no library
 could be built (no C compiler, or the build failed), with the reason. To rebuild, delete the
 cache folder it prints.
@@ -42,7 +42,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "compile", help="build the NMPC's native NLP functions once (C compiler, ~20 s)",
+        "compile", help="build the NMPC's native NLP functions once (C compiler, ~10 s)",
         description=__doc__,
     )
     parser.add_argument("scenarios", nargs="*", metavar="SCENARIO",

@@ -185,7 +185,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--native", choices=NATIVE_MODES, default="cached",
         help="the NMPC's NLP functions as native code (same plans, ~20%% faster solves): "
         "'cached' (default) if `testbed compile` built them before, 'build' compiles them "
-        "first when missing (C compiler, about 20 s, once), 'off' never",
+        "first when missing (C compiler, about 10 s, once), 'off' never",
     )
     p.add_argument("--gui", action="store_true", help="open the PyBullet GUI (needs a display)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
