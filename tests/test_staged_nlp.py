@@ -141,3 +141,13 @@ def test_blocks_check_their_shapes() -> None:
         staged.StageBlock(name="bad", z=z, c=ca.SX(0, 1), q=ca.SX(0, 1), f=z[0], rows=z,
                           sums=ca.SX(0, 1), lookups=(), var_index=np.zeros((3, 1), int),
                           param_index=np.zeros((3, 0), int), consts=np.zeros((3, 0)))
+
+
+def test_a_block_may_not_repeat_a_variable() -> None:
+    # the Hessian's assembly keeps one of each symmetric pair by the NLP's order of variables
+    z = ca.SX.sym("z", 2)
+    with pytest.raises(ValueError, match="repeats a variable"):
+        staged.StageBlock(name="twice", z=z, c=ca.SX(0, 1), q=ca.SX(0, 1), f=z[0] * z[1],
+                          rows=z, sums=ca.SX(0, 1), lookups=(),
+                          var_index=np.array([[0, 1], [2, 2]]),
+                          param_index=np.zeros((2, 0), int), consts=np.zeros((2, 0)))

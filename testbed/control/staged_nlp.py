@@ -74,6 +74,11 @@ class StageBlock:
                                  ("consts", self.consts, self.c.numel())):
             if arr.shape != (n, width):
                 raise ValueError(f"{self.name}: {name} has shape {arr.shape}, not {(n, width)}")
+        # the Hessian's assembly keeps one of each symmetric pair by the global order: two
+        # local variables of one instance must not be the same NLP variable
+        for i, row in enumerate(self.var_index):
+            if len(set(row.tolist())) != row.size:
+                raise ValueError(f"{self.name}: instance {i} repeats a variable: {row.tolist()}")
 
 
 def _nonzeros(expr: Any) -> Any:
@@ -83,8 +88,8 @@ def _nonzeros(expr: Any) -> Any:
 
 def _pattern(expr: Any) -> tuple[np.ndarray, np.ndarray]:
     """(row, column) of each structural nonzero of ``expr``, in nonzero order."""
-    sp = expr.sparsity()
-    return np.asarray(sp.get_triplet()[0], int), np.asarray(sp.get_triplet()[1], int)
+    rows, cols = expr.sparsity().get_triplet()
+    return np.asarray(rows, int), np.asarray(cols, int)
 
 
 def _gather(vector: Any, index: np.ndarray) -> Any:
@@ -113,8 +118,8 @@ def staged_nlp(
             order, followed by the rows of ``finish``.
         derived: ``(d, expr)``: the SX symbol ``d`` the blocks use for values computed once
             from the parameters, and its expression in ``p`` (may contain reads).
-        finish: SX column of the last rows, in ``p`` and the SX symbol ``S`` (the sums:
-            ``finish`` is a pair ``(S, rows)``); affine in ``S``.
+        finish: ``(S, rows)``: the SX symbol ``S`` of the sums and the SX column of the
+            NLP's last rows in ``S`` and ``p``, affine in ``S``.
 
     Returns:
         ``nlp``, and ``{"grad_f", "jac_g", "hess_lag"}`` as ``nlpsol`` takes them (named as it
@@ -231,14 +236,14 @@ def staged_nlp(
                              zip(jr_r, jr_c, strict=True)]
             jac_sums_map += [(int(r), int(vi[c])) for r, c in zip(js_r, js_c, strict=True)]
             for r, c in zip(h_r, h_c, strict=True):
-                a, bb = int(vi[r]), int(vi[c])
+                row, col = int(vi[r]), int(vi[c])
                 # the local Hessian is full and symmetric: (r, c) and (c, r) both appear;
                 # keep one of each pair, in the upper triangle of the global one
-                hess_map.append((a, bb) if a < bb or (a == bb and r == c) else None)
+                hess_map.append((row, col) if row <= col else None)
         row0 += rows_here * n
 
     def assemble(name: str, n_loc: int, targets: list[tuple[int, int] | None],
-                 shape: tuple[int, int], weights: Any = None) -> tuple[ca.Function, Any]:
+                 shape: tuple[int, int]) -> ca.Function:
         """An SX function: the local nonzeros -> the global matrix, entries summed in order."""
         loc = ca.SX.sym("loc", n_loc)
         acc: dict[tuple[int, int], Any] = {}
@@ -248,16 +253,16 @@ def staged_nlp(
         keys = sorted(acc, key=lambda rc: (rc[1], rc[0]))  # column-major
         sp = ca.Sparsity.triplet(shape[0], shape[1], [r for r, _ in keys],
                                  [c for _, c in keys])
-        return ca.Function(name, [loc], [ca.SX(sp, ca.vertcat(*[acc[k] for k in keys]))]), sp
+        return ca.Function(name, [loc], [ca.SX(sp, ca.vertcat(*[acc[k] for k in keys]))])
 
     n_f = sum(b.instances for b in blocks)
-    f_sum, _ = assemble("stage_sum_f", n_f, [(0, 0)] * n_f, (1, 1))
+    f_sum = assemble("stage_sum_f", n_f, [(0, 0)] * n_f, (1, 1))
     # the sums, each added up in stage order, block by block, instance by instance
     # (ca.vec(s.T) lists sum j of every instance before sum j + 1)
     s_targets: list[tuple[int, int] | None] = []
     for b in blocks:
         s_targets += [(j, 0) for j in range(n_sums) for _ in range(b.instances)]
-    s_sum, _ = assemble("stage_sum_s", len(s_targets), s_targets, (n_sums, 1))
+    s_sum = assemble("stage_sum_s", len(s_targets), s_targets, (n_sums, 1))
     finish_fn = ca.Function("stage_finish", [s_sym, p], [finish_rows])
 
     def constraints(rows: list[Any], sums: list[Any]) -> Any:
@@ -266,16 +271,16 @@ def staged_nlp(
 
     f_all = f_sum(ca.vertcat(*f_parts))
     g_all = constraints(g_parts, s_parts)
-    grad_fn, _ = assemble("stage_grad_f", len(grad_map), grad_map, (n_w, 1))
+    grad_fn = assemble("stage_grad_f", len(grad_map), grad_map, (n_w, 1))
     grad_all = grad_fn(ca.vertcat(*grad_parts))
     # the Jacobian: the stages' own rows, and the finish rows through the sums (slope . dS/dw)
-    dS_fn, _ = assemble("stage_jac_sums", len(jac_sums_map), jac_sums_map, (n_sums, n_w))
+    dS_fn = assemble("stage_jac_sums", len(jac_sums_map), jac_sums_map, (n_sums, n_w))
     dS = dS_fn(ca.vertcat(*jac_sum_parts))
     slope_fn = ca.Function("stage_finish_slope", [p], [ca.densify(slope)])
-    jr_fn, _ = assemble("stage_jac_rows", len(jac_rows_map), jac_rows_map,
+    jr_fn = assemble("stage_jac_rows", len(jac_rows_map), jac_rows_map,
                         (n_rows - len(tail), n_w))
     jac_all = ca.vertcat(jr_fn(ca.vertcat(*jac_row_parts)), ca.mtimes(slope_fn(pm), dS))
-    h_fn, _ = assemble("stage_hess", len(hess_map), hess_map, (n_w, n_w))
+    h_fn = assemble("stage_hess", len(hess_map), hess_map, (n_w, n_w))
     hess_all = h_fn(ca.vertcat(*hess_parts))
 
     nlp = {"x": w, "p": pm, "f": f_all, "g": g_all}
