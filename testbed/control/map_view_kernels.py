@@ -188,13 +188,20 @@ def fill_window(
     arrays): returns whether a cell was filled, and then whole-map copies of lambda, H and
     known with the window's filled values (the elevation is only used inside).
 
-    One copy of the window is filled in place: the gap fill reads observed cells only and
-    writes unobserved ones, and the hole passes visit only the unobserved cells (a few
-    percent of the window; the planner's ~140 x 120 window took ~190 us, with a pass over
-    every cell for each step and copies for the gaps' output)."""
-    known = known_map[y0:y1, x0:x1].copy()
-    lam = lam_map[y0:y1, x0:x1].copy()
-    hgt = hgt_map[y0:y1, x0:x1].copy()
+    The whole-map copies are filled in place through their windows: the gap fill reads
+    observed cells only and writes unobserved ones, and the hole passes visit only the
+    unobserved cells (a few percent of the window; the planner's ~140 x 120 window took
+    ~190 us, with a pass over every cell for each step and copies for the gaps' output).
+    Copies of the windows, written back afterwards, cost 15-55 us more a call when the caches
+    are cold (the 150 calls of the 3 J replay, the same arrays)."""
+    # the whole-map copies, filled in place through their windows (no copies of the windows
+    # to write back); the elevation is only read outside the window's copy
+    known_out = known_map.copy()
+    lam_out = lam_map.copy()
+    hgt_out = hgt_map.copy()
+    known = known_out[y0:y1, x0:x1]
+    lam = lam_out[y0:y1, x0:x1]
+    hgt = hgt_out[y0:y1, x0:x1]
     elev = elev_map[y0:y1, x0:x1].copy()
     ys, xs = _unobserved(known)
     changed = False
@@ -218,10 +225,4 @@ def fill_window(
                                    lambda_max_per_m2, min_known_neighbours, passes)
     if not changed:  # the map as it is (empty arrays: the caller keeps its own)
         return False, np.empty((0, 0)), np.empty((0, 0)), np.empty((0, 0), np.bool_)
-    lam_out = lam_map.copy()
-    hgt_out = hgt_map.copy()
-    known_out = known_map.copy()
-    lam_out[y0:y1, x0:x1] = lam
-    hgt_out[y0:y1, x0:x1] = hgt
-    known_out[y0:y1, x0:x1] = known
     return True, lam_out, hgt_out, known_out
