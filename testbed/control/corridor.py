@@ -300,6 +300,12 @@ class _StageView:
         return self._fields[key]
 
 
+def _fade(k: int) -> float:
+    """The share of the band grace stage ``k`` may use (1 at the first stage with bands, 0
+    from _BAND_RECOVERY_STEPS on; see CorridorNMPC._shared_terms)."""
+    return max(0.0, 1.0 - (k - 1) / _BAND_RECOVERY_STEPS)
+
+
 def _with_reads(expr: Any, lookups: list[tuple[Any, Any, Any]], points: ca.Function) -> Any:
     """``expr`` with its placeholders replaced by the reads they stand for (the intervals'
     computations merged first)."""
@@ -641,8 +647,7 @@ class CorridorNMPC:
             return self._interval_clamp(*self._span(kind, j))
 
         view = _StageView(self, lambda j: X[:, j], lambda j: U[:, j], lambda j: P["xr"][:, j],
-                          P, clamp, lambda k: max(0.0, 1.0 - (k - 1) / _BAND_RECOVERY_STEPS),
-                          lookups)
+                          P, clamp, _fade, lookups)
         shared = self._shared_terms(P, lookups)
         g: list[Any] = []
         lbg: list[float] = []
@@ -715,6 +720,8 @@ class CorridorNMPC:
         predecessor as constants (the first stage's are the same for all)."""
         n = self.config.horizon_steps
         k = stages[0]
+        # one function for several stages only where they have the same terms
+        assert len(stages) == 1 or all(1 < s < n for s in stages), stages
         # the stages it refers to: itself, its predecessor, the first
         refs = sorted({k, max(k - 1, 0), 0})
         slots = [("x", j) for j in refs] + [("u", j) for j in refs
@@ -763,7 +770,7 @@ class CorridorNMPC:
         def constants(s: int) -> list[float]:
             vals = [v for kind, off in clamps for v in self._interval_clamp(
                 *self._span(kind, s + off))]
-            return vals + [max(0.0, 1.0 - (s - 1) / _BAND_RECOVERY_STEPS)] * len(fades)
+            return vals + [_fade(s)] * len(fades)
 
         c_all = ca.vertcat(*clamps.values(), *fades)
         block = staged.StageBlock(
@@ -771,8 +778,9 @@ class CorridorNMPC:
             z=ca.vertcat(*[z[s] for s in slots]), c=c_all, q=xr, f=exprs[0],
             rows=exprs[1 : 1 + n_r], sums=exprs[1 + n_r], lookups=reads,
             var_index=np.array([var_index(s) for s in stages], int),
-            # the reference states follow x0 (3) in the parameters
-            param_index=np.array([[3 + 3 * s + i for i in range(3)] for s in stages], int),
+            # the reference states follow x0 in the parameters (_parameters)
+            param_index=np.array([[P["x0"].numel() + 3 * s + i for i in range(3)]
+                                  for s in stages], int),
             consts=np.array([constants(s) for s in stages], float).reshape(
                 len(stages), c_all.numel()))
         return block, stage
