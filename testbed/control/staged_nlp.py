@@ -5,7 +5,7 @@ one expression graph, its generated C is straight-line code the size of the whol
 corridor NMPC's Hessian was 600 KB of machine code, its Jacobian 370 KB. On this shared virtual
 machine, whose caches go to the neighbours between control steps, fetching that code again
 cost more than running it: the Hessian's calls of a solve took 0.08 ms back to back and
-0.22-0.24 ms with 20 ms between the solves. Here every kind of stage is one SX function of its
+0.22-0.26 ms with 20 ms between the solves. Here every kind of stage is one SX function of its
 own local variables (its state and control, its predecessor's, the first state: the stages'
 variables overlap), called once per stage (a serial ``map``: a loop in the generated C), and
 the whole NLP is an MX graph that gathers the stages' variables, calls them and assembles
