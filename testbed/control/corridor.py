@@ -285,9 +285,13 @@ class _StageView:
         if (kind, j) not in self._stations:
             s_r, _, s_f, _ = self.geometry(j)
             L, lead = self._nmpc.wheelbase, self._nmpc.lead_m
-            self._stations[(kind, j)] = {"rear": lambda: s_r + lead, "front": lambda: s_f,
-                                         "lead": lambda: s_r + L + lead,
-                                         "axle": lambda: s_r}[kind]()
+            if kind == "rear":
+                station = s_r + lead
+            elif kind == "lead":
+                station = s_r + L + lead
+            else:
+                station = {"front": s_f, "axle": s_r}[kind]
+            self._stations[(kind, j)] = station
         return self._stations[(kind, j)]
 
     def field(self, name: str, kind: str, j: int) -> Any:
@@ -306,16 +310,25 @@ def _fade(k: int) -> float:
     return max(0.0, 1.0 - (k - 1) / _BAND_RECOVERY_STEPS)
 
 
-def _with_reads(expr: Any, lookups: list[tuple[Any, Any, Any]], points: ca.Function) -> Any:
-    """``expr`` with its placeholders replaced by the reads they stand for (the intervals'
-    computations merged first)."""
-    if not lookups:
-        return expr
+def _merged_reads(
+    expr: Any, lookups: list[tuple[Any, Any, Any]], points: ca.Function
+) -> tuple[Any, list[tuple[Any, Any]]]:
+    """``expr`` (a column) with common subexpressions merged together with the lookups'
+    intervals (the profiles evaluated at one station share their knot-interval computations),
+    and each lookup's placeholder paired with its read (``points`` at its merged interval)."""
     n = expr.numel()
     merged = ca.cse(ca.vertcat(expr, *[i for _, _, i in lookups]))
-    held = ca.vertcat(*[ph for ph, _, _ in lookups])
-    read = ca.vertcat(*[points(coef, merged[n + k]) for k, (_, coef, _) in enumerate(lookups)])
-    return ca.substitute(merged[:n], held, read)
+    reads = [(ph, points(coef, merged[n + k])) for k, (ph, coef, _) in enumerate(lookups)]
+    return merged[:n], reads
+
+
+def _with_reads(expr: Any, lookups: list[tuple[Any, Any, Any]], points: ca.Function) -> Any:
+    """``expr`` with its placeholders replaced by the reads they stand for."""
+    if not lookups:
+        return expr
+    merged, reads = _merged_reads(expr, lookups, points)
+    return ca.substitute(merged, ca.vertcat(*[ph for ph, _ in reads]),
+                         ca.vertcat(*[rd for _, rd in reads]))
 
 
 class CorridorNMPC:
@@ -446,6 +459,10 @@ class CorridorNMPC:
         """The knot coordinate's clamp: the intervals whose four points are in range."""
         lo_j, hi_j = self._basis_range(s_lo, s_hi)
         return float(lo_j + 1), hi_j - 2 + 1 - 1e-9
+
+    def _stage_clamp(self, kind: str, j: int) -> tuple[float, float]:
+        """The knot coordinate's clamp of the ``kind`` row of stage ``j`` (:meth:`_span`)."""
+        return self._interval_clamp(*self._span(kind, j))
 
     def _profile(self, coef: Any, s: Any, span: tuple[float, float], clamp: tuple[Any, Any],
                  lookups: list | None) -> Any:
@@ -643,11 +660,8 @@ class CorridorNMPC:
         U = ca.SX.sym("U", 2, n)
         lookups: list[tuple[Any, Any, Any]] | None = None if naive else []
 
-        def clamp(kind: str, j: int) -> tuple[float, float]:
-            return self._interval_clamp(*self._span(kind, j))
-
         view = _StageView(self, lambda j: X[:, j], lambda j: U[:, j], lambda j: P["xr"][:, j],
-                          P, clamp, _fade, lookups)
+                          P, self._stage_clamp, _fade, lookups)
         shared = self._shared_terms(P, lookups)
         g: list[Any] = []
         lbg: list[float] = []
@@ -675,15 +689,10 @@ class CorridorNMPC:
         gv = ca.vertcat(*g)
         if lookups is None:
             return {"x": w, "p": p, "f": J, "g": gv}, lbg, ubg, n
-        # the profiles evaluated at the same station (4 fields at the rear axle, 3 at the lead
-        # row...) share their knot-interval computations: merged, with the intervals read
-        points = _interval_points(self._knots.size)
-        n_g = gv.shape[0]
-        merged = ca.cse(ca.vertcat(J, gv, *[i for _, _, i in lookups]))
-        J, gv = merged[0], merged[1 : 1 + n_g]
-        reads = [(ph, points(coef, merged[1 + n_g + k]))
-                 for k, (ph, coef, _) in enumerate(lookups)]
-        nlp, self.reference_derivatives = _lookup_derivatives(w, p, J, gv, reads)
+        merged, reads = _merged_reads(ca.vertcat(J, gv), lookups,
+                                      _interval_points(self._knots.size))
+        nlp, self.reference_derivatives = _lookup_derivatives(w, p, merged[0], merged[1:],
+                                                               reads)
         return nlp, lbg, ubg, n
 
     def _staged_nlp(self) -> tuple[dict, list, list, float]:
@@ -736,7 +745,7 @@ class CorridorNMPC:
 
         def clamp(kind: str, j: int) -> tuple[Any, Any]:
             if j == 0:
-                return self._interval_clamp(*self._span(kind, 0))
+                return self._stage_clamp(kind, 0)
             if (kind, j - k) not in clamps:
                 clamps[(kind, j - k)] = ca.SX.sym(f"clamp_{kind}{j - k}", 2)
             sym = clamps[(kind, j - k)]
@@ -752,11 +761,8 @@ class CorridorNMPC:
         cost: Any = 0
         for term in stage.cost:
             cost += term
-        rows = ca.vertcat(*stage.rows)
-        n_r = rows.shape[0]
-        exprs = ca.cse(ca.vertcat(cost, rows, stage.risk, *[i for _, _, i in lookups]))
-        reads = tuple((ph, points(coef, exprs[2 + n_r + j]))
-                      for j, (ph, coef, _) in enumerate(lookups))
+        n_r = len(stage.rows)
+        exprs, reads = _merged_reads(ca.vertcat(cost, *stage.rows, stage.risk), lookups, points)
         nu0 = 3 * (n + 1)  # where the controls start in the variables
 
         def var_index(s: int) -> list[int]:
@@ -768,15 +774,14 @@ class CorridorNMPC:
             return idx
 
         def constants(s: int) -> list[float]:
-            vals = [v for kind, off in clamps for v in self._interval_clamp(
-                *self._span(kind, s + off))]
+            vals = [v for kind, off in clamps for v in self._stage_clamp(kind, s + off)]
             return vals + [_fade(s)] * len(fades)
 
         c_all = ca.vertcat(*clamps.values(), *fades)
         block = staged.StageBlock(
             name="corridor_stages" if len(stages) > 1 else f"corridor_stage{k}",
             z=ca.vertcat(*[z[s] for s in slots]), c=c_all, q=xr, f=exprs[0],
-            rows=exprs[1 : 1 + n_r], sums=exprs[1 + n_r], lookups=reads,
+            rows=exprs[1 : 1 + n_r], sums=exprs[1 + n_r], lookups=tuple(reads),
             var_index=np.array([var_index(s) for s in stages], int),
             # the reference states follow x0 in the parameters (_parameters)
             param_index=np.array([[P["x0"].numel() + 3 * s + i for i in range(3)]
@@ -788,9 +793,9 @@ class CorridorNMPC:
     @property
     def native_options(self) -> dict[str, Any]:
         """The ``nlpsol`` options of the first-guess solver, which the native library's
-        functions are generated with (part of its cache key): IPOPT's, and the NLP's
-        derivative functions (``grad_f``, ``jac_g``, ``hess_lag``, see
-        :func:`_lookup_derivatives`)."""
+        functions are generated with (part of its cache key): IPOPT's, and the staged NLP's
+        derivative functions (``grad_f``, ``jac_g``, ``hess_lag``, assembled by
+        :func:`testbed.control.staged_nlp.staged_nlp`)."""
         if self._derivatives is None:
             self._nlp()
         assert self._derivatives is not None
