@@ -37,7 +37,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Mapping
-from types import MappingProxyType
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -130,7 +129,7 @@ class Command:
     def __post_init__(self) -> None:
         object.__setattr__(self, "speed_mps", float(self.speed_mps))
         object.__setattr__(self, "steer_rad", float(self.steer_rad))
-        object.__setattr__(self, "diagnostics", MappingProxyType(dict(self.diagnostics)))
+        object.__setattr__(self, "diagnostics", dict(self.diagnostics))
 
     @classmethod
     def none(cls, reason: str, diagnostics: Mapping[str, Any] | None = None) -> Command:
