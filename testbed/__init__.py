@@ -8,9 +8,15 @@ Layers (each a sub-package, wired together only by :mod:`testbed.loop`):
 - :mod:`testbed.sensors`  the ray-cast 3D lidar;
 - :mod:`testbed.mapping`  elevation map and Lambda-Field (pure numpy);
 - :mod:`testbed.risk`     Joule risk of a wheel impact and of a path (pure numpy);
-- :mod:`testbed.control`  the risk-constrained NMPC (CasADi; never touches the simulator);
+- :mod:`testbed.control`  the controller API, the exact-risk shield and the risk-constrained
+  NMPC (CasADi; never touches the simulator);
+- :mod:`testbed.controllers` the shipped controllers and how ``--controller NAME`` finds one;
 - :mod:`testbed.logs`     MCAP writing and reading;
-- :mod:`testbed.cli`      the ``testbed`` command.
+- :mod:`testbed.cli`      the ``testbed`` command;
+- :mod:`testbed.env`      :class:`Env`: the closed loop stepped by the caller's own code.
+
+``testbed.Env``, ``testbed.Command``, ``testbed.Plan`` and ``testbed.Observation`` are imported
+on first use (``import testbed`` stays light for the command line).
 """
 
 from importlib import metadata as _metadata
@@ -20,4 +26,15 @@ try:
 except _metadata.PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
-__all__ = ["__version__"]
+__all__ = ["Command", "Env", "Observation", "Plan", "__version__"]
+
+_LAZY = {"Env": "testbed.env", "Command": "testbed.control.api",
+         "Plan": "testbed.control.api", "Observation": "testbed.control.api"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'testbed' has no attribute {name!r}")

@@ -134,15 +134,35 @@ def test_three_joule_crosses_the_bump_slowly_within_the_threshold(run_3j) -> Non
     _assert_no_forbidden_contacts(result, log)
 
 
-def test_the_run_reports_the_percentiles_of_the_logged_nmpc_steps(run_3j) -> None:
+def test_the_run_reports_the_percentiles_of_the_logged_controller_steps(run_3j) -> None:
     result, log = run_3j
     ms = np.array([m.data["solve_ms"] for m in log.topic("/control")])
-    stats = result.nmpc_step_ms
+    stats = result.controller_step_ms
     assert stats["n"] == ms.size > 200  # one per control period of the ~25 s run
     assert stats["p50"] == pytest.approx(np.percentile(ms, 50), rel=1e-12)
     assert stats["p99"] == pytest.approx(np.percentile(ms, 99), rel=1e-12)
     assert stats["max"] == ms.max() and stats["mean"] == pytest.approx(ms.mean(), rel=1e-12)
-    assert result.to_json()["nmpc_step_ms"] == stats
+    assert result.to_json()["controller_step_ms"] == stats
+    shield_ms = np.array([m.data["shield_ms"] for m in log.topic("/control")])
+    assert result.shield_ms["p50"] == pytest.approx(np.percentile(shield_ms, 50), rel=1e-12)
+
+
+@pytest.mark.parametrize("name", ["run_0j", "run_3j", "run_40j", "run_closed", "run_curb_3j"])
+def test_the_shield_agrees_with_the_nmpcs_own_verification(name, request) -> None:
+    # the NMPC verifies its plans with the same exact model on the same view of the map: the
+    # shield around it re-checks every command and never has to step in
+    result, log = request.getfixturevalue(name)
+    assert result.shield["checked"] == log.counts["/control"] > 0
+    assert result.shield["rejected"] == result.shield["faults"] == 0, result.shield
+    assert result.shield["over_threshold"] == 0
+    verdicts = {m.data["shield"] for m in log.topic("/control")}
+    assert verdicts <= {"passed", "fallback"}
+    # a fallback happens only where the NMPC itself found no verified plan
+    for m in log.topic("/control"):
+        if m.data["shield"] == "fallback":
+            assert m.data["rejected"].startswith("no command"), m.data
+    assert result.controller["name"] == "nmpc"
+    assert log.metadata_json("run")["controller"]["target"].endswith(":NMPCController")
 
 
 def test_forty_joule_crosses_faster_and_arrives_sooner(run_3j, run_40j) -> None:
@@ -202,7 +222,7 @@ def _messages(path: Path) -> dict[str, list]:
             data = message.data
             if channel.topic == "/control":
                 payload = json.loads(data)
-                del payload["solve_ms"], payload["solver_ms"]
+                del payload["solve_ms"], payload["shield_ms"], payload["diagnostics"]["solver_ms"]
                 data = payload
             per_topic.setdefault(channel.topic, []).append((message.log_time, data))
     return per_topic

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from testbed.compiled import NativeMode
 from testbed.config import param, validate_fields
@@ -46,14 +46,18 @@ class RunOptions:
             speed command short of the goal.
         gui: open the PyBullet GUI (needs a display).
         log_point_clouds: write every scan to ``/lidar/points``.
-        nmpc_time_budget_ms: wall-clock budget of one NMPC step; a plan from a later solve is
-            not executed (fallback). The simulation waits for the controller, so by default the
-            budget is generous and runs are reproducible whatever the machine's load; the solve
-            times are logged in ``/control`` either way. Pass 80 (ms) to emulate the real-time
-            deadline of the 100 ms control period.
-        controller: ``"corridor"`` (default: :class:`~testbed.control.corridor.CorridorNMPC`,
-            the map as 1-D corridor profiles) or ``"patch"`` (:class:`~testbed.control.RiskNMPC`,
-            2-D spline patches of the map; slower).
+        nmpc_time_budget_ms: wall-clock budget of one controller step (the NMPC's deadline:
+            a plan from a later solve is not executed). The simulation waits for the
+            controller, so by default the budget is generous and runs are reproducible
+            whatever the machine's load; the solve times are logged in ``/control`` either
+            way. Pass 80 (ms) to emulate the real-time deadline of the 100 ms control period.
+        controller: which controller drives (:mod:`testbed.controllers`): a shipped name
+            (``"nmpc"``, the default; ``"pure-pursuit"``, ``"speed-cap"``), an installed
+            entry point of the group ``testbed.controllers``, or ``package.module:Class``.
+        controller_options: the controller's options (its ``config_class`` fields).
+        shield: verify every command with the exact risk model and fall back when it fails
+            (:mod:`testbed.control.shield`); False runs the controller bare (still verified
+            and logged).
         worker: where the recorder (log writing, wheel-contact analysis) and the perception
             (lidar, mapper) run: ``"process"`` (default) in a worker process beside the loop
             (:mod:`testbed.loop.worker`), ``"inline"`` in the loop's process. Same messages
@@ -79,7 +83,9 @@ class RunOptions:
     gui: bool = False
     log_point_clouds: bool = True
     nmpc_time_budget_ms: float = param(5000.0, gt=0.0)
-    controller: Literal["corridor", "patch"] = "corridor"
+    controller: str = "nmpc"
+    controller_options: dict[str, Any] = dataclasses.field(default_factory=dict)
+    shield: bool = True
     worker: Literal["process", "inline"] = "process"
     map_latency_scans: int = param(1, ge=0)
     nmpc_native: NativeMode = "cached"

@@ -100,6 +100,7 @@ class ContactMonitor:
         self.impacts: list[dict[str, Any]] = []
         self.max_wheel_energy_j = 0.0
         self.obstacle_speeds_mps: dict[str, float] = {}
+        self._period_energy: dict[str, float] = {}
 
     def step(self, step: int, points: tuple, states: tuple | None) -> None:
         """The raw measurement after physics step number ``step`` (time ``step * dt_s``)."""
@@ -123,6 +124,8 @@ class ContactMonitor:
                 peak["touching"] = w.touching
             if w.energy_j > self.max_wheel_energy_j:
                 self.max_wheel_energy_j = w.energy_j
+            if w.energy_j > self._period_energy.get(w.name, 0.0):
+                self._period_energy[w.name] = w.energy_j
         self._last = contacts
         if step % spec.steps_per_wheel_log == 0:
             self.logger.log_json("/wheels/contact", time_s, {
@@ -130,6 +133,20 @@ class ContactMonitor:
                 "wheels": peaks,
             })
             self._peaks = {}
+
+    def take_period_energy(self) -> dict[str, float]:
+        """Each wheel's largest tyre energy [J] since the last call (then forgotten)."""
+        out, self._period_energy = self._period_energy, {}
+        return out
+
+    def last_contacts(self) -> dict[str, dict[str, Any]]:
+        """Each wheel's contact after the last physics step: normal force [N], compression
+        [m], energy [J] and what it touches."""
+        if self._last is None:
+            return {}
+        return {w.name: {"normal_force_n": w.normal_force_n, "compression_m": w.compression_m,
+                         "energy_j": w.energy_j, "touching": w.touching or ""}
+                for w in self._last.wheels}
 
     def vehicle_speed(self, speed_mps: float) -> None:
         """The car's speed now: counted as the speed over each obstacle a wheel touched in the

@@ -36,6 +36,24 @@ def _number(flag: str, text: str | None, *, minimum: float, integer: bool = Fals
     return value
 
 
+def controller_options(items: list[str]) -> dict:
+    """``KEY=VALUE`` flags as a mapping; VALUE is read as a TOML value (``1.5``, ``true``,
+    ``"text"``, ``[1, 2]``), else kept as a string."""
+    import tomllib
+
+    out: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError("command line", "--controller-option", "must be KEY=VALUE", item)
+        try:
+            out[key] = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = text
+    return out
+
+
 def default_log_path(scenario: Path, risk_j: float | None) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     risk = "default" if risk_j is None else f"{risk_j:g}"
@@ -43,6 +61,8 @@ def default_log_path(scenario: Path, risk_j: float | None) -> Path:
 
 
 def _summary_lines(result) -> list[str]:
+    ctl, info, shield = result.controller, result.controller_info, result.shield
+    step = result.controller_step_ms
     lines = [
         f"outcome: {result.outcome}" + (f" ({result.stop_reason})" if result.stop_reason else "")
         + (f" ({result.collision})" if result.collision else "")
@@ -52,11 +72,17 @@ def _summary_lines(result) -> list[str]:
         f"({result.sim_time_s / max(result.wall_time_s, 1e-9):.1f}x real time; the loop after "
         f"{result.setup_s:.1f} s of setup: "
         f"{result.sim_time_s / max(result.wall_time_s - result.setup_s, 1e-9):.1f}x)",
+        f"controller: {ctl.get('name', '?')} ({ctl.get('target', '?')}, version "
+        f"{ctl.get('version', '?')})" + (f"; functions: {info['functions']}"
+                                         if info.get("functions") else ""),
+        f"shield: {'on' if shield.get('enabled', True) else 'OFF (bare run)'}; "
+        f"{shield.get('fallbacks', 0)} fallbacks, {shield.get('rejected', 0)} commands "
+        f"rejected, {shield.get('faults', 0)} controller faults, "
+        f"{shield.get('over_threshold', 0)} executed plans over the threshold",
         f"max predicted risk of an executed plan: {result.max_predicted_risk_j:.3f} J",
-        f"NMPC functions: {result.nmpc_functions or '-'}",
-        *([f"NMPC step: p50 {result.nmpc_step_ms['p50']:.1f} ms, p99 "
-           f"{result.nmpc_step_ms['p99']:.1f} ms, max {result.nmpc_step_ms['max']:.1f} ms "
-           f"({result.nmpc_step_ms['n']} steps)"] if result.nmpc_step_ms else []),
+        *([f"controller step: p50 {step['p50']:.1f} ms, p99 {step['p99']:.1f} ms, max "
+           f"{step['max']:.1f} ms ({step['n']} steps); shield p50 "
+           f"{result.shield_ms.get('p50', 0.0):.2f} ms"] if step else []),
         f"max measured wheel energy: {result.max_wheel_energy_j:.3f} J",
     ]
     for name, speed in sorted(result.obstacle_speeds_mps.items()):
@@ -81,6 +107,12 @@ def _handle(args: argparse.Namespace) -> int:
     duration = _number("--duration", args.duration, minimum=1e-9)
     budget = _number("--nmpc-budget-ms", args.nmpc_budget_ms, minimum=1e-9)
     latency = _number("--map-latency", args.map_latency, minimum=0, integer=True)
+    options = controller_options(args.controller_option)
+    if args.native is not None:
+        options["native"] = args.native
+    from testbed.controllers import resolve
+
+    resolve(args.controller)  # an unknown or broken controller: refused before anything runs
     if args.out:
         out = Path(args.out)
     else:
@@ -94,7 +126,7 @@ def _handle(args: argparse.Namespace) -> int:
     from testbed.loop.config import RunOptions
     from testbed.loop.runner import ClosedLoop
 
-    options = RunOptions(
+    run_options = RunOptions(
         scenario_path=scenario,
         out_path=out,
         risk_threshold_j=risk,
@@ -102,6 +134,8 @@ def _handle(args: argparse.Namespace) -> int:
         duration_s=duration,
         lidar_backend=args.lidar_backend,
         controller=args.controller,
+        controller_options=options,
+        shield=not args.no_shield,
         gui=args.gui,
         worker="inline" if args.no_worker else "process",
         nmpc_native=args.native,
@@ -109,10 +143,10 @@ def _handle(args: argparse.Namespace) -> int:
         **({} if latency is None else {"map_latency_scans": latency}),
     )
     if args.json:
-        loop = ClosedLoop(options, on_note=note)
+        loop = ClosedLoop(run_options, on_note=note)
         result = loop.run()
     else:
-        result = _run_with_progress(ClosedLoop, options, note)
+        result = _run_with_progress(ClosedLoop, run_options, note)
     if args.json:
         print(json.dumps(result.to_json()))
     else:
@@ -163,8 +197,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", metavar="S", help="simulated-time limit in seconds")
     p.add_argument("--lidar-backend", choices=("embree", "pybullet"), default="embree")
     p.add_argument(
-        "--controller", choices=("corridor", "patch"), default="corridor",
-        help="NMPC formulation: 1-D corridor profiles (fast) or 2-D spline patches",
+        "--controller", metavar="NAME", default="nmpc",
+        help="the controller: a shipped one (nmpc, pure-pursuit, speed-cap; `testbed "
+        "controllers` lists them), an installed entry point, or package.module:ClassName "
+        "importable from the current directory (default nmpc)",
+    )
+    p.add_argument(
+        "--controller-option", metavar="KEY=VALUE", action="append", default=[],
+        help="an option of the controller (repeatable; VALUE parsed as TOML, else a string)",
+    )
+    p.add_argument(
+        "--no-shield", action="store_true",
+        help="run the controller bare: its commands are verified and logged but never "
+        "replaced (to measure what the shield prevents)",
     )
     p.add_argument(
         "--nmpc-budget-ms", metavar="MS",
@@ -182,8 +227,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="record and map in the loop's process instead of a worker process (same log)",
     )
     p.add_argument(
-        "--native", choices=NATIVE_MODES, default="cached",
-        help="the NMPC's NLP functions as native code (same plans, ~20%% faster solves): "
+        "--native", choices=NATIVE_MODES, default=None,
+        help="nmpc option: the NLP's functions as native code (same plans, faster solves): "
         "'cached' (default) if `testbed compile` built them before, 'build' compiles them "
         "first when missing (C compiler, about 10 s, once), 'off' never",
     )

@@ -1,0 +1,108 @@
+"""``nmpc``: the paper's risk-constrained NMPC (:class:`~testbed.control.corridor.CorridorNMPC`)
+as a closed-loop controller.
+
+Each step it solves the NMPC with ``E[r] <= threshold`` as a hard constraint on the observed
+map and returns the plan it verified with the exact model; when no solve gives a verified plan
+it returns :meth:`Command.none <testbed.control.api.Command.none>` and the shield falls back.
+When the shield executed something else than its plan (a fallback), the next solve starts from
+what was executed, as the NMPC's own warm start would have.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Literal
+
+import numpy as np
+
+from testbed.compiled import NativeMode
+from testbed.config import param, validate_fields
+from testbed.control.api import Command, Observation, Plan, RunContext
+
+
+@dataclasses.dataclass(frozen=True)
+class NMPCOptions:
+    """Options of the ``nmpc`` controller (``--controller-option KEY=VALUE``).
+
+    Attributes:
+        native: the NLP's functions as native code: ``"cached"`` when ``testbed compile`` built
+            them, ``"build"`` compiles them first when missing (about 10 s, once), ``"off"``.
+        lateral_margin_m: clearance kept between the footprint and blocked cells.
+        contact_lead_m: how far ahead of an axle the tyres meet a border.
+        route_tolerance_m: half-width of the band around the route the rear axle keeps to.
+        occlusion_gap_m: unobserved runs up to this long are filled conservatively.
+    """
+
+    native: Literal["off", "cached", "build"] = "cached"
+    lateral_margin_m: float = param(0.1, ge=0.0)
+    contact_lead_m: float = param(0.2, ge=0.0)
+    route_tolerance_m: float = param(0.3, gt=0.0)
+    occlusion_gap_m: float = param(0.6, ge=0.0)
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+
+
+class NMPCController:
+    """The corridor NMPC under the controller API (see the module docstring)."""
+
+    config_class = NMPCOptions
+    version = "1"
+
+    def __init__(self, config: NMPCOptions | None = None) -> None:
+        self.config = config or NMPCOptions()
+        self._nmpc: Any = None
+        self._last_controls: np.ndarray | None = None
+
+    def reset(self, context: RunContext) -> None:
+        from testbed.control import NMPCConfig
+        from testbed.control.corridor import CorridorNMPC
+
+        c = self.config
+        native: NativeMode = c.native
+        if self._nmpc is None or self._nmpc.robot is not context.robot:
+            self._nmpc = CorridorNMPC(
+                NMPCConfig(time_budget_ms=context.time_budget_ms), context.robot,
+                lateral_margin_m=c.lateral_margin_m, contact_lead_m=c.contact_lead_m,
+                route_tolerance_m=c.route_tolerance_m, occlusion_gap_m=c.occlusion_gap_m,
+                native=native, on_native_build=context.on_note)
+        self._nmpc.ensure_built()  # the solver, before the run's clock starts
+        self._nmpc.reset()
+        self._last_controls = None
+
+    def describe(self) -> dict[str, Any]:
+        nmpc = self._nmpc
+        return {"functions": "" if nmpc is None else nmpc.native_note,
+                **dataclasses.asdict(self.config)}
+
+    @property
+    def nmpc(self) -> Any:
+        """The :class:`~testbed.control.corridor.CorridorNMPC` (after :meth:`reset`)."""
+        return self._nmpc
+
+    def step(self, observation: Observation) -> Command:
+        nmpc = self._nmpc
+        executed = observation.executed
+        if executed is not None and (self._last_controls is None
+                                     or not np.array_equal(executed.controls,
+                                                           self._last_controls)):
+            _adopt_plan(nmpc, executed.poses_xy_yaw, executed.controls)
+        r = nmpc.step(observation.pose_xy_yaw, observation.map, observation.reference_xy,
+                      observation.risk_threshold_j, forbidden=observation.forbidden)
+        diagnostics = {"solver_ms": r.solver_ms, "iterations": r.iterations, "guess": r.guess,
+                       "attempts": "; ".join(r.candidates), "status": r.status}
+        if r.fallback is not None:
+            self._last_controls = None
+            return Command.none(r.fallback, diagnostics)
+        controls = nmpc._last_plan[1]
+        self._last_controls = controls
+        return Command(
+            float(r.speed_mps), float(r.steer_rad),
+            Plan(controls[:, 0], controls[:, 1], nmpc.config.dt_s, r.plan_xy_yaw),
+            predicted_risk_j=float(r.exact_risk_j), diagnostics=diagnostics)
+
+
+def _adopt_plan(nmpc: Any, poses: np.ndarray, controls: np.ndarray) -> None:
+    nmpc._last_plan = (np.array(poses), np.array(controls))
+    nmpc._last_w = np.concatenate([poses.reshape(-1), controls.reshape(-1)])
+    nmpc._last_duals = None  # not a solution: no multipliers to reuse
