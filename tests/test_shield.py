@@ -55,41 +55,41 @@ def test_a_plan_within_the_threshold_passes_and_is_executed_as_commanded() -> No
         d.executed.poses_xy_yaw, kinematics.rollout(pose, plan.controls, DT, CAR.wheelbase_m))
 
 
-def test_a_plan_over_the_threshold_falls_back_to_the_last_plan_shifted_then_to_a_stop() -> None:
+def test_a_plan_over_the_threshold_is_cut_to_its_longest_verified_prefix() -> None:
     snap = road_map()
-    shield = Shield(CAR)
-    safe = Plan(np.r_[np.full(10, 1.0), np.zeros(20)], np.zeros(30), DT)  # stops at 13 m
-    first = shield.decide(_obs((10.0, 4.0, 0.0), snap, 3.0), Command(1.0, 0.0, safe))
-    assert first.verdict == "passed"
-    # one period later, a reckless plan: full speed over the border
-    pose = tuple(first.executed.poses_xy_yaw[1])
+    pose = (11.0, 4.0, 0.0)
     fast = _straight(1.5)
     assert _exact(snap, pose, fast) > 3.0
-    d = shield.decide(_obs(pose, snap, 3.0), Command(1.5, 0.0, fast))
-    assert d.verdict == "fallback" and d.fallback == "last plan shifted"
-    assert d.reason is not None and "over the threshold" in d.reason
-    assert d.speed_mps == 1.0 and d.exact_risk_j <= 3.0
-    np.testing.assert_array_equal(d.executed.speeds_mps, np.r_[np.full(9, 1.0), np.zeros(21)])
-    # no plan was ever verified: a rejected first command stops at once
-    d0 = Shield(CAR).decide(_obs((12.0, 4.0, 0.0), snap, 3.0), Command(1.5, 0.0, fast))
+    d = Shield(CAR).decide(_obs(pose, snap, 3.0), Command(1.5, 0.0, fast))
+    assert d.verdict == "fallback" and "over the threshold" in d.reason
+    assert d.fallback.startswith("command, stopping after ")
+    keep = int(d.fallback.split()[3])
+    np.testing.assert_array_equal(d.executed.speeds_mps, np.r_[np.full(keep, 1.5),
+                                                               np.zeros(30 - keep)])
+    assert d.speed_mps == 1.5 and d.exact_risk_j <= 3.0
+    # the longest: one period more is over the threshold
+    longer = Plan(np.r_[np.full(keep + 1, 1.5), np.zeros(29 - keep)], np.zeros(30), DT)
+    assert _exact(snap, pose, longer) > 3.0
+    # not even one period verifies (the front tyres 5 cm short of the border): a stop
+    d0 = Shield(CAR).decide(_obs((13.85, 4.0, 0.0), snap, 0.0), Command(1.5, 0.0, fast))
     assert d0.verdict == "fallback" and d0.fallback == STOP and d0.speed_mps == 0.0
 
 
-def test_a_run_of_rejections_walks_along_one_plan_to_its_stop() -> None:
+def test_a_run_of_faults_walks_along_the_last_plan_to_its_stop() -> None:
     snap = road_map()
     shield = Shield(CAR)
     pose = (10.0, 4.0, 0.0)
-    shield.decide(_obs(pose, snap, 0.0), Command(1.0, 0.0, _straight(1.0)))  # 3 m: no border
+    first = shield.decide(_obs(pose, snap, 0.0), Command(1.0, 0.0, _straight(1.0)))
+    assert first.verdict == "passed"  # 3 m ahead: the front row stays short of the border
     speeds = []
     for _ in range(40):
-        d = shield.decide(_obs(pose, snap, 0.0), Command(1.5, 0.0, _straight(1.5)))
+        pose = tuple(shield._last.poses_xy_yaw[1])
+        d = shield.decide(_obs(pose, snap, 0.0), Command.none("lost"))
         assert d.verdict == "fallback" and d.exact_risk_j == 0.0
         speeds.append(d.speed_mps)
-        pose = tuple(d.executed.poses_xy_yaw[1])
-    # the car keeps to the verified plan, then stops short of the border (front row in front)
-    assert speeds[0] == 1.0 and speeds[-1] == 0.0
-    front = pose[0] + CAR.wheelbase_m + 0.2
-    assert front < 15.0
+    # the car keeps to the verified plan, one period less each step, then stops short of it
+    assert speeds[:29] == [1.0] * 29 and speeds[29:] == [0.0] * 11
+    assert pose[0] + CAR.wheelbase_m + 0.2 < 15.0
 
 
 def test_a_command_without_a_plan_is_checked_held_over_the_horizon() -> None:

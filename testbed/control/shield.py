@@ -14,12 +14,19 @@ The rule (also in :mod:`testbed.control.api`):
    exempt: a roof lidar cannot see them). The map is the planner's view of it
    (:mod:`testbed.control.map_view`: short occlusion gaps and isolated holes filled with the
    worst of their observed bounds), filled on a window that covers every candidate.
-3. A rejected command, a controller fault (an exception, a non-finite command) and
-   :meth:`~testbed.control.api.Command.none` are replaced by the first of these that verifies:
+3. A rejected command is cut to its longest verified prefix followed by a stop (the command
+   is executed now, and the plan the shield holds ends in a stop before what made it fail: the
+   least intervention that keeps the controller's intent). When not even one period of it
+   verifies, and for a controller fault (an exception, a non-finite command) or
+   :meth:`~testbed.control.api.Command.none`, the first of these that verifies is executed:
    the last executed plan shifted by one period (its last interval a stop), that plan stopping
    after ``k`` periods for ``k = N-1 .. 1``, or stopping now (always returned: in the kinematic
    model ``r = 0`` at ``v = 0``). What is executed becomes the plan the next fallback shifts,
-   so a run of rejections walks along one plan to its stop.
+   so a run of faults walks along one plan to its stop.
+
+The guarantee is the kinematic model's: it stops at once, the car brakes in some centimetres
+(a 1.5 m/s stop takes the testbed car ~0.2 m); the footprint's rows sit at the tyres' contact
+points, ``contact_lead_m`` ahead of each axle.
 
 Bare mode (``enabled=False``, ``testbed run --no-shield``) verifies the same way but executes
 the controller's command anyway (a fault or a non-finite command is a stop: nothing else can be
@@ -191,6 +198,15 @@ class Shield:
                     "passed" if verdict.ok else "bare", None if verdict.ok else verdict.reason,
                     None, None, deviation, checks, (time.perf_counter() - t0) * 1e3)
             reason = verdict.reason
+            if self.config.enabled:
+                prefix = self._verified_prefix(st, proposal, check)
+                if prefix is not None:
+                    keep, plan, verdict = prefix
+                    self._last = plan
+                    return ShieldDecision(
+                        command.speed_mps, command.steer_rad, plan, verdict.exact_risk_j,
+                        "fallback", reason, f"command, stopping after {keep} steps", None,
+                        deviation, checks, (time.perf_counter() - t0) * 1e3)
         if not self.config.enabled:  # bare: a fault or no command can only be a stop
             name, stop = STOP, self._rolled(st, np.zeros((self.config.horizon_steps, 2)),
                                             self.config.dt_s)
@@ -207,6 +223,30 @@ class Shield:
                     verdict.exact_risk_j, "fallback", reason, name, fault, deviation, checks,
                     (time.perf_counter() - t0) * 1e3)
         raise AssertionError("unreachable: stopping is always returned")
+
+    def _verified_prefix(self, st: np.ndarray, proposal: Plan, check: Any
+                         ) -> tuple[int, Plan, Verdict] | None:
+        """The proposal's longest verified prefix followed by a stop: ``(k, plan, verdict)``
+        for the largest ``k`` whose plan verifies, None when not even one period does.
+        A prefix sweeps a subset of the longer one's cells at the same speeds (the cells under
+        the stopped car count at v = 0), so its E[r] and its unknown or forbidden cells grow
+        with ``k``: a bisection finds the largest."""
+        controls = proposal.controls
+        if controls.shape[0] < 2 or controls[0, 0] == 0.0:
+            return None
+        best: tuple[int, Plan, Verdict] | None = None
+        lo, hi = 1, controls.shape[0] - 1  # k = N is the proposal itself, rejected
+        while lo <= hi:
+            keep = (lo + hi) // 2
+            trunc = controls.copy()
+            trunc[keep:, 0] = 0.0
+            plan = self._rolled(st, trunc, proposal.dt_s)
+            verdict = check(plan)
+            if verdict.ok:
+                best, lo = (keep, plan, verdict), keep + 1
+            else:
+                hi = keep - 1
+        return best
 
     def _proposal(self, st: np.ndarray, command: Command) -> Plan:
         if command.plan is not None:
