@@ -8,7 +8,8 @@ import math
 
 import numpy as np
 
-from testbed.control import NMPCConfig, simulate
+from testbed.control import NMPCConfig
+from testbed.control.kinematics import rollout
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk import Footprint, path_risk
 
@@ -61,7 +62,7 @@ def drive(ctl, snap: MapSnapshot, start, thr: float, steps: int, forbidden=None,
     for _ in range(steps):
         r = ctl.step(st, snap, ref, thr, forbidden)
         out.append((st.copy(), r))
-        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
+        st = rollout(st, np.array([[r.speed_mps, r.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
     return out, st
 
 

@@ -1,4 +1,4 @@
-"""Unit checks of the NMPC's parts: spline fields, map crop, reference states, verification."""
+"""Unit checks of the NMPC's parts: the kinematic model, reference states, verification."""
 
 from __future__ import annotations
 
@@ -10,8 +10,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from testbed.control import simulate
-from testbed.control.fields import BLOCKED, HEIGHT, LAMBDA, evaluate_numpy, prepare_crop
+from testbed.control.kinematics import rollout
 from testbed.control.reference import path_geometry, project_onto_path, reference_states
 from testbed.control.verify import sanitize, start_risk, verify_plan
 from testbed.mapping.snapshot import MapSnapshot
@@ -19,77 +18,6 @@ from testbed.risk import Footprint, WheelModel
 
 WHEEL = WheelModel(150_000.0, 50.0, 0.25)
 FOOT = Footprint(width_m=0.7, row_offsets_m=(0.9, 0.0))
-
-
-def test_bspline_reproduces_linear_fields_exactly():
-    # a uniform cubic B-spline with control points sampled from a linear function is that
-    # function (partition of unity + linear precision); tolerance 1e-12
-    n, res = 20, 0.1
-    iy, ix = np.mgrid[0:n, 0:n]
-    cx, cy = (ix + 0.5) * res, (iy + 0.5) * res
-    coeffs = (0.3 + 2.0 * cx - 1.5 * cy)[None]
-    rng = np.random.default_rng(0)
-    px = rng.uniform(0.3, 1.6, 200)
-    py = rng.uniform(0.3, 1.6, 200)
-    vals = evaluate_numpy(coeffs, px, py, res)[0]
-    np.testing.assert_allclose(vals, 0.3 + 2.0 * px - 1.5 * py, atol=1e-12)
-
-
-def test_bspline_is_zero_two_cells_away_and_nonnegative():
-    n, res = 20, 0.1
-    c = np.zeros((1, n, n))
-    c[0, 10, 10] = 1.0  # cell centre (1.05, 1.05)
-    x = np.linspace(0.3, 1.7, 141)
-    v = evaluate_numpy(c, x, np.full_like(x, 1.05), res)[0]
-    assert np.all(v >= 0.0)
-    assert np.all(v[np.abs(x - 1.05) >= 0.2 - 1e-9] == 0.0)
-    assert v.max() == pytest.approx(4.0 / 9.0, abs=1e-12)  # (2/3)^2 at the centre
-
-
-def test_crop_blocks_unknown_forbidden_offmap_and_nonfinite():
-    ny, nx = 30, 30
-    lam = np.zeros((ny, nx))
-    lam[5, 5] = np.nan
-    known = np.ones((ny, nx), bool)
-    known[10, 12] = False
-    forbidden = np.zeros((ny, nx), bool)
-    forbidden[20, 3] = True
-    hgt = np.zeros((ny, nx))
-    hgt[15, 15] = 0.07
-    snap = MapSnapshot.synthetic(lam, hgt, known=known)
-    crop = prepare_crop(
-        snap,
-        (1.5, 1.5),
-        40,
-        forbidden=forbidden,
-        lambda_cap_per_m2=100.0,
-        height_cap_m=0.25,
-        dilate_cells=2,
-        block_hazards=False,
-    )
-    assert crop.nonfinite_cells == 1
-    off = (np.array(crop.origin_xy) / 0.1).round().astype(int)  # crop cell of map cell (0, 0)
-    b = crop.coeffs[BLOCKED]
-
-    def at(iy, ix):
-        return b[iy - off[1], ix - off[0]]
-
-    assert at(5, 5) == 1 and at(10, 12) == 1 and at(20, 3) == 1 and at(0, 0) == 0
-    assert b[0, 0] == 1  # the crop reaches beyond the map: off-window is blocked
-    h = crop.coeffs[HEIGHT]
-    assert h.max() == pytest.approx(0.07)
-    assert np.count_nonzero(h) == 25  # 5 x 5 max filter
-    assert np.all(crop.coeffs[LAMBDA] == 0.0)
-
-
-def test_zero_threshold_blocks_hazard_cells():
-    lam = np.zeros((20, 20))
-    lam[8, 8] = 50.0
-    snap = MapSnapshot.synthetic(lam, 0.0)
-    kw = {"forbidden": None, "lambda_cap_per_m2": 100.0, "height_cap_m": 0.25, "dilate_cells": 0}
-    a = prepare_crop(snap, (1.0, 1.0), 20, block_hazards=False, **kw)
-    b = prepare_crop(snap, (1.0, 1.0), 20, block_hazards=True, **kw)
-    assert a.coeffs[BLOCKED].sum() == 0 and b.coeffs[BLOCKED].sum() == 1
 
 
 def test_reference_states_follow_the_path_and_stop_at_the_unknown():
@@ -141,7 +69,7 @@ def test_path_geometry_is_cached_by_value_and_skips_repeated_points():
 def test_kinematic_model_closed_form():
     # constant v and delta: a circle of radius L / tan(delta) through the start
     L, v, d, dt = 0.9, 1.0, 0.15, 0.001
-    poses = simulate(np.zeros(3), np.tile([v, d], (2000, 1)), dt, L)
+    poses = rollout(np.zeros(3), np.tile([v, d], (2000, 1)), dt, L)
     radius = L / math.tan(d)
     centre = np.array([0.0, radius])
     dist = np.hypot(poses[:, 0] - centre[0], poses[:, 1] - centre[1])
@@ -164,10 +92,10 @@ def test_sanitize_and_verify():
     st = np.array([1.0, 2.0, 0.0])
     exempt, _ = start_risk(snap, st, FOOT)
     u = np.tile([1.0, 0.0], (10, 1))
-    poses = simulate(st, u, 0.1, 0.9)  # front axle reaches x = 2.9 m, before column 32 (x = 3.2 m)
+    poses = rollout(st, u, 0.1, 0.9)  # front axle reaches x = 2.9 m, before column 32 (x = 3.2 m)
     ok = verify_plan(snap, poses, u[:, 0], 0.0, WHEEL, FOOT, None, exempt)
     assert ok.ok and ok.exact_risk_j == 0.0
-    far = simulate(st, np.tile([1.5, 0.0], (10, 1)), 0.1, 0.9)  # front axle to x = 3.4 m
+    far = rollout(st, np.tile([1.5, 0.0], (10, 1)), 0.1, 0.9)  # front axle to x = 3.4 m
     v = verify_plan(snap, far, np.full(10, 1.5), 0.0, WHEEL, FOOT, None, exempt)
     assert not v.ok and "unknown" in v.reason
     forb = np.zeros((40, 40), bool)
@@ -195,7 +123,7 @@ def test_the_compiled_cell_check_gives_the_numpy_verdicts(seed: int) -> None:
         forbidden = (rng.random((ny, nx)) < 0.01) if trial % 2 else None
         st = np.array([rng.uniform(0.0, 2.0), rng.uniform(-0.5, 0.5), rng.normal(0.0, 0.3)])
         u = np.column_stack((rng.uniform(0.0, 1.5, 12), rng.uniform(-0.2, 0.2, 12)))
-        poses = simulate(st, u, 0.1, 0.9)  # some run off the map's end
+        poses = rollout(st, u, 0.1, 0.9)  # some run off the map's end
         exempt, _ = start_risk(snap, st, FOOT)
         thr = float(rng.choice([0.0, 3.0, 40.0]))
         ref = verify_plan(snap, poses, u[:, 0], thr, WHEEL, FOOT, forbidden, exempt,
@@ -217,7 +145,8 @@ def test_warm_up_compiles_the_cell_check_verify_plan_calls() -> None:
         pytest.skip("numba not importable")
     probe = textwrap.dedent("""
         import numpy as np
-        from testbed.control import simulate, verify
+        from testbed.control import verify
+        from testbed.control.kinematics import rollout
         from testbed.mapping.snapshot import MapSnapshot
         from testbed.risk import Footprint, WheelModel
         verify.warm_up()
@@ -229,7 +158,7 @@ def test_warm_up_compiles_the_cell_check_verify_plan_calls() -> None:
         u = np.tile([1.0, 0.0], (10, 1))
         exempt, _ = verify.start_risk(snap, st, foot)
         for forbidden in (None, np.zeros((40, 40), bool)):
-            verify.verify_plan(snap, simulate(st, u, 0.1, 0.9), u[:, 0], 3.0, wheel, foot,
+            verify.verify_plan(snap, rollout(st, u, 0.1, 0.9), u[:, 0], 3.0, wheel, foot,
                                forbidden, exempt)
         print(len(k.signatures))
     """)

@@ -89,7 +89,7 @@ def test_the_compiled_route_matches_the_interpreted_one(seed: int) -> None:
 @pytest.mark.parametrize("seed", range(5))
 def test_the_compiled_route_target_and_rollout_give_numpys_floats(seed: int) -> None:
     from testbed.control import corridor_kernels as k
-    from testbed.control.nmpc import simulate
+    from testbed.control.kinematics import rollout
 
     rng = np.random.default_rng(seed)
     py, nb = _controllers()
@@ -105,7 +105,7 @@ def test_the_compiled_route_target_and_rollout_give_numpys_floats(seed: int) -> 
         controls = np.column_stack((rng.uniform(0.0, 1.5, 30), rng.uniform(-0.2, 0.2, 30)))
         state = np.array([rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(-4, 4)])
         np.testing.assert_array_equal(nb._simulate(state, controls),
-                                      simulate(state, controls, 0.1, CAR.wheelbase_m))
+                                      rollout(state, controls, 0.1, CAR.wheelbase_m))
         assert py._simulate(state, controls) is not None  # the reference path runs too
 
 

@@ -1,9 +1,10 @@
 """The closed loop's controller, :class:`~testbed.control.corridor.CorridorNMPC`, on synthetic
 Lambda-Field maps, with the NMPC issue's checks; and the planner's map view (occlusion gaps).
 
-The loop integrates the controller's own kinematic model (testbed.control.simulate) with the
-first control of each step. Time budgets are generous so the results do not depend on this
-machine's load (speed is measured by `testbed bench nmpc`).
+The loop integrates the controller's own kinematic model
+(testbed.control.kinematics.rollout) with the first control of each step. Time budgets are
+generous so the results do not depend on this machine's load (speed is measured by
+`testbed bench nmpc`).
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ from nmpc_scene import config as _config
 from nmpc_scene import drive as _run
 from nmpc_scene import road_map as _map
 
-from testbed.control import corridor, simulate
+from testbed.control import corridor
 from testbed.control.corridor import CorridorNMPC
+from testbed.control.kinematics import rollout
 from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
 from testbed.control.nlp_call import BufferedNLP
 from testbed.mapping.snapshot import MapSnapshot
@@ -156,7 +158,7 @@ def test_solver_exception_falls_back_to_the_last_plan(monkeypatch) -> None:
     monkeypatch.setattr(c, "_solver", boom)
     monkeypatch.setattr(c, "_solver_robust", boom)
     monkeypatch.setattr(c, "_solver_warm", boom)
-    st = simulate(np.array([10.0, 4.0, 0.0]), np.array([[r0.speed_mps, r0.steer_rad]]), 0.1,
+    st = rollout(np.array([10.0, 4.0, 0.0]), np.array([[r0.speed_mps, r0.steer_rad]]), 0.1,
                   0.9)[1]
     r = c.step(st, snap, REF, 3.0, None)
     assert r.fallback is not None and "injected" in " ".join(r.candidates)
@@ -436,7 +438,7 @@ def test_the_nlp_reads_the_spline_and_differentiates_it_as_casadi_would() -> Non
         r = c.step(st, _map(), REF, 3.0)
         assert c.last_problem is not None and c._last_w is not None
         points += [c.last_problem, (c._last_w.copy(), c.last_problem[1])]
-        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
+        st = rollout(st, np.array([[r.speed_mps, r.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
     assert st[0] + CAR.wheelbase_m > BUMP_X[1]  # the front axle is over the border
     nlp = c._nlp()[0]
     whole = c._nlp(staged=False)[0]

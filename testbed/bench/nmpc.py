@@ -19,8 +19,7 @@ that went cold since the last one (on a shared virtual machine, also to the neig
 work). ``baseline_solve_ms`` is the
 same NLP as a plain Opti + IPOPT formulation (every basis function summed, Opti's bookkeeping,
 ``expand``), solved on the first problem of every ``--baseline-every``-th step from the same
-initial guess and parameters. ``--patch`` adds the 2-D patch formulation (RiskNMPC) with its
-own baseline under ``patch``.
+initial guess and parameters.
 """
 
 from __future__ import annotations
@@ -36,7 +35,8 @@ import numpy as np
 
 from testbed.cli import note
 from testbed.compiled import NATIVE_MODES
-from testbed.control import NMPCConfig, RiskNMPC, simulate
+from testbed.control import NMPCConfig
+from testbed.control.kinematics import rollout
 from testbed.risk import path_risk
 from testbed.timing import step_stats
 
@@ -49,14 +49,9 @@ _WORLD = Path(__file__).resolve().parents[2] / "worlds" / "speed_bump.toml"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=150, help="control steps to replay")
     parser.add_argument("--threshold", type=float, default=3.0, help="risk threshold [J]")
-    parser.add_argument("--solver", choices=("ipopt", "fatrop"), default="ipopt")
     parser.add_argument("--baseline-every", type=int, default=5, help="replay every n-th step")
     parser.add_argument("--baseline-max", type=int, default=12, help="at most this many")
     parser.add_argument("--synthetic", action="store_true", help="force the synthetic map")
-    parser.add_argument(
-        "--patch", action="store_true",
-        help="also replay the 2-D patch NMPC (RiskNMPC) with its own baseline (slow)",
-    )
     parser.add_argument(
         "--native", choices=NATIVE_MODES, default="build",
         help="the NLP's functions as native code (default: build them when missing, ~10 s once)",
@@ -145,7 +140,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             source = f"synthetic bump map ({type(exc).__name__}: {exc})"
     out = _corridor_replay(args, robot, scene_cls)
     out["map_source"] = source
-    out["patch"] = _patch_replay(args, robot, scene_cls) if args.patch else None
     return out
 
 
@@ -168,7 +162,7 @@ class _Replay:
 
 def _replay(ctl: Any, scene: Any, args: argparse.Namespace, dt_s: float,
             wheelbase_m: float) -> _Replay:
-    """The closed-loop replay on the controller's own kinematic model (both controllers)."""
+    """The closed-loop replay on the controller's own kinematic model."""
     st = scene.start.copy()
     out = _Replay([], [], [], st)
     for k in range(args.steps):
@@ -181,7 +175,7 @@ def _replay(ctl: Any, scene: Any, args: argparse.Namespace, dt_s: float,
         on = path_risk(snap, st.reshape(1, 3), [0.0], ctl.wheel, ctl.footprint)
         if np.any(on.lambdas > 0.0):  # the footprint is on a hazardous cell now
             out.crossing_mps.append(r.speed_mps)
-        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), dt_s, wheelbase_m)[1]
+        st = rollout(st, np.array([[r.speed_mps, r.steer_rad]]), dt_s, wheelbase_m)[1]
     out.final_state = st
     return out
 
@@ -267,36 +261,4 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
         "horizon_steps": cfg.horizon_steps,
         "time_budget_ms": cfg.time_budget_ms,
         "over_100ms_steps": int(np.sum(np.asarray(solve_ms) > 100.0)),
-    }
-
-
-def _patch_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> dict[str, Any]:
-    """The same replay with :class:`~testbed.control.RiskNMPC` (2-D spline patches) and its own
-    Opti baseline."""
-    scene = _scene(args, scene_cls)
-    cfg = NMPCConfig(solver=args.solver, time_budget_ms=args.time_budget_ms)
-    ctl = RiskNMPC(cfg, robot, baseline=True)
-    t0 = time.perf_counter()
-    ctl.ensure_built(0.1)
-    build_s = time.perf_counter() - t0
-    rep = _replay(ctl, scene, args, cfg.dt_s, robot.wheelbase_m)
-    base_ms: list[float] = []
-    base_ok = 0
-    assert ctl.baseline is not None
-    for _, (w0, p_small, coeffs) in rep.problems[: args.baseline_max]:
-        out = ctl.baseline.solve(w0, p_small, coeffs)
-        base_ms.append(out.wall_ms)
-        base_ok += out.success
-    fast, base = step_stats([r.solve_ms for r in rep.results]), step_stats(base_ms)
-    return {
-        "controller": "patch",
-        "solve_ms": fast,
-        "baseline_solve_ms": base,
-        "baseline_converged": base_ok,
-        "speedup_p50": base["p50"] / fast["p50"] if fast["n"] and base["n"] else float("nan"),
-        "fallbacks": sum(r.fallback is not None for r in rep.results),
-        "max_exact_risk_j": max(r.exact_risk_j for r in rep.results),
-        "final_x_m": float(rep.final_state[0]),
-        "build_s": build_s,
-        "solver": args.solver,
     }

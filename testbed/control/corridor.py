@@ -71,9 +71,10 @@ import numpy as np
 from testbed.compiled import NativeMode, readonly, use_kernels
 from testbed.control import map_view, route_pursuit, verify
 from testbed.control import staged_nlp as staged
+from testbed.control.kinematics import rollout
 from testbed.control.native import library_options, native_nlp
 from testbed.control.nlp_call import BufferedNLP
-from testbed.control.nmpc import ControlResult, NMPCConfig, simulate
+from testbed.control.nmpc import ControlResult, NMPCConfig
 from testbed.control.reference import (
     KNOWN_SAMPLE_M,
     PathGeometry,
@@ -335,8 +336,7 @@ class CorridorNMPC:
     """Risk-constrained NMPC with corridor profiles (see the module docstring).
 
     Args:
-        config: the paper's settings (:class:`~testbed.control.nmpc.NMPCConfig`); ``solver`` is
-            ignored (IPOPT), the map-field options of the 2-D formulation are unused.
+        config: the paper's settings (:class:`~testbed.control.nmpc.NMPCConfig`).
         robot: ``RobotConfig`` (or an object with the same attributes).
         lateral_margin_m: clearance kept between the footprint and blocked cells.
         contact_lead_m: how far ahead of an axle the tyre meets a border (m); the footprint rows
@@ -1342,7 +1342,14 @@ class CorridorNMPC:
         threshold_j: float,
         forbidden: np.ndarray | None = None,
     ) -> ControlResult:
-        """One control period; same contract as :meth:`RiskNMPC.step`."""
+        """One control period: the plan from the rear-axle ``state`` (x, y, yaw), the current
+        map, the ``(M, 2)`` reference path and the risk threshold [J]; ``forbidden``: an
+        optional bool mask shaped like the map (True: may not be entered). The first control
+        of the returned plan is safe to execute (verified exactly, or a fallback).
+
+        Raises:
+            ValueError: non-finite state, negative/non-finite threshold, bad reference or mask.
+        """
         self.ensure_built()  # once per run; not part of a step's time budget
         t_start = time.perf_counter()
         c = self.config
@@ -1496,13 +1503,13 @@ class CorridorNMPC:
         return reference_states(ref, tuple(st), n, step_m, snapshot.known_at)[0]
 
     def _simulate(self, st: np.ndarray, controls: np.ndarray) -> np.ndarray:
-        """The model's rollout (:func:`~testbed.control.nmpc.simulate`; compiled when the
+        """The model's rollout (:func:`~testbed.control.kinematics.rollout`; compiled when the
         kernels are on: the same poses, ~50 us less a call)."""
         if self._kernels_on and _ck is not None:
             return _ck.rollout(np.ascontiguousarray(st, float),
                                np.ascontiguousarray(controls, float), self.config.dt_s,
                                self.wheelbase)
-        return simulate(st, controls, self.config.dt_s, self.wheelbase)
+        return rollout(st, controls, self.config.dt_s, self.wheelbase)
 
     def _s_needed(self, n: int, dt: float) -> float:
         return self.v_max * n * dt + self.wheelbase + self.lead_m

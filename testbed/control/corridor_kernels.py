@@ -350,7 +350,7 @@ def knot_windows(
 
 @numba.njit(**_JIT)
 def rollout(state: np.ndarray, controls: np.ndarray, dt: float, wheelbase: float) -> np.ndarray:
-    """:func:`testbed.control.nmpc.simulate` compiled: the same operations in the same order
+    """:func:`testbed.control.kinematics.rollout` compiled: the same operations in the same order
     (libm's cos, sin and tan), so the same poses."""
     n = controls.shape[0]
     out = np.empty((n + 1, 3))
