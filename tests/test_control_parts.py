@@ -169,7 +169,7 @@ def test_warm_up_compiles_the_cell_check_verify_plan_calls() -> None:
 
 @pytest.mark.parametrize("seed", range(3))
 def test_the_route_slope_is_numpys_gradient_float_for_float(seed: int) -> None:
-    from testbed.control.corridor import _gradient
+    from testbed.control.corridor.profiles import _gradient
 
     rng = np.random.default_rng(seed)
     for n in (2, 3, 17, 116):

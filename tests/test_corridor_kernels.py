@@ -18,9 +18,10 @@ import pytest
 from nmpc_scene import CAR
 
 from testbed.control import NMPCConfig, corridor
+from testbed.control.corridor import profiles, route
 from testbed.control.reference import nearest_segment, path_geometry
 
-pytestmark = pytest.mark.skipif(corridor._ck is None, reason="numba not importable")
+pytestmark = pytest.mark.skipif(profiles._ck is None, reason="numba not importable")
 
 
 def _controllers() -> tuple[corridor.CorridorNMPC, corridor.CorridorNMPC]:
@@ -146,7 +147,7 @@ def test_the_compiled_knot_windows_give_numpys_control_points(seed: int) -> None
         lo, hi = centre - rng.uniform(0.3, 2.0, st.size), centre + rng.uniform(0.3, 2.0, st.size)
         lam_cum = np.cumsum(np.where(rng.random(st.size) < 0.1, rng.uniform(0, 2, st.size), 0))
         h_max = np.where(rng.random(st.size) < 0.2, rng.uniform(0.0, 0.3, st.size), 0.0)
-        cor = corridor._Corridor(st, lo, hi, centre, lam_cum, h_max, float(st[-1]), False,
+        cor = route._Corridor(st, lo, hi, centre, lam_cum, h_max, float(st[-1]), False,
                                  "reference")
         for a, b in zip(py._coefficients(cor), nb._coefficients(cor), strict=True):
             np.testing.assert_array_equal(a, b)
@@ -204,6 +205,7 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         import numpy as np
         from nmpc_scene import CAR
         from testbed.control import NMPCConfig, corridor
+from testbed.control.corridor import profiles, route
         from testbed.control import corridor_kernels as k
         from testbed.control.reference import path_geometry
         from testbed.mapping import MapSnapshot
@@ -230,7 +232,7 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         ctl._simulate(plan[-1], np.vstack([np.zeros((29, 2))[1:], np.zeros((1, 2))]))
         ref = np.array([[0.0, 0.0], [5.0, 0.0]])
         ctl._reference_states(ref, path_geometry(ref), np.zeros(3), snap)
-        corridor._frame(path_geometry(ref), np.zeros(3), 0.2, snap, True)
+        profiles._frame(path_geometry(ref), np.zeros(3), 0.2, snap, True)
         print(*(len(f.signatures) for f in kernels))  # and no other signature since
     """)
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
@@ -269,7 +271,7 @@ def test_the_compiled_reference_states_give_numpys_floats(seed: int) -> None:
         # and the frame's nearest segment (on the polyline as given, repeats included)
         geo = path_geometry(path)
         i_np, t_np = nearest_segment(geo.start_xy, geo.seg_xy, geo.len2_m2, st[:2])
-        got = corridor._ck.nearest_segment(geo.start_xy, geo.seg_xy, geo.len2_m2, st[0], st[1])
+        got = profiles._ck.nearest_segment(geo.start_xy, geo.seg_xy, geo.len2_m2, st[0], st[1])
         assert got == (i_np, t_np)
 
 

@@ -30,8 +30,8 @@ from nmpc_scene import config as _config
 from nmpc_scene import drive as _run
 from nmpc_scene import road_map as _map
 
-from testbed.control import corridor
-from testbed.control.corridor import CorridorNMPC
+from testbed.control.corridor import CorridorNMPC, solve
+from testbed.control.corridor.reference_nlp import whole_horizon_nlp
 from testbed.control.kinematics import rollout
 from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
 from testbed.control.nlp_call import BufferedNLP
@@ -264,18 +264,19 @@ def test_small_holes_take_the_worst_neighbour() -> None:
 
 
 def test_frame_sits_on_the_path_lattice_phased_onto_cell_centres() -> None:
-    from testbed.control.corridor import _KNOT_M, _frame
+    from testbed.control.corridor.profiles import ProfileConfig, _frame
     from testbed.control.reference import path_geometry
 
+    knot_m = ProfileConfig().knot_m
     snap = _map(hazard=False)  # cells of 0.1 m from (0, 0): centres at 0.05 + 0.1 k
     for x in (10.0, 10.03, 10.07, 10.12, 10.19):
-        origin, tangent = _frame(path_geometry(REF), np.array([x, 4.1, 0.0]), _KNOT_M, snap)
+        origin, tangent = _frame(path_geometry(REF), np.array([x, 4.1, 0.0]), knot_m, snap)
         np.testing.assert_allclose(tangent, [1.0, 0.0])
         assert origin[1] == pytest.approx(4.0)  # on the reference
         s0 = x - origin[0]
-        assert 0.0 <= s0 < _KNOT_M + 1e-12  # the last lattice point behind the rear axle
+        assert 0.0 <= s0 < knot_m + 1e-12  # the last lattice point behind the rear axle
         # on the lattice (0.2 m), phased onto a cell centre
-        assert (origin[0] - 0.05) / _KNOT_M == pytest.approx(round((origin[0] - 0.05) / _KNOT_M))
+        assert (origin[0] - 0.05) / knot_m == pytest.approx(round((origin[0] - 0.05) / knot_m))
 
 
 def test_corridor_sees_a_one_cell_border_from_every_offset_on_the_lattice(ctl) -> None:
@@ -330,7 +331,7 @@ def test_a_warm_solve_stopped_at_the_acceptable_level_is_nearly_the_converged_pl
     _run(ctl, _map(), (8.0, 4.0, 0.0), 3.0, 60)
     stopped = [(i, o) for i, o, status in calls if status == "Solved_To_Acceptable_Level"]
     assert len(stopped) >= 10, f"{len(stopped)} of {len(calls)} warm solves stopped early"
-    full = {k: v for k, v in corridor._IPOPT_WARM.items() if "acceptable" not in k}
+    full = {k: v for k, v in solve.IPOPT_WARM.items() if "acceptable" not in k}
     converged = BufferedNLP(
         ctl.nlpsol("converged", {**full, "ipopt.max_iter": 200}),
         {"lbx": ctl._lbx, "ubx": ctl._ubx, "lbg": ctl._lbg, "ubg": ctl._ubg})
@@ -349,14 +350,14 @@ def test_a_warm_solve_stopped_at_the_acceptable_level_is_nearly_the_converged_pl
 def test_ipopt_starts_from_a_clipped_guess_where_it_is_given(solver_options) -> None:
     # IPOPT moves a starting point near a bound before iterating, after it has evaluated the
     # functions at the given one; the controller clips its guesses to where IPOPT would move
-    # them (corridor._inside_ipopt_push). With no iteration allowed, IPOPT returns the point
+    # them (corridor.solve._inside_ipopt_push). With no iteration allowed, IPOPT returns the point
     # it would iterate from: the clipped guess itself, and the raw guess moved to ~it.
     c = CorridorNMPC(_config(horizon_steps=6), CAR, native="off")
     c.ensure_built()
     nlp, _, _, n = c._nlp()
     opts: dict = {"ipopt.max_iter": 0}
     if solver_options == "warm":
-        opts.update(corridor._IPOPT_WARM)
+        opts.update(solve.IPOPT_WARM)
     probe = BufferedNLP(c.nlpsol("probe", opts),
                         {"lbx": c._lbx, "ubx": c._ubx, "lbg": c._lbg, "ubg": c._ubg})
     u0 = 3 * (n + 1)
@@ -428,8 +429,9 @@ def test_the_nlp_reads_the_spline_and_differentiates_it_as_casadi_would() -> Non
     # - the constraints are the textbook spline (every basis function summed, the bench's
     #   baseline), to 1e-12 relative, and the whole-horizon graph's bit for bit;
     # - the gradient, Jacobian and Hessian, of the whole-horizon graph
-    #   (corridor._lookup_derivatives) and of the stages, are CasADi's own derivatives of the
-    #   whole-horizon graph (through the reads), to 1e-12 relative, with the same sparsity.
+    #   (corridor.reference_nlp._lookup_derivatives) and of the stages, are CasADi's own
+    #   derivatives of the whole-horizon graph (through the reads), to 1e-12 relative, with the
+    #   same sparsity.
     c = CorridorNMPC(_config(horizon_steps=6), CAR, native="off")
     c.ensure_built()
     points: list[tuple[np.ndarray, np.ndarray]] = []
@@ -441,13 +443,13 @@ def test_the_nlp_reads_the_spline_and_differentiates_it_as_casadi_would() -> Non
         st = rollout(st, np.array([[r.speed_mps, r.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
     assert st[0] + CAR.wheelbase_m > BUMP_X[1]  # the front axle is over the border
     nlp = c._nlp()[0]
-    whole = c._nlp(staged=False)[0]
-    naive = c._nlp(naive=True)[0]
+    whole, _, _, reference_derivatives = whole_horizon_nlp(c)
+    naive = whole_horizon_nlp(c, naive=True)[0]
     g = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
     g_whole = ca.Function("g_whole", [whole["x"], whole["p"]], [whole["g"]])
     g_sum = ca.Function("g_sum", [naive["x"], naive["p"]], [naive["g"]])
-    own = ca.nlpsol("own", "ipopt", whole, corridor._IPOPT_OPTIONS)  # CasADi's derivatives
-    assert c.reference_derivatives is not None
+    own = ca.nlpsol("own", "ipopt", whole, solve.IPOPT_OPTIONS)  # CasADi's derivatives
+    assert reference_derivatives is not None
     rng = np.random.default_rng(5)
     largest_hessian = 0.0
     for w, p in points[::3]:
@@ -455,7 +457,7 @@ def test_the_nlp_reads_the_spline_and_differentiates_it_as_casadi_would() -> Non
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
         assert np.array_equal(a, np.asarray(g_whole(w, p)).ravel())
         lam_g = rng.normal(size=a.size)
-        for mine in (c.reference_derivatives, c.native_options):
+        for mine in (reference_derivatives, c.native_options):
             for option, name, args in (("grad_f", "nlp_grad_f", (w, p)),
                                        ("jac_g", "nlp_jac_g", (w, p)),
                                        ("hess_lag", "nlp_hess_l", (w, p, 1.0, lam_g))):

@@ -224,7 +224,7 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
     baseline_build_s = 0.0
     if kept:
         t0 = time.perf_counter()
-        baseline = ctl.baseline_solver()
+        baseline = _opti_baseline(ctl)
         baseline_build_s = time.perf_counter() - t0
         baseline(*kept[0][1])  # Opti sets itself up on its first solve: not timed
         for _, (w0, pvec) in kept:
@@ -262,3 +262,50 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
         "time_budget_ms": cfg.time_budget_ms,
         "over_100ms_steps": int(np.sum(np.asarray(solve_ms) > 100.0)),
     }
+
+
+def _opti_baseline(ctl: Any) -> Any:
+    """The controller's NLP as a plain Opti + IPOPT formulation (the whole horizon, every basis
+    function summed, Opti's own bookkeeping, the first-guess solver's options):
+    ``solve(w0, p) -> (wall_ms, success)``."""
+    import casadi as ca
+
+    from testbed.control.corridor.reference_nlp import whole_horizon_nlp
+    from testbed.control.corridor.solve import IPOPT_OPTIONS
+
+    ctl.ensure_built()
+    nlp, lbg, ubg, _ = whole_horizon_nlp(ctl, naive=True)
+    fun = ca.Function("corridor_naive", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+    opti = ca.Opti()
+    w = opti.variable(nlp["x"].shape[0])
+    p = opti.parameter(nlp["p"].shape[0])
+    f, g = fun(w, p)
+    opti.minimize(f)
+    lbg_a, ubg_a = np.asarray(lbg, float), np.asarray(ubg, float)
+    eq = lbg_a == ubg_a
+    up = ~eq & np.isfinite(ubg_a)
+    low = ~eq & np.isfinite(lbg_a)
+    if eq.any():
+        opti.subject_to(g[np.flatnonzero(eq).tolist()] == lbg_a[eq])
+    if up.any():
+        opti.subject_to(g[np.flatnonzero(up).tolist()] <= ubg_a[up])
+    if low.any():
+        opti.subject_to(g[np.flatnonzero(low).tolist()] >= lbg_a[low])
+    bx = np.isfinite(ctl._lbx) | np.isfinite(ctl._ubx)
+    for i in np.flatnonzero(bx):
+        opti.subject_to(opti.bounded(ctl._lbx[i], w[int(i)], ctl._ubx[i]))
+    opti.solver("ipopt", {**IPOPT_OPTIONS, "ipopt.max_iter": ctl.config.max_iter * 2,
+                         "expand": True})
+
+    def solve(w0: np.ndarray, pvec: np.ndarray) -> tuple[float, bool]:
+        opti.set_initial(w, w0)
+        opti.set_value(p, pvec)
+        t0 = time.perf_counter()
+        try:
+            opti.solve()
+            ok = True
+        except RuntimeError:
+            ok = False
+        return (time.perf_counter() - t0) * 1e3, ok
+
+    return solve

@@ -16,11 +16,14 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from testbed.control import route_pursuit
+from testbed.control import kinematics, route_pursuit
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 POLICY_CODES = {"reference": 0, "left": 1, "right": 2}
+
+# the kinematic model's one step, compiled from its one source (inlined into the kernels)
+_advance = numba.njit(cache=True, inline="always")(kinematics.advance)
 
 
 @numba.njit(**_JIT)
@@ -350,17 +353,16 @@ def knot_windows(
 
 @numba.njit(**_JIT)
 def rollout(state: np.ndarray, controls: np.ndarray, dt: float, wheelbase: float) -> np.ndarray:
-    """:func:`testbed.control.kinematics.rollout` compiled: the same operations in the same order
-    (libm's cos, sin and tan), so the same poses."""
+    """:func:`testbed.control.kinematics.rollout` compiled: the model's own step
+    (:func:`testbed.control.kinematics.advance`, compiled, the same libm functions), so the
+    same poses."""
     n = controls.shape[0]
     out = np.empty((n + 1, 3))
-    out[0, 0], out[0, 1], out[0, 2] = state[0], state[1], state[2]
+    x, y, yaw = state[0], state[1], state[2]
+    out[0, 0], out[0, 1], out[0, 2] = x, y, yaw
     for k in range(n):
-        v, d = controls[k, 0], controls[k, 1]
-        x, y, th = out[k, 0], out[k, 1], out[k, 2]
-        out[k + 1, 0] = x + dt * v * np.cos(th)
-        out[k + 1, 1] = y + dt * v * np.sin(th)
-        out[k + 1, 2] = th + dt * v * np.tan(d) / wheelbase
+        x, y, yaw = _advance(x, y, yaw, controls[k, 0], controls[k, 1], dt, wheelbase)
+        out[k + 1, 0], out[k + 1, 1], out[k + 1, 2] = x, y, yaw
     return out
 
 

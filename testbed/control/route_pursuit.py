@@ -1,5 +1,5 @@
 """Pure pursuit of a lateral target along a straight frame: the route integrator of
-:meth:`testbed.control.corridor.CorridorNMPC._route`.
+:meth:`testbed.control.corridor.route.RoutePart._route`.
 
 Plain numpy and math, written so that it runs both interpreted (without numba, or with
 ``use_numba=False``) and compiled: :mod:`testbed.control.corridor_kernels` compiles this very

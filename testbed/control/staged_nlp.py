@@ -18,8 +18,8 @@ IPOPT's derivative functions are assembled the same way from each stage's own de
 nonzeros at the same (row, column), made by one small SX function each. A stage's spline
 control points are read by index from the parameters (:class:`StageBlock` ``lookups``): its
 derivatives are taken with them as constants (they are piecewise constant in the variables),
-and the reads put in afterwards, as :func:`testbed.control.corridor._lookup_derivatives` does
-for a whole graph.
+and the reads put in afterwards, as
+:func:`testbed.control.corridor.reference_nlp._lookup_derivatives` does for a whole graph.
 
 Rows that add up a term of every stage (the corridor NMPC's expected risk) are ``sums``: each
 stage gives its term, the assembly adds them in stage order, and ``finish`` turns the sums
