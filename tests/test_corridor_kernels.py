@@ -205,7 +205,7 @@ def test_warm_up_compiles_every_corridor_kernel() -> None:
         import numpy as np
         from nmpc_scene import CAR
         from testbed.control import NMPCConfig, corridor
-from testbed.control.corridor import profiles, route
+        from testbed.control.corridor import profiles
         from testbed.control import corridor_kernels as k
         from testbed.control.reference import path_geometry
         from testbed.mapping import MapSnapshot
