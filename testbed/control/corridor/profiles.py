@@ -272,20 +272,6 @@ def _gradient(f: np.ndarray, x: np.ndarray) -> np.ndarray:
     return out
 
 
-def _runs(mask: np.ndarray) -> list[list[tuple[int, int]]]:
-    """For each row of a 2-D bool array, the inclusive index ranges of its True runs."""
-    rows, cols = mask.shape
-    padded = np.zeros((rows, cols + 2), np.int8)
-    padded[:, 1:-1] = mask
-    step = np.diff(padded, axis=1)
-    r_start, c_start = np.nonzero(step == 1)  # row-major: runs in order within each row
-    c_end = np.nonzero(step == -1)[1] - 1
-    out: list[list[tuple[int, int]]] = [[] for _ in range(rows)]
-    for r, a, b in zip(r_start.tolist(), c_start.tolist(), c_end.tolist(), strict=True):
-        out[r].append((a, b))
-    return out
-
-
 def _frame(
     geo: PathGeometry, st: np.ndarray, lattice_m: float, snapshot: MapSnapshot,
     kernels: bool = False,
