@@ -19,8 +19,7 @@ that went cold since the last one (on a shared virtual machine, also to the neig
 work). ``baseline_solve_ms`` is the
 same NLP as a plain Opti + IPOPT formulation (every basis function summed, Opti's bookkeeping,
 ``expand``), solved on the first problem of every ``--baseline-every``-th step from the same
-initial guess and parameters. ``--patch`` adds the 2-D patch formulation (RiskNMPC) with its
-own baseline under ``patch``.
+initial guess and parameters.
 """
 
 from __future__ import annotations
@@ -36,7 +35,8 @@ import numpy as np
 
 from testbed.cli import note
 from testbed.compiled import NATIVE_MODES
-from testbed.control import NMPCConfig, RiskNMPC, simulate
+from testbed.control import NMPCConfig
+from testbed.control.kinematics import rollout
 from testbed.risk import path_risk
 from testbed.timing import step_stats
 
@@ -49,14 +49,9 @@ _WORLD = Path(__file__).resolve().parents[2] / "worlds" / "speed_bump.toml"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=150, help="control steps to replay")
     parser.add_argument("--threshold", type=float, default=3.0, help="risk threshold [J]")
-    parser.add_argument("--solver", choices=("ipopt", "fatrop"), default="ipopt")
     parser.add_argument("--baseline-every", type=int, default=5, help="replay every n-th step")
     parser.add_argument("--baseline-max", type=int, default=12, help="at most this many")
     parser.add_argument("--synthetic", action="store_true", help="force the synthetic map")
-    parser.add_argument(
-        "--patch", action="store_true",
-        help="also replay the 2-D patch NMPC (RiskNMPC) with its own baseline (slow)",
-    )
     parser.add_argument(
         "--native", choices=NATIVE_MODES, default="build",
         help="the NLP's functions as native code (default: build them when missing, ~10 s once)",
@@ -145,7 +140,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             source = f"synthetic bump map ({type(exc).__name__}: {exc})"
     out = _corridor_replay(args, robot, scene_cls)
     out["map_source"] = source
-    out["patch"] = _patch_replay(args, robot, scene_cls) if args.patch else None
     return out
 
 
@@ -168,7 +162,7 @@ class _Replay:
 
 def _replay(ctl: Any, scene: Any, args: argparse.Namespace, dt_s: float,
             wheelbase_m: float) -> _Replay:
-    """The closed-loop replay on the controller's own kinematic model (both controllers)."""
+    """The closed-loop replay on the controller's own kinematic model."""
     st = scene.start.copy()
     out = _Replay([], [], [], st)
     for k in range(args.steps):
@@ -181,7 +175,7 @@ def _replay(ctl: Any, scene: Any, args: argparse.Namespace, dt_s: float,
         on = path_risk(snap, st.reshape(1, 3), [0.0], ctl.wheel, ctl.footprint)
         if np.any(on.lambdas > 0.0):  # the footprint is on a hazardous cell now
             out.crossing_mps.append(r.speed_mps)
-        st = simulate(st, np.array([[r.speed_mps, r.steer_rad]]), dt_s, wheelbase_m)[1]
+        st = rollout(st, np.array([[r.speed_mps, r.steer_rad]]), dt_s, wheelbase_m)[1]
     out.final_state = st
     return out
 
@@ -230,7 +224,7 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
     baseline_build_s = 0.0
     if kept:
         t0 = time.perf_counter()
-        baseline = ctl.baseline_solver()
+        baseline = _opti_baseline(ctl)
         baseline_build_s = time.perf_counter() - t0
         baseline(*kept[0][1])  # Opti sets itself up on its first solve: not timed
         for _, (w0, pvec) in kept:
@@ -270,33 +264,48 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
     }
 
 
-def _patch_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> dict[str, Any]:
-    """The same replay with :class:`~testbed.control.RiskNMPC` (2-D spline patches) and its own
-    Opti baseline."""
-    scene = _scene(args, scene_cls)
-    cfg = NMPCConfig(solver=args.solver, time_budget_ms=args.time_budget_ms)
-    ctl = RiskNMPC(cfg, robot, baseline=True)
-    t0 = time.perf_counter()
-    ctl.ensure_built(0.1)
-    build_s = time.perf_counter() - t0
-    rep = _replay(ctl, scene, args, cfg.dt_s, robot.wheelbase_m)
-    base_ms: list[float] = []
-    base_ok = 0
-    assert ctl.baseline is not None
-    for _, (w0, p_small, coeffs) in rep.problems[: args.baseline_max]:
-        out = ctl.baseline.solve(w0, p_small, coeffs)
-        base_ms.append(out.wall_ms)
-        base_ok += out.success
-    fast, base = step_stats([r.solve_ms for r in rep.results]), step_stats(base_ms)
-    return {
-        "controller": "patch",
-        "solve_ms": fast,
-        "baseline_solve_ms": base,
-        "baseline_converged": base_ok,
-        "speedup_p50": base["p50"] / fast["p50"] if fast["n"] and base["n"] else float("nan"),
-        "fallbacks": sum(r.fallback is not None for r in rep.results),
-        "max_exact_risk_j": max(r.exact_risk_j for r in rep.results),
-        "final_x_m": float(rep.final_state[0]),
-        "build_s": build_s,
-        "solver": args.solver,
-    }
+def _opti_baseline(ctl: Any) -> Any:
+    """The controller's NLP as a plain Opti + IPOPT formulation (the whole horizon, every basis
+    function summed, Opti's own bookkeeping, the first-guess solver's options):
+    ``solve(w0, p) -> (wall_ms, success)``."""
+    import casadi as ca
+
+    from testbed.control.corridor.reference_nlp import whole_horizon_nlp
+    from testbed.control.corridor.solve import IPOPT_OPTIONS
+
+    ctl.ensure_built()
+    nlp, lbg, ubg, _ = whole_horizon_nlp(ctl, naive=True)
+    fun = ca.Function("corridor_naive", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+    opti = ca.Opti()
+    w = opti.variable(nlp["x"].shape[0])
+    p = opti.parameter(nlp["p"].shape[0])
+    f, g = fun(w, p)
+    opti.minimize(f)
+    lbg_a, ubg_a = np.asarray(lbg, float), np.asarray(ubg, float)
+    eq = lbg_a == ubg_a
+    up = ~eq & np.isfinite(ubg_a)
+    low = ~eq & np.isfinite(lbg_a)
+    if eq.any():
+        opti.subject_to(g[np.flatnonzero(eq).tolist()] == lbg_a[eq])
+    if up.any():
+        opti.subject_to(g[np.flatnonzero(up).tolist()] <= ubg_a[up])
+    if low.any():
+        opti.subject_to(g[np.flatnonzero(low).tolist()] >= lbg_a[low])
+    bx = np.isfinite(ctl._lbx) | np.isfinite(ctl._ubx)
+    for i in np.flatnonzero(bx):
+        opti.subject_to(opti.bounded(ctl._lbx[i], w[int(i)], ctl._ubx[i]))
+    opti.solver("ipopt", {**IPOPT_OPTIONS, "ipopt.max_iter": ctl.config.max_iter * 2,
+                         "expand": True})
+
+    def solve(w0: np.ndarray, pvec: np.ndarray) -> tuple[float, bool]:
+        opti.set_initial(w, w0)
+        opti.set_value(p, pvec)
+        t0 = time.perf_counter()
+        try:
+            opti.solve()
+            ok = True
+        except RuntimeError:
+            ok = False
+        return (time.perf_counter() - t0) * 1e3, ok
+
+    return solve
