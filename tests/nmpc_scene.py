@@ -9,7 +9,10 @@ import math
 import numpy as np
 
 from testbed.control import NMPCConfig
+from testbed.control.api import Observation
 from testbed.control.kinematics import rollout
+from testbed.control.shield import Shield
+from testbed.controllers.nmpc import command_from_result
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk import Footprint, path_risk
 
@@ -53,16 +56,35 @@ def config(**kw) -> NMPCConfig:
     return NMPCConfig(**{"time_budget_ms": 5000.0, **kw})
 
 
+def shielded(ctl, result, state, snap: MapSnapshot, thr: float, shield=None, forbidden=None,
+             ref=REF):
+    """What the closed loop executes for the NMPC's ``result`` at ``state``: the shield's
+    decision (:class:`~testbed.control.shield.ShieldDecision`); when it fell back, the NMPC
+    adopts the executed plan, as the loop's ``nmpc`` controller does."""
+    shield = shield or Shield(CAR)
+    obs = Observation(
+        time_s=0.0, step=0, pose_xy_yaw=tuple(float(v) for v in state), speed_mps=0.0,
+        steer_rad=0.0, map=snap, forbidden=forbidden, reference_xy=ref, goal_xy=tuple(ref[-1]),
+        goal_tolerance_m=0.5, risk_threshold_j=thr, robot=CAR)
+    decision = shield.decide(obs, command_from_result(result, ctl.config.dt_s))
+    if decision.verdict == "fallback":
+        ctl.adopt_plan(decision.executed.poses_xy_yaw, decision.executed.controls)
+    return decision
+
+
 def drive(ctl, snap: MapSnapshot, start, thr: float, steps: int, forbidden=None, ref=REF):
-    """Close the loop on the controller's own kinematic model: ``steps`` control steps from
-    ``start``, each applying the step's first control. Returns ([(state, result)], last state)."""
+    """Close the loop on the kinematic model as the closed loop does (the NMPC's command through
+    the shield): ``steps`` control steps from ``start``, each applying the executed command.
+    Returns ([(state, result)], last state)."""
     ctl.reset()
+    shield = Shield(CAR)
     st = np.asarray(start, float)
     out = []
     for _ in range(steps):
         r = ctl.step(st, snap, ref, thr, forbidden)
+        d = shielded(ctl, r, st, snap, thr, shield, forbidden, ref)
         out.append((st.copy(), r))
-        st = rollout(st, np.array([[r.speed_mps, r.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
+        st = rollout(st, np.array([[d.speed_mps, d.steer_rad]]), 0.1, CAR.wheelbase_m)[1]
     return out, st
 
 

@@ -281,7 +281,8 @@ def test_speed_cap_stops_before_the_bump_at_0_j():
     assert not np.any(pr.lambdas > 0)  # the swept footprint never entered a hazard cell
     assert np.all(speeds[-20:] == 0.0)  # stopped, and stays stopped (never goes around)
     front = poses[-1, 0] + ROBOT.wheelbase_m
-    assert BUMP_X[0] - 0.15 < front < BUMP_X[0]  # in front of it, not far
+    # in front of it, not farther than the cap's approach margin (0.5 m) and a sample
+    assert BUMP_X[0] - 0.15 - SpeedCapConfig().approach_m < front < BUMP_X[0]
 
 
 @pytest.mark.parametrize("snap", [road(hazard=False), road(known_bump=False)],

@@ -122,14 +122,20 @@ def test_without_the_shield_the_reckless_controller_hits_the_bump_at_full_speed(
     assert {m.data["shield"] for m in log.topic("/control")} <= {"bare", "passed"}
 
 
-def test_speed_cap_crosses_at_most_at_the_analytic_speed(tmp_path) -> None:
-    result, _ = _run(tmp_path, 3.0, build("speed-cap")[0], name="speed-cap")
+@pytest.mark.parametrize("shield", [False, True])
+def test_speed_cap_crosses_at_most_at_the_analytic_speed(tmp_path, shield) -> None:
+    # bare: the heuristic itself; shielded: its plans as the shield let them through
+    result, log = _run(tmp_path, 3.0, build("speed-cap")[0], name="speed-cap", shield=shield)
     assert result.outcome == "goal", result
     hits = [i for i in result.impacts if i["obstacle"] == BUMP]
     assert {h["wheel"].split("_")[0] for h in hits} == {"front", "rear"}  # it crossed
     for hit in hits:
         assert hit["speed_mps"] <= _limit(3.0, hit["height_m"]) * (1 + SPEED_TOLERANCE), hit
-    assert result.max_predicted_risk_j <= 3.0 + 1e-9
+        assert hit["measured_j"] <= 3.0, hit
+    caps = {m.data["diagnostics"].get("cap_mps") for m in log.topic("/control")} - {None}
+    assert caps and max(caps) <= _limit(3.0, 0.05) * 0.9 + 1e-9  # 0.9 x the analytic speed
+    if shield:
+        assert result.max_predicted_risk_j <= 3.0 and result.shield["over_threshold"] == 0
 
 
 class _Faulty:

@@ -24,6 +24,7 @@ from nmpc_scene import (
     closed_lane,
     plan_crossing_speed,
     plan_is_safe,
+    shielded,
     touches_hazard,
 )
 from nmpc_scene import config as _config
@@ -35,6 +36,7 @@ from testbed.control.corridor.reference_nlp import whole_horizon_nlp
 from testbed.control.kinematics import rollout
 from testbed.control.map_view import fill_occlusion_gaps, fill_small_holes
 from testbed.control.nlp_call import BufferedNLP
+from testbed.control.shield import Shield
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk import Footprint, max_speed_for_energy_mps, path_risk
 
@@ -74,7 +76,7 @@ def test_free_road_tracks_reference_at_vmax(ctl) -> None:
     hist, _ = _run(ctl, snap, (2.0, 4.2, 0.0), 3.0, 45)
     assert max(abs(s[1] - 4.0) for s, _ in hist[25:]) < 0.05
     assert min(r.speed_mps for _, r in hist[5:]) >= 0.99 * CAR.max_speed_mps
-    assert all(r.fallback is None for _, r in hist)
+    assert all(r.no_plan is None for _, r in hist)
 
 
 def test_zero_threshold_goes_around_a_lane_hazard(ctl) -> None:
@@ -83,10 +85,10 @@ def test_zero_threshold_goes_around_a_lane_hazard(ctl) -> None:
     for s, r in hist:
         # exact model: no plan sweeps a cell with lambda > 0; the car never touches one
         pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, _foot(ctl))
-        assert pr.expected_j == 0.0 and r.exact_risk_j == 0.0, r.fallback
+        assert pr.expected_j == 0.0 and r.exact_risk_j == 0.0, r.no_plan
         assert not _touches_hazard(ctl, snap, s)
     assert st[0] > BUMP_X[1] + 2.0, "it did not get past the border"
-    assert all(r.fallback is None for _, r in hist)
+    assert all(r.no_plan is None for _, r in hist)
 
 
 def test_three_joules_crosses_at_the_analytic_speed(ctl) -> None:
@@ -137,20 +139,23 @@ def _safe(c, r, snap, thr) -> bool:
     return plan_is_safe(r, snap, thr, _foot(c))
 
 
-def test_injected_solver_failure_falls_back_and_reports() -> None:
+def test_injected_solver_failure_gives_no_plan_and_the_shield_stops() -> None:
     c = CorridorNMPC(_config(max_iter=1), CAR)
     snap = _map()
     r = c.step((13.0, 4.0, 0.0), snap, REF, 3.0, None)
-    assert r.fallback is not None and "solve failed" in r.fallback
-    assert r.fallback.startswith("stop here")  # no earlier plan: stopping is the safe one
-    assert r.speed_mps == 0.0 and _safe(c, r, snap, 3.0)
+    assert r.no_plan is not None and "solve failed" in r.no_plan and r.plan_xy_yaw is None
+    d = shielded(c, r, (13.0, 4.0, 0.0), snap, 3.0)
+    assert d.fallback == "stop here"  # no earlier plan: stopping is the safe one
+    assert d.speed_mps == 0.0 and d.exact_risk_j <= 3.0
 
 
 def test_solver_exception_falls_back_to_the_last_plan(monkeypatch) -> None:
     c = CorridorNMPC(_config(), CAR)
     snap = _map()
     r0 = c.step((10.0, 4.0, 0.0), snap, REF, 3.0, None)
-    assert r0.fallback is None
+    assert r0.no_plan is None
+    shield = Shield(CAR)
+    assert shielded(c, r0, (10.0, 4.0, 0.0), snap, 3.0, shield).verdict == "passed"
 
     def boom(**kw):
         raise RuntimeError("injected")
@@ -161,18 +166,20 @@ def test_solver_exception_falls_back_to_the_last_plan(monkeypatch) -> None:
     st = rollout(np.array([10.0, 4.0, 0.0]), np.array([[r0.speed_mps, r0.steer_rad]]), 0.1,
                   0.9)[1]
     r = c.step(st, snap, REF, 3.0, None)
-    assert r.fallback is not None and "injected" in " ".join(r.candidates)
-    assert r.fallback.startswith("last good plan shifted")
-    assert r.speed_mps == pytest.approx(float(r0.plan_speeds[1]))
-    assert _safe(c, r, snap, 3.0)
+    assert r.no_plan is not None and "injected" in " ".join(r.candidates)
+    d = shielded(c, r, st, snap, 3.0, shield)
+    assert d.fallback == "last plan shifted" and "injected" in d.reason
+    assert d.speed_mps == float(r0.plan_speeds[1]) and d.exact_risk_j <= 3.0
+    # the NMPC's next warm start is what was executed
+    np.testing.assert_array_equal(c._last_plan[1], d.executed.controls)
 
 
 def test_time_out_falls_back() -> None:
     c = CorridorNMPC(_config(time_budget_ms=1e-3), CAR)
     snap = _map()
     r = c.step((13.0, 4.0, 0.0), snap, REF, 3.0, None)
-    assert r.fallback is not None and "time budget" in r.fallback
-    assert _safe(c, r, snap, 3.0)
+    assert r.no_plan is not None and "time budget" in r.no_plan
+    assert shielded(c, r, (13.0, 4.0, 0.0), snap, 3.0).speed_mps == 0.0
 
 
 def test_nan_map_is_unknown_reported_and_never_entered(ctl) -> None:
@@ -182,13 +189,16 @@ def test_nan_map_is_unknown_reported_and_never_entered(ctl) -> None:
     bad = MapSnapshot.synthetic(lam, snap.height_diff_m, resolution_m=0.1)
     ctl.reset()
     r = ctl.step((11.0, 4.0, 0.0), bad, REF, 40.0, None)
-    assert "non-finite" in r.status or "non-finite" in (r.fallback or "")
+    assert "non-finite" in r.status or "non-finite" in (r.no_plan or "")
     front = r.plan_xy_yaw[:, 0] + (CAR.wheelbase_m + ctl.lead_m) * np.cos(r.plan_xy_yaw[:, 2])
     assert np.all(front < 13.0)  # the plan's footprint never reaches the first NaN column
     allnan = MapSnapshot.synthetic(np.full(snap.shape, np.nan), 0.0, resolution_m=0.1)
     ctl.reset()
     r2 = ctl.step((11.0, 4.0, 0.0), allnan, REF, 40.0, None)
-    assert float(np.sum(r2.plan_speeds)) * 0.1 < 0.1  # it may not leave the cells it is on
+    if r2.no_plan is None:  # it may not leave the cells it is on
+        assert float(np.sum(r2.plan_speeds)) * 0.1 < 0.1
+    else:
+        assert shielded(ctl, r2, (11.0, 4.0, 0.0), allnan, 40.0).speed_mps == 0.0
 
 
 def test_bad_inputs_raise(ctl) -> None:
@@ -414,7 +424,7 @@ def test_a_car_at_or_inside_its_bands_edge_heading_out_of_it_gets_a_plan(
     assert -0.4 < lo < 0.0  # the forbidden edge at d = -0.7 plus the half-width and margin
     start = (5.0, 4.0 + lo - inside_m, heading_rad)
     hist, _ = _run(ctl, snap, start, 3.0, 15, forbidden=forbidden)
-    assert all(r.fallback is None for _, r in hist), [r.fallback for _, r in hist]
+    assert all(r.no_plan is None for _, r in hist), [r.no_plan for _, r in hist]
     for _, r in hist:
         pr = path_risk(snap, r.plan_xy_yaw, r.plan_speeds, CAR, _foot(ctl))
         assert not forbidden[pr.cells[:, 0], pr.cells[:, 1]].any()

@@ -15,10 +15,10 @@ WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 
 
 def _drive(env: testbed.Env, seed: int, steps: int) -> list:
-    obs, info = env.reset(seed=seed)
+    obs, _ = env.reset(seed=seed)
     seen = [(obs.pose_xy_yaw, obs.map.lambda_.copy(), obs.map.known.copy())]
     for _ in range(steps):
-        obs, info = env.step((1.0, 0.02))
+        obs, _ = env.step((1.0, 0.02))
         seen.append((obs.pose_xy_yaw, obs.map.lambda_.copy(), obs.map.known.copy()))
     return seen
 

@@ -108,7 +108,7 @@ def test_no_compiler_falls_back_to_the_graphs(cache, monkeypatch) -> None:
     monkeypatch.setattr(native, "find_compiler", lambda: None)
     c = _built("build")
     assert c.native_library is None and "no C compiler" in c.native_note
-    assert c.step([0.0, 4.0, 0.0], road_map(False), np.array([[0, 4], [40, 4]]), 3.0).fallback \
+    assert c.step([0.0, 4.0, 0.0], road_map(False), np.array([[0, 4], [40, 4]]), 3.0).no_plan \
         is None
 
 
@@ -128,7 +128,7 @@ def test_a_library_that_does_not_load_falls_back(cache) -> None:
     c = _built("cached")
     assert c.native_library is None and "did not load" in c.native_note
     r = c.step([0.0, 4.0, 0.0], road_map(False), np.array([[0, 4], [40, 4]]), 3.0)
-    assert r.fallback is None and r.speed_mps > 0
+    assert r.no_plan is None and r.speed_mps > 0
 
 
 def test_the_key_follows_the_nlp() -> None:

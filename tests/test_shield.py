@@ -64,11 +64,12 @@ def test_a_plan_over_the_threshold_is_cut_to_its_longest_verified_prefix() -> No
     assert d.verdict == "fallback" and "over the threshold" in d.reason
     assert d.fallback.startswith("command, stopping after ")
     keep = int(d.fallback.split()[3])
-    np.testing.assert_array_equal(d.executed.speeds_mps, np.r_[np.full(keep, 1.5),
-                                                               np.zeros(30 - keep)])
+    # then braking at 2 m/s^2: 0.2 m/s less each period, to rest
+    braking = np.r_[np.full(keep, 1.5), np.maximum(1.5 - 0.2 * np.arange(1, 9), 0.0)]
+    np.testing.assert_allclose(d.executed.speeds_mps, braking, rtol=0, atol=1e-12)
     assert d.speed_mps == 1.5 and d.exact_risk_j <= 3.0
     # the longest: one period more is over the threshold
-    longer = Plan(np.r_[np.full(keep + 1, 1.5), np.zeros(29 - keep)], np.zeros(30), DT)
+    longer = Plan(np.r_[1.5, braking], np.zeros(braking.size + 1), DT)
     assert _exact(snap, pose, longer) > 3.0
     # not even one period verifies (the front tyres 5 cm short of the border): a stop
     d0 = Shield(CAR).decide(_obs((13.85, 4.0, 0.0), snap, 0.0), Command(1.5, 0.0, fast))
@@ -87,8 +88,11 @@ def test_a_run_of_faults_walks_along_the_last_plan_to_its_stop() -> None:
         d = shield.decide(_obs(pose, snap, 0.0), Command.none("lost"))
         assert d.verdict == "fallback" and d.exact_risk_j == 0.0
         speeds.append(d.speed_mps)
-    # the car keeps to the verified plan, one period less each step, then stops short of it
-    assert speeds[:29] == [1.0] * 29 and speeds[29:] == [0.0] * 11
+    # the car keeps to the verified plan, one period less each step, then brakes at 2 m/s^2
+    # (0.2 m/s a period) and stops short of the border
+    assert speeds[:29] == [1.0] * 29
+    np.testing.assert_allclose(speeds[29:34], [0.8, 0.6, 0.4, 0.2, 0.0], atol=1e-12)
+    assert speeds[34:] == [0.0] * 6
     assert pose[0] + CAR.wheelbase_m + 0.2 < 15.0
 
 

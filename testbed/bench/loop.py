@@ -11,17 +11,20 @@ backend's.
 Parts of the loop (``breakdown_s``, the loop's own process): ``physics`` (the engine's steps),
 ``contacts`` (each step's raw contact query, handed to the recorder), ``perception`` (handing
 each scan's pose to the worker and waiting for the map the planner needs), ``mapping`` (the
-forbidden mask of the map's window), ``nmpc`` (the planner's step), ``logging`` (handing
+forbidden mask of the map's window), ``controller`` (the controller's step), ``shield`` (the
+exact check of its command and any fallback), ``logging`` (handing
 messages to the recorder), and ``lidar`` for the PyBullet backend (its rays need the physics
 client). The worker process (:mod:`testbed.loop.worker`) runs beside the loop; its busy time
 per part is ``worker_busy_s``: ``recorder`` (log writing, contact decoding, impact detection),
-``lidar`` (Embree), ``mapping``, ``logging`` (clouds and grids). ``nmpc_step_ms`` are the
-percentiles of the planner's control steps in the run (each step's time is in ``/control``):
-the NMPC's cost inside the closed loop, with the physics running between its steps.
+``lidar`` (Embree), ``mapping``, ``logging`` (clouds and grids). ``controller_step_ms`` and
+``shield_ms`` are the percentiles of the controller's steps and of the shield's decisions in
+the run (each step's times are in ``/control``): their cost inside the closed loop, with the
+physics running between the steps. ``--controllers nmpc,pure-pursuit,speed-cap`` (or ``all``)
+runs each of them; ``controllers`` has their figures.
 
 The NMPC's NLP functions are native code (``--native``, default ``build``: compiled once before
 the runs when missing, see :mod:`testbed.control.native`; ``nmpc_functions`` says which were
-used; ``--native off`` benchmarks the expression graphs).
+used, in ``controller_info``; ``--native off`` benchmarks the expression graphs).
 
 ``--map-latency 0`` benchmarks the loop whose planner waits for the map of the scan taken at
 the same instant; ``--no-worker`` the loop with everything in one process (then the breakdown
@@ -49,6 +52,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--backends", default="embree,pybullet", help="comma-separated lidar backends to run"
     )
+    parser.add_argument(
+        "--controllers", default="nmpc",
+        help="comma-separated controllers to run (the first on every backend, the others on "
+        "the first backend), or 'all' for the shipped ones")
     parser.add_argument("--map-latency", type=int, default=1,
                         help="scans the planner's map lags behind (see testbed run)")
     parser.add_argument("--no-worker", action="store_true",
@@ -61,15 +68,51 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from testbed.loop.config import RunOptions
-    from testbed.loop.runner import ClosedLoop
+    from testbed.controllers import SHIPPED
     from testbed.world.scenario import WORLDS_DIR
 
     scenario = Path(args.scenario) if args.scenario else WORLDS_DIR / "speed_bump.toml"
     native_build_s = _prebuild_native(scenario) if args.native == "build" else 0.0
+    names = (list(SHIPPED) if args.controllers == "all"
+             else [c.strip() for c in args.controllers.split(",") if c.strip()])
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    per_controller = {name: _runs(args, scenario, name, backends if k == 0 else backends[:1])
+                      for k, name in enumerate(names)}
+    per_backend = per_controller[names[0]]
+    first = next(iter(per_backend.values()))
+    return {
+        "scenario": scenario.stem,
+        "risk_threshold_j": args.risk,
+        "controller": names[0],
+        "real_time_factor": first["real_time_factor"],
+        "real_time_factor_with_setup": first["real_time_factor_with_setup"],
+        "setup_s": first["setup_s"],
+        "map_latency_scans": args.map_latency,
+        "worker": "inline" if args.no_worker else "process",
+        "breakdown_s": first["breakdown_s"],
+        "controller_step_ms": first["controller_step_ms"],
+        "shield_ms": first["shield_ms"],
+        "target_real_time_factor": 5.0,
+        "controller_info": first["controller_info"],
+        "native_build_s": native_build_s,
+        "backends": per_backend,
+        "controllers": {name: {b: {k: v[k] for k in _SHORT} for b, v in runs.items()}
+                        for name, runs in per_controller.items()},
+    }
+
+
+_SHORT = ("real_time_factor", "real_time_factor_with_setup", "sim_time_s", "outcome",
+          "controller_step_ms", "shield_ms", "shield")
+
+
+def _runs(args: argparse.Namespace, scenario: Path, controller: str,
+          backends: list[str]) -> dict[str, Any]:
+    from testbed.loop.config import RunOptions
+    from testbed.loop.runner import ClosedLoop
+
     per_backend: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for backend in [b.strip() for b in args.backends.split(",") if b.strip()]:
+        for backend in backends:
             options = RunOptions(
                 scenario_path=scenario,
                 out_path=Path(tmp) / f"bench-{backend}.mcap",
@@ -78,7 +121,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 lidar_backend=backend,
                 map_latency_scans=args.map_latency,
                 worker="inline" if args.no_worker else "process",
-                nmpc_native=args.native,
+                controller=controller,
+                controller_options={"native": args.native} if controller == "nmpc" else {},
             )
             result = ClosedLoop(options).run()
             wall = result.wall_time_s - result.setup_s  # the loop itself
@@ -94,26 +138,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "breakdown_s": breakdown,
                 "share": {k: v / wall for k, v in breakdown.items()},
                 "worker_busy_s": result.worker_busy_s,
-                "nmpc_functions": result.nmpc_functions,
-                "nmpc_step_ms": result.nmpc_step_ms,
+                "controller_info": result.controller_info,
+                "controller_step_ms": result.controller_step_ms,
+                "shield_ms": result.shield_ms,
+                "shield": result.shield,
                 "log_bytes": (Path(tmp) / f"bench-{backend}.mcap").stat().st_size,
             }
-    first = next(iter(per_backend.values()))
-    return {
-        "scenario": scenario.stem,
-        "risk_threshold_j": args.risk,
-        "real_time_factor": first["real_time_factor"],
-        "real_time_factor_with_setup": first["real_time_factor_with_setup"],
-        "setup_s": first["setup_s"],
-        "map_latency_scans": args.map_latency,
-        "worker": "inline" if args.no_worker else "process",
-        "breakdown_s": first["breakdown_s"],
-        "nmpc_step_ms": first["nmpc_step_ms"],
-        "target_real_time_factor": 5.0,
-        "nmpc_functions": first["nmpc_functions"],
-        "native_build_s": native_build_s,
-        "backends": per_backend,
-    }
+    return per_backend
 
 
 def _prebuild_native(scenario: Path) -> float:

@@ -7,19 +7,19 @@ every ``--point-spacing`` metres; the blind disc is seeded flat at the start), a
 lane / off-road mask comes from the world. Otherwise a synthetic bump map is used. The JSON
 says which (``map_source``).
 
-The controller is the closed loop's, :class:`~testbed.control.corridor.CorridorNMPC`.
-Its NLP functions are native code by default (``--native build`` compiles them once, about
-10 s, see :mod:`testbed.control.native`; ``nmpc_functions`` says which were used);
-``solve_ms`` is its whole control step (map preparation, route choice, all solves, exact
-verification, fallbacks); ``solver_only_ms`` the IPOPT calls alone. Both are timed in the loop:
+The controller is the closed loop's, :class:`~testbed.control.corridor.CorridorNMPC`. Its NLP
+functions are native code by default (``--native build`` compiles them once, about 10 s, see
+:mod:`testbed.control.native`; ``nmpc_functions`` says which were used); ``solve_ms`` is its
+whole control step (map preparation, route choice, all solves, exact verification);
+``solver_only_ms`` the IPOPT calls alone; ``shield_ms`` the shield's check of each command (and
+its fallback when the NMPC has no verified plan), as in the loop. All are timed in the loop:
 the mapper runs between the steps, as it runs between control periods. ``back_to_back`` has the
-same steps run again, one after the other, on the recorded states and maps (``same_plans``: they
-gave the same commands and iteration counts); the difference is what the step loses to caches
-that went cold since the last one (on a shared virtual machine, also to the neighbours'
-work). ``baseline_solve_ms`` is the
-same NLP as a plain Opti + IPOPT formulation (every basis function summed, Opti's bookkeeping,
-``expand``), solved on the first problem of every ``--baseline-every``-th step from the same
-initial guess and parameters.
+same steps run again, one after the other, on the recorded states and maps (``same_plans``:
+they gave the same commands and iteration counts); the difference is what the step loses to
+caches that went cold since the last one (on a shared virtual machine, also to the neighbours'
+work). ``baseline_solve_ms`` is the same NLP as a plain Opti + IPOPT formulation (every basis
+function summed, Opti's bookkeeping, ``expand``), solved on the first problem of every
+``--baseline-every``-th step from the same initial guess and parameters.
 """
 
 from __future__ import annotations
@@ -158,24 +158,41 @@ class _Replay:
     crossing_mps: list[float]
     final_state: np.ndarray
     inputs: list[tuple[np.ndarray, Any, Any]] = dataclasses.field(default_factory=list)
+    decisions: list[Any] = dataclasses.field(default_factory=list)  # the shield's
 
 
 def _replay(ctl: Any, scene: Any, args: argparse.Namespace, dt_s: float,
             wheelbase_m: float) -> _Replay:
-    """The closed-loop replay on the controller's own kinematic model."""
+    """The closed-loop replay on the controller's own kinematic model, each command through the
+    shield as in the loop (its decisions' wall times in ``shield_ms``)."""
+    from testbed.control.api import Observation
+    from testbed.control.shield import Shield
+    from testbed.controllers.nmpc import command_from_result
+
+    shield = Shield(ctl.robot)
     st = scene.start.copy()
     out = _Replay([], [], [], st)
+    goal = (float(scene.reference[-1, 0]), float(scene.reference[-1, 1]))
     for k in range(args.steps):
         snap, forbidden = scene.update(st)
         r = ctl.step(st, snap, scene.reference, args.threshold, forbidden)
         out.results.append(r)
         out.inputs.append((st.copy(), snap, forbidden))
+        obs = Observation(
+            time_s=k * dt_s, step=k, pose_xy_yaw=(float(st[0]), float(st[1]), float(st[2])),
+            speed_mps=0.0, steer_rad=0.0, map=snap, forbidden=forbidden,
+            reference_xy=scene.reference, goal_xy=goal, goal_tolerance_m=0.5,
+            risk_threshold_j=args.threshold, robot=ctl.robot)
+        d = shield.decide(obs, command_from_result(r, dt_s))
+        out.decisions.append(d)
+        if d.verdict == "fallback":
+            ctl.adopt_plan(d.executed.poses_xy_yaw, d.executed.controls)
         if k % args.baseline_every == 0 and ctl.last_problem is not None:
             out.problems.append((k, ctl.last_problem))
         on = path_risk(snap, st.reshape(1, 3), [0.0], ctl.wheel, ctl.footprint)
         if np.any(on.lambdas > 0.0):  # the footprint is on a hazardous cell now
-            out.crossing_mps.append(r.speed_mps)
-        st = rollout(st, np.array([[r.speed_mps, r.steer_rad]]), dt_s, wheelbase_m)[1]
+            out.crossing_mps.append(d.speed_mps)
+        st = rollout(st, np.array([[d.speed_mps, d.steer_rad]]), dt_s, wheelbase_m)[1]
     out.final_state = st
     return out
 
@@ -213,8 +230,8 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
     solver_ms = [r.solver_ms for r in rep.results]
     reasons: Counter[str] = Counter()
     for r in rep.results:
-        if r.fallback is not None:
-            why = r.fallback.split(": ", 1)[-1].split(";")[0]
+        if r.no_plan is not None:
+            why = r.no_plan.split(";")[0]
             reasons[why.split(" J")[0] if "exact risk" in why else why] += 1
     back_to_back = _back_to_back(ctl, rep, scene.reference, args.threshold)
     rep.inputs.clear()  # the maps (~1.7 MB a step) are not needed any more
@@ -247,10 +264,12 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
         # same problems, same first guess: the IPOPT calls of those steps against the baseline
         "speedup_p50": base["p50"] / replayed["p50"] if base["n"] else float("nan"),
         "steps": args.steps,
-        "fallbacks": sum(r.fallback is not None for r in rep.results),
-        "fallback_reasons": dict(reasons.most_common(8)),
+        "fallbacks": sum(d.verdict == "fallback" for d in rep.decisions),
+        "no_plan_reasons": dict(reasons.most_common(8)),
+        # the shield's own cost per step (its exact check of the NMPC's plan, any fallback)
+        "shield_ms": step_stats([d.shield_ms for d in rep.decisions]),
         "threshold_j": args.threshold,
-        "max_exact_risk_j": max(r.exact_risk_j for r in rep.results),
+        "max_exact_risk_j": max(d.exact_risk_j for d in rep.decisions),
         "max_speed_on_hazard_mps": max(rep.crossing_mps, default=0.0),
         "steps_on_hazard": len(rep.crossing_mps),
         "final_x_m": float(rep.final_state[0]),

@@ -53,16 +53,17 @@ class ControlResult:
     """What one control step returns (world frame, SI units).
 
     Attributes:
-        speed_mps, steer_rad: the control to apply now (first control of the executed plan).
-        plan_xy_yaw: ``(N+1, 3)`` executed plan poses (rear axle), the first = current state.
-        plan_speeds: ``(N,)`` per-interval speeds of the executed plan.
-        exact_risk_j: exact ``E[r]`` of the executed plan (discrete model).
+        speed_mps, steer_rad: the control to apply now (the plan's first; 0 without a plan).
+        plan_xy_yaw: ``(N+1, 3)`` the verified plan's poses (rear axle), the first = current
+            state; None when no solve gave a verified plan.
+        plan_speeds, plan_steers: ``(N,)`` its per-interval speeds and steering angles.
+        exact_risk_j: exact ``E[r]`` of the plan (discrete model; NaN without a plan).
         solve_ms: wall time of the whole step (solves + verification) [ms].
-        status: solver status of the executed plan or of the last attempt, and map notes.
-        fallback: None when the optimal verified plan is executed, else which fallback and why.
-        guess: route policy and initial guess of the executed plan ("reference/warm", ...).
-        surrogate_risk_j: the solver's own ``E[r]`` of the plan (NaN for fallbacks).
-        cost: Z of the plan (NaN for fallbacks).
+        status: solver status of the plan or of the last attempt, and map notes.
+        no_plan: None when the plan is verified, else why no solve gave one (the shield around
+            the controller then falls back).
+        guess: route policy and initial guess of the plan ("reference/warm", ...).
+        cost: Z of the plan (NaN without one).
         candidates: one line per solve attempt: guess, status, verdict.
         solver_ms: time spent inside the NLP solver [ms].
         iterations: solver iterations summed over attempts.
@@ -71,14 +72,14 @@ class ControlResult:
 
     speed_mps: float
     steer_rad: float
-    plan_xy_yaw: np.ndarray
-    plan_speeds: np.ndarray
+    plan_xy_yaw: np.ndarray | None
+    plan_speeds: np.ndarray | None
+    plan_steers: np.ndarray | None
     exact_risk_j: float
     solve_ms: float
     status: str
-    fallback: str | None
+    no_plan: str | None
     guess: str = ""
-    surrogate_risk_j: float = float("nan")
     cost: float = float("nan")
     candidates: tuple[str, ...] = ()
     solver_ms: float = 0.0

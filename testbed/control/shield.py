@@ -15,18 +15,21 @@ The rule (also in :mod:`testbed.control.api`):
    (:mod:`testbed.control.map_view`: short occlusion gaps and isolated holes filled with the
    worst of their observed bounds), filled on a window that covers every candidate.
 3. A rejected command is cut to its longest verified prefix followed by a stop (the command
-   is executed now, and the plan the shield holds ends in a stop before what made it fail: the
-   least intervention that keeps the controller's intent). When not even one period of it
-   verifies, and for a controller fault (an exception, a non-finite command) or
+   is executed now, and the plan the shield holds stops before what made it fail: the least
+   intervention that keeps the controller's intent). When not even one period of it verifies,
+   and for a controller fault (an exception, a non-finite command) or
    :meth:`~testbed.control.api.Command.none`, the first of these that verifies is executed:
-   the last executed plan shifted by one period (its last interval a stop), that plan stopping
-   after ``k`` periods for ``k = N-1 .. 1``, or stopping now (always returned: in the kinematic
-   model ``r = 0`` at ``v = 0``). What is executed becomes the plan the next fallback shifts,
-   so a run of faults walks along one plan to its stop.
+   the last executed plan shifted by one period, that plan stopping after ``k`` periods for
+   ``k = N-2 .. 1``, or stopping now (always returned: the car is commanded to rest). What is
+   executed becomes the plan the next fallback shifts, so a run of faults walks along one plan
+   to its stop.
 
-The guarantee is the kinematic model's: it stops at once, the car brakes in some centimetres
-(a 1.5 m/s stop takes the testbed car ~0.2 m); the footprint's rows sit at the tyres' contact
-points, ``contact_lead_m`` ahead of each axle.
+The shield's own stops are braking at ``brake_decel_mps2`` (2 m/s^2 by default), not the
+kinematic model's instant stop: a cut plan that stopped at once right before a hazard would
+have the car, which needs ~0.2 m to stop from 1.5 m/s, roll into it, and once the tyres stand
+on it those cells are the car's own (exempt). A controller's own plan is verified as it is
+(the paper's model). The footprint's rows sit at the tyres' contact points,
+``contact_lead_m`` ahead of each axle.
 
 Bare mode (``enabled=False``, ``testbed run --no-shield``) verifies the same way but executes
 the controller's command anyway (a fault or a non-finite command is a stop: nothing else can be
@@ -70,6 +73,9 @@ class ShieldConfig:
         occlusion_gap_m: unobserved runs up to this long between observed cells are filled
             conservatively (:func:`~testbed.control.map_view.fill_occlusion_gaps`).
         wheel_width_m: footprint width = track + this; None: the robot's ``wheel_width_m``.
+        brake_decel_mps2: the deceleration the shield's own stops are planned with [m/s^2]
+            (the car's rear-wheel brakes reach ~5 m/s^2 at its grip limit; a gentler plan
+            sweeps at least the ground the car really covers).
     """
 
     enabled: bool = True
@@ -78,6 +84,7 @@ class ShieldConfig:
     contact_lead_m: float = param(0.2, ge=0.0)
     occlusion_gap_m: float = param(0.6, ge=0.0)
     wheel_width_m: float | None = param(None, gt=0.0)
+    brake_decel_mps2: float = param(2.0, gt=0.0)
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -175,7 +182,7 @@ class Shield:
             if command.plan is not None and command.plan.poses_xy_yaw is not None:
                 deviation = float(np.max(np.linalg.norm(
                     command.plan.poses_xy_yaw[:, :2] - proposal.poses_xy_yaw[:, :2], axis=1)))
-        fallbacks = self._fallback_plans(st)
+        fallbacks = self._fallback_plans(st, float(observation.speed_mps))
         first_fallback = next(fallbacks)
         view, exempt = self._view(observation.map, st,
                                   [p for p in (proposal, first_fallback[1]) if p is not None])
@@ -208,18 +215,23 @@ class Shield:
                         "fallback", reason, f"command, stopping after {keep} steps", None,
                         deviation, checks, (time.perf_counter() - t0) * 1e3)
         if not self.config.enabled:  # bare: a fault or no command can only be a stop
-            name, stop = STOP, self._rolled(st, np.zeros((self.config.horizon_steps, 2)),
-                                            self.config.dt_s)
+            name, stop = STOP, self._rolled(st, self._braking(
+                np.zeros((1, 2)), 0, self.config.dt_s, max(observation.speed_mps, 0.0)),
+                self.config.dt_s)
             self._last = stop
             verdict = check(stop)
-            return ShieldDecision(0.0, 0.0, stop, verdict.exact_risk_j, "bare", reason, name,
+            return ShieldDecision(0.0, float(stop.steers_rad[0]), stop, verdict.exact_risk_j,
+                                  "bare", reason, name,
                                   fault, deviation, checks, (time.perf_counter() - t0) * 1e3)
         for name, plan in itertools.chain([first_fallback], fallbacks):
             verdict = check(plan)
             if verdict.ok or name == STOP:
                 self._last = plan
+                # a stop commands 0 (the motors brake as hard as they can); its plan is the
+                # gentler braking it was verified with
+                speed = 0.0 if name == STOP else float(plan.speeds_mps[0])
                 return ShieldDecision(
-                    float(plan.speeds_mps[0]), float(plan.steers_rad[0]), plan,
+                    speed, float(plan.steers_rad[0]), plan,
                     verdict.exact_risk_j, "fallback", reason, name, fault, deviation, checks,
                     (time.perf_counter() - t0) * 1e3)
         raise AssertionError("unreachable: stopping is always returned")
@@ -228,9 +240,10 @@ class Shield:
                          ) -> tuple[int, Plan, Verdict] | None:
         """The proposal's longest verified prefix followed by a stop: ``(k, plan, verdict)``
         for the largest ``k`` whose plan verifies, None when not even one period does.
-        A prefix sweeps a subset of the longer one's cells at the same speeds (the cells under
-        the stopped car count at v = 0), so its E[r] and its unknown or forbidden cells grow
-        with ``k``: a bisection finds the largest."""
+        The stop is braking at ``brake_decel_mps2``. A prefix sweeps a subset of the longer
+        one's cells at the same speeds (the cells under the stopped car count at v = 0), so its
+        E[r] and its unknown or forbidden cells grow with ``k``: a bisection finds the
+        largest."""
         controls = proposal.controls
         if controls.shape[0] < 2 or controls[0, 0] == 0.0:
             return None
@@ -238,9 +251,7 @@ class Shield:
         lo, hi = 1, controls.shape[0] - 1  # k = N is the proposal itself, rejected
         while lo <= hi:
             keep = (lo + hi) // 2
-            trunc = controls.copy()
-            trunc[keep:, 0] = 0.0
-            plan = self._rolled(st, trunc, proposal.dt_s)
+            plan = self._rolled(st, self._braking(controls, keep, proposal.dt_s), proposal.dt_s)
             verdict = check(plan)
             if verdict.ok:
                 best, lo = (keep, plan, verdict), keep + 1
@@ -262,23 +273,36 @@ class Shield:
         poses = kinematics.rollout(st, controls, dt_s, self.wheelbase_m)
         return Plan(controls[:, 0], controls[:, 1], dt_s, poses)
 
-    def _fallback_plans(self, st: np.ndarray) -> Iterator[tuple[str, Plan]]:
+    def _braking(self, controls: np.ndarray, keep: int, dt_s: float,
+                 from_mps: float | None = None) -> np.ndarray:
+        """``controls[:keep]`` then braking at ``brake_decel_mps2`` to rest, steering held:
+        from ``from_mps`` or the last kept speed (the tail is as long as the stop takes)."""
+        v0 = float(from_mps if from_mps is not None else
+                   (controls[keep - 1, 0] if keep > 0 else 0.0))
+        dv = self.config.brake_decel_mps2 * dt_s
+        steps = max(math.ceil(max(v0, 0.0) / dv - 1e-9), 1)
+        tail = np.empty((steps, 2))
+        tail[:, 0] = np.maximum(v0 - dv * np.arange(1, steps + 1), 0.0)
+        tail[:, 1] = controls[keep - 1, 1] if keep > 0 else controls[0, 1]
+        return np.vstack([controls[:keep], tail])
+
+    def _fallback_plans(self, st: np.ndarray, speed_mps: float) -> Iterator[tuple[str, Plan]]:
         """The fallbacks in order, rolled out from ``st`` as they are asked for; the last is
-        the stop (``name == STOP``)."""
-        n = self.config.horizon_steps
+        the stop (``name == STOP``): braking from the measured ``speed_mps``, steering held."""
         dt = self.config.dt_s
+        held = np.zeros((1, 2))
         if self._last is not None:
             controls = self._last.controls
-            n, dt = controls.shape[0], self._last.dt_s
-            shifted = np.vstack([controls[1:], [[0.0, controls[-1, 1]]]])
-            yield "last plan shifted", self._rolled(st, shifted, dt)
-            for keep in range(n - 1, 0, -1):
-                if not np.any(shifted[keep:, 0]):
-                    continue  # the same plan as the shifted one
-                trunc = shifted.copy()
-                trunc[keep:, 0] = 0.0
-                yield f"last plan, stopping after {keep} steps", self._rolled(st, trunc, dt)
-        yield STOP, self._rolled(st, np.zeros((n, 2)), dt)
+            dt = self._last.dt_s
+            n = controls.shape[0]
+            held[0, 1] = controls[0, 1]
+            if n > 1:
+                yield "last plan shifted", self._rolled(st, self._braking(controls[1:], n - 1,
+                                                                          dt), dt)
+                for keep in range(n - 2, 0, -1):
+                    yield (f"last plan, stopping after {keep} steps",
+                           self._rolled(st, self._braking(controls[1:], keep, dt), dt))
+        yield STOP, self._rolled(st, self._braking(held, 0, dt, max(speed_mps, 0.0)), dt)
 
     def _view(self, snapshot: MapSnapshot, st: np.ndarray, plans: list[Plan]
               ) -> tuple[MapSnapshot, np.ndarray]:

@@ -86,23 +86,22 @@ class NMPCController:
         if executed is not None and (self._last_controls is None
                                      or not np.array_equal(executed.controls,
                                                            self._last_controls)):
-            _adopt_plan(nmpc, executed.poses_xy_yaw, executed.controls)
+            nmpc.adopt_plan(executed.poses_xy_yaw, executed.controls)
         r = nmpc.step(observation.pose_xy_yaw, observation.map, observation.reference_xy,
                       observation.risk_threshold_j, forbidden=observation.forbidden)
-        diagnostics = {"solver_ms": r.solver_ms, "iterations": r.iterations, "guess": r.guess,
-                       "attempts": "; ".join(r.candidates), "status": r.status}
-        if r.fallback is not None:
-            self._last_controls = None
-            return Command.none(r.fallback, diagnostics)
-        controls = nmpc._last_plan[1]
-        self._last_controls = controls
-        return Command(
-            float(r.speed_mps), float(r.steer_rad),
-            Plan(controls[:, 0], controls[:, 1], nmpc.config.dt_s, r.plan_xy_yaw),
-            predicted_risk_j=float(r.exact_risk_j), diagnostics=diagnostics)
+        command = command_from_result(r, nmpc.config.dt_s)
+        self._last_controls = None if command.plan is None else command.plan.controls
+        return command
 
 
-def _adopt_plan(nmpc: Any, poses: np.ndarray, controls: np.ndarray) -> None:
-    nmpc._last_plan = (np.array(poses), np.array(controls))
-    nmpc._last_w = np.concatenate([poses.reshape(-1), controls.reshape(-1)])
-    nmpc._last_duals = None  # not a solution: no multipliers to reuse
+def command_from_result(r: Any, dt_s: float) -> Command:
+    """The :class:`~testbed.control.api.Command` of one
+    :class:`~testbed.control.nmpc.ControlResult` (plan intervals of ``dt_s``)."""
+    diagnostics = {"solver_ms": r.solver_ms, "iterations": r.iterations, "guess": r.guess,
+                   "attempts": "; ".join(r.candidates), "status": r.status}
+    if r.no_plan is not None:
+        return Command.none(r.no_plan, diagnostics)
+    return Command(float(r.speed_mps), float(r.steer_rad),
+                   Plan(r.plan_speeds, r.plan_steers, dt_s, r.plan_xy_yaw),
+                   predicted_risk_j=float(r.exact_risk_j), diagnostics=diagnostics)
+

@@ -68,6 +68,9 @@ class SpeedCapConfig(PursuitConfig):
             (default 1.0).
         h_safe_m: a cell is hazardous when its ``H >= h_safe_m`` [m], > 0; None (default): the
             mapper's default for the robot (``MapperConfig.for_robot(robot).h_safe_m``, 5 cm).
+        approach_m: the cap holds from this far (of rear-axle arc) before a capped sample [m],
+            >= 0 (default 0.5): a tyre meets a border ~0.2 m ahead of its axle, and the car
+            tracks a commanded speed drop with a lag.
 
     Raises:
         ConfigError (a ValueError): at construction, for a value out of range, naming the field
@@ -77,6 +80,7 @@ class SpeedCapConfig(PursuitConfig):
     speed_factor: float = param(0.9, gt=0.0, le=1.0, doc="cap / analytic speed")
     decel_mps2: float = param(1.0, gt=0.0, doc="braking deceleration toward a cap (m/s^2)")
     h_safe_m: float | None = param(None, gt=0.0, doc="hazard threshold on H (m); None: mapper's")
+    approach_m: float = param(0.5, ge=0.0, doc="the cap holds from this far before a hazard (m)")
 
 
 class SpeedCap(PursuitController):
@@ -95,8 +99,9 @@ class SpeedCap(PursuitController):
        ``track_m`` + wheel width wide, sampled every ``ds`` across) covers cells; a cell is a
        hazard when it is known, ``lambda > 0`` and ``H >= h_safe_m``. A sample whose rows
        cover hazards gets the cap ``speed_factor * max_speed_for_risk(thr, H_max)``, ``H_max``
-       the largest ``H`` of those hazard cells; the cap holds from one sample before to one
-       sample after it.
+       the largest ``H`` of those hazard cells; the cap holds from ``approach_m`` before it to a
+       wheelbase and a sample after it (until the rear tyres have crossed what the front ones
+       met there).
     4. Speeds: each plan interval starting ``s`` metres (of rear-axle arc) from the robot gets
        the largest speed ``v <= v_nom`` that satisfies, for every capped sample at ``s_j``
        ahead, ``v <= cap``, or ``v <= sqrt(cap^2 + 2 a (s_j - ds - s))`` with the interval
@@ -137,13 +142,17 @@ class SpeedCap(PursuitController):
         wheel = WheelModel.from_robot(robot)
         caps = c.speed_factor * np.array([max_speed_for_risk(thr, h, wheel) for h in h_j])
         caps2 = caps * caps
-        starts = s_j - ds  # each cap holds on [s_j - ds, s_j + ds]
+        lead = max(ds, c.approach_m)
+        # each cap holds on [s_j - lead, s_j + L + ds]: a hazard under the front tyres at s_j
+        # is under the rear ones a wheelbase later
+        tail = float(robot.wheelbase_m) + ds
+        starts = s_j - lead
         a2, dt = 2.0 * c.decel_mps2, c.dt_s
 
         def law(_k: int, travelled: float) -> float:
             g = starts - travelled
             ahead = g > 0.0
-            on = (~ahead) & (g >= -2.0 * ds)
+            on = (~ahead) & (g >= -(lead + tail))
             v = v_nom
             if np.any(on):
                 v = min(v, float(np.min(caps[on])))

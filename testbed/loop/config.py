@@ -6,7 +6,6 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Literal
 
-from testbed.compiled import NativeMode
 from testbed.config import param, validate_fields
 from testbed.errors import ConfigError
 
@@ -67,10 +66,6 @@ class RunOptions:
             the mapper runs beside the planner, as on a robot, and the worker process can do it
             while the planner solves; 0: on the map of the scan taken at t (the mapper and the
             planner take turns).
-        nmpc_native: the corridor NMPC's NLP functions as a native library
-            (:mod:`testbed.control.native`; the same plans, ~20 % faster solves): ``"cached"``
-            (default) when ``testbed compile`` or a benchmark built it before, ``"build"``
-            compiles it first when missing (about 10 s, once), ``"off"`` never.
     """
 
     scenario_path: Path
@@ -88,7 +83,6 @@ class RunOptions:
     shield: bool = True
     worker: Literal["process", "inline"] = "process"
     map_latency_scans: int = param(1, ge=0)
-    nmpc_native: NativeMode = "cached"
     rates: LogRates = dataclasses.field(default_factory=LogRates)
 
     def __post_init__(self) -> None:

@@ -138,7 +138,6 @@ def _handle(args: argparse.Namespace) -> int:
         shield=not args.no_shield,
         gui=args.gui,
         worker="inline" if args.no_worker else "process",
-        nmpc_native=args.native,
         **({} if budget is None else {"nmpc_time_budget_ms": budget}),
         **({} if latency is None else {"map_latency_scans": latency}),
     )

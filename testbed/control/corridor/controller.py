@@ -5,8 +5,10 @@ Each step: the frame on the reference path, the planner's view of the map and it
 (:mod:`~testbed.control.corridor.route`); for each until a plan passes, the solves from the
 warm start and the pursuit guesses (:mod:`~testbed.control.corridor.solve`) of the NLP
 (:mod:`~testbed.control.corridor.nlp`); every plan re-rolled on the exact model and verified
-(:func:`testbed.control.verify.verify_plan`); a rejected plan is never executed (fallback: the
-last executed plan shifted, its longest verified prefix followed by a stop, or stopping here).
+(:func:`testbed.control.verify.verify_plan`); the cheapest verified plan is returned. When no
+solve gives one, the step returns no plan (``ControlResult.no_plan`` says why) and the shield
+around the controller (:mod:`testbed.control.shield`) falls back; :meth:`CorridorNMPC.adopt_plan`
+then takes what it executed as the next warm start.
 """
 
 from __future__ import annotations
@@ -288,15 +290,19 @@ class CorridorNMPC(ProfilesPart, RoutePart, NLPPart, SolvePart):
             return ControlResult(
                 speed_mps=float(best.controls[0, 0]), steer_rad=float(best.controls[0, 1]),
                 plan_xy_yaw=best.poses, plan_speeds=best.controls[:, 0].copy(),
-                exact_risk_j=best.exact_risk_j,
+                plan_steers=best.controls[:, 1].copy(), exact_risk_j=best.exact_risk_j,
                 solve_ms=(time.perf_counter() - t_start) * 1e3, status=notes + best.status,
-                fallback=None, guess=best.guess, cost=best.cost,
+                no_plan=None, guess=best.guess, cost=best.cost,
                 candidates=tuple(candidates), solver_ms=solver_ms, iterations=iters,
                 reference_xy_yaw=xr,
             )
         reason = "; ".join(r.why for r in results) or "; ".join(candidates) or "no candidate"
-        return self._fallback(st, snapshot, thr, forbidden, exempt, reason, t_start, notes,
-                              tuple(candidates), solver_ms, iters, xr)
+        return ControlResult(
+            speed_mps=0.0, steer_rad=0.0, plan_xy_yaw=None, plan_speeds=None, plan_steers=None,
+            exact_risk_j=math.nan, solve_ms=(time.perf_counter() - t_start) * 1e3,
+            status=notes + "no verified plan", no_plan=reason, guess="",
+            candidates=tuple(candidates), solver_ms=solver_ms, iterations=iters,
+            reference_xy_yaw=xr)
 
     def _reference_states(self, ref: np.ndarray, geo: PathGeometry, st: np.ndarray,
                           snapshot: MapSnapshot) -> np.ndarray:
@@ -318,45 +324,14 @@ class CorridorNMPC(ProfilesPart, RoutePart, NLPPart, SolvePart):
         return self.v_max * n * dt + self.wheelbase + self.lead_m
 
 
-    def _fallback(
-        self, st: np.ndarray, snapshot: MapSnapshot, thr: float, forbidden: np.ndarray | None,
-        exempt: np.ndarray, reason: str, t_start: float, notes: str,
-        candidates: tuple[str, ...], solver_ms: float, iters: int, xr: np.ndarray,
-    ) -> ControlResult:
-        """The safest verified plan when no optimal one passes: the last good plan shifted,
-        else its longest verified prefix followed by a stop, else stopping here."""
-        c = self.config
-        n = c.horizon_steps
-        options = []
-        if self._last_plan is not None:
-            _, controls = self._last_plan
-            shifted = np.vstack([controls[1:], [[0.0, controls[-1, 1]]]])
-            options.append(("last good plan shifted", shifted))
-            for keep in range(n - 1, 0, -1):
-                trunc = shifted.copy()
-                trunc[keep:, 0] = 0.0
-                options.append((f"last plan, stopping after {keep} steps", trunc))
-        options.append(("stop here", np.zeros((n, 2))))
-        for name, controls in options:
-            poses = self._simulate(st, controls)
-            verdict = verify_plan(snapshot, poses, controls[:, 0], thr, self.wheel,
-                                  self.footprint, forbidden, exempt)
-            if verdict.ok or name == "stop here":
-                # what is executed is the plan now: the next fallback shifts it again, so a
-                # run of failures walks along it to its stop instead of repeating its 2nd step
-                self._last_plan = (poses, controls)
-                self._last_w = np.concatenate([poses.reshape(-1), controls.reshape(-1)])
-                self._last_duals = None  # not a solution: no multipliers to reuse
-                return ControlResult(
-                    speed_mps=float(controls[0, 0]), steer_rad=float(controls[0, 1]),
-                    plan_xy_yaw=poses, plan_speeds=controls[:, 0].copy(),
-                    exact_risk_j=verdict.exact_risk_j,
-                    solve_ms=(time.perf_counter() - t_start) * 1e3,
-                    status=notes + "fallback", fallback=f"{name}: {reason}", guess="fallback",
-                    candidates=candidates, solver_ms=solver_ms, iterations=iters,
-                    reference_xy_yaw=xr,
-                )
-        raise AssertionError("unreachable: stopping is always returned")
+    def adopt_plan(self, poses: np.ndarray, controls: np.ndarray) -> None:
+        """The plan that was executed instead of this controller's (the shield's fallback):
+        the next step's warm start shifts it (no multipliers: it is not a solution)."""
+        poses = np.array(poses, float)
+        controls = np.array(controls, float)
+        self._last_plan = (poses, controls)
+        self._last_w = np.concatenate([poses.reshape(-1), controls.reshape(-1)])
+        self._last_duals = None
 
 
 def prebuilt_native(robot: Any, on_build: Any = None) -> CorridorNMPC:
