@@ -26,9 +26,9 @@ The rule (also in :mod:`testbed.control.api`):
 
 The shield's own stops are braking at ``brake_decel_mps2`` (2 m/s^2 by default), not the
 kinematic model's instant stop: a cut plan that stopped at once right before a hazard would
-have the car, which needs ~0.2 m to stop from 1.5 m/s, roll into it, and once the tyres stand
-on it those cells are the car's own (exempt). A controller's own plan is verified as it is
-(the paper's model). The footprint's rows sit at the tyres' contact points,
+have the car, which needs 0.34 m (0.45 s) to stop from 1.5 m/s, roll into it, and once the
+tyres stand on it those cells are the car's own (exempt). A controller's own plan is verified
+as it is (the paper's model). The footprint's rows sit at the tyres' contact points,
 ``contact_lead_m`` ahead of each axle.
 
 Bare mode (``enabled=False``, ``testbed run --no-shield``) verifies the same way but executes
@@ -74,8 +74,8 @@ class ShieldConfig:
             conservatively (:func:`~testbed.control.map_view.fill_occlusion_gaps`).
         wheel_width_m: footprint width = track + this; None: the robot's ``wheel_width_m``.
         brake_decel_mps2: the deceleration the shield's own stops are planned with [m/s^2]
-            (the car's rear-wheel brakes reach ~5 m/s^2 at its grip limit; a gentler plan
-            sweeps at least the ground the car really covers).
+            (commanded to rest from 1.5 m/s the car stops in 0.34 m, 3.4 m/s^2 on average;
+            a gentler plan sweeps at least the ground the car really covers).
     """
 
     enabled: bool = True
