@@ -1,5 +1,8 @@
-"""Risk-constrained NMPC in CasADi with exact verification of every plan (never the simulator).
+"""What controllers are built on, and the paper's NMPC (nothing here touches the simulator).
 
+- :mod:`testbed.control.api`: the controller API (Observation, Command, Plan, RunContext, the
+  Controller protocol).
+- :mod:`testbed.control.shield`: the exact-risk shield every command passes.
 - :mod:`testbed.control.corridor`: :class:`~testbed.control.corridor.CorridorNMPC`, the
   controller (the map enters the solver as 1-D corridor profiles).
 - :mod:`testbed.control.nmpc`: :class:`NMPCConfig`, :class:`ControlResult`.

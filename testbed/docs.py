@@ -1,0 +1,308 @@
+"""The README's results and performance tables, generated from the commands' JSON outputs.
+
+``testbed report measure`` runs what the tables show and writes the JSON into
+``docs/results/`` with the machine and the date: the paper's runs (``paper.json``), the shipped
+controllers on the paper's scene (``controllers.json``) and a series of every benchmark
+(``bench.json``: each benchmark run ``--runs`` times as its own ``testbed bench NAME --json``
+process). ``testbed report render`` rewrites the README's generated blocks from those files;
+``testbed report check`` exits 1 when the README differs from what ``render`` would write
+(the tests run it). A generated block is the text between the lines
+``<!-- generated: NAME -->`` and ``<!-- end: NAME -->``.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import re
+import statistics
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results"
+README = ROOT / "README.md"
+WORLDS = ROOT / "worlds"
+
+#: (label, scenario file, threshold J) of the paper's runs
+PAPER_RUNS = (("0 J", "speed_bump", 0.0), ("3 J", "speed_bump", 3.0),
+              ("40 J", "speed_bump", 40.0), ("lane closed, 0 J", "speed_bump_lane_closed", 0.0))
+#: (label, controller, options, shield) on the paper's scene at 3 J
+CONTROLLER_RUNS = (
+    ("nmpc", "nmpc", {}, True),
+    ("pure-pursuit at 1.5 m/s", "pure-pursuit", {"speed_mps": 1.5}, True),
+    ("pure-pursuit at 1.5 m/s", "pure-pursuit", {"speed_mps": 1.5}, False),
+    ("speed-cap", "speed-cap", {}, True),
+    ("speed-cap", "speed-cap", {}, False),
+)
+CONTROLLER_RUNS_OPTIONS = {label: options for label, _, options, _ in CONTROLLER_RUNS}
+BENCHMARKS = ("physics", "lidar", "mapping", "nmpc", "loop")
+_BLOCK = re.compile(
+    r"(<!-- generated: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- end: (?P=name) -->)", re.DOTALL)
+
+
+def machine() -> dict[str, Any]:
+    """What the figures were measured on."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "system": f"{platform.system()} {platform.release()}"}
+
+
+def _stamp() -> dict[str, Any]:
+    now = datetime.datetime.now(datetime.UTC)
+    return {"measured_at": now.strftime("%Y-%m-%d %H:%M UTC"), "machine": machine()}
+
+
+# -- measuring ------------------------------------------------------------------------------
+def _closed_loop(scenario: str, risk: float, controller: str = "nmpc",
+                 options: dict[str, Any] | None = None, shield: bool = True) -> dict[str, Any]:
+    import tempfile
+
+    from testbed.loop.config import RunOptions
+    from testbed.loop.runner import ClosedLoop
+
+    with tempfile.TemporaryDirectory() as tmp:
+        result = ClosedLoop(RunOptions(
+            scenario_path=WORLDS / f"{scenario}.toml", out_path=Path(tmp) / "run.mcap",
+            risk_threshold_j=risk, controller=controller, controller_options=options or {},
+            shield=shield)).run()
+    return result.to_json()
+
+
+def measure(runs: int = 5, parts: tuple[str, ...] = ("paper", "controllers", "bench"),
+            note: Callable[[str], None] = print) -> None:
+    """Run what the tables show and write ``docs/results/*.json``."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    if "paper" in parts:
+        out = {**_stamp(), "runs": []}
+        for label, scenario, risk in PAPER_RUNS:
+            note(f"paper run {label}")
+            out["runs"].append({"label": label, **_closed_loop(scenario, risk)})
+        _write("paper.json", out)
+    if "controllers" in parts:
+        out = {**_stamp(), "threshold_j": 3.0, "runs": []}
+        for label, name, options, shield in CONTROLLER_RUNS:
+            note(f"controller {label} ({'shield' if shield else 'bare'})")
+            out["runs"].append({"label": label, "shielded": shield,
+                                **_closed_loop("speed_bump", 3.0, name, options, shield)})
+        _write("controllers.json", out)
+    if "bench" in parts:
+        out = {**_stamp(), "runs_each": runs, "bench": {}}
+        for name in BENCHMARKS:
+            extra = ["--controllers", "all"] if name == "loop" else []
+            series = []
+            for k in range(runs):
+                note(f"bench {name} {k + 1}/{runs}")
+                proc = subprocess.run(
+                    [sys.executable, "-m", "testbed.cli.main", "bench", name, "--json", *extra],
+                    capture_output=True, text=True, check=True, cwd=ROOT)
+                series.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+            out["bench"][name] = series
+        _write("bench.json", out)
+
+
+def _write(name: str, data: dict[str, Any]) -> None:
+    (RESULTS / name).write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+
+
+def _load(name: str) -> dict[str, Any] | None:
+    path = RESULTS / name
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+# -- rendering ------------------------------------------------------------------------------
+def _bump(result: dict[str, Any]) -> str:
+    hits = [i for i in result["impacts"] if i["obstacle"] == "speed_bump"]
+    if not hits:
+        return "never touched"
+    lo, hi = (f"{f(h['speed_mps'] for h in hits):.2f}" for f in (min, max))
+    return f"tyres meet it at {lo}-{hi} m/s" if lo != hi else f"tyres meet it at {lo} m/s"
+
+
+def _measured(result: dict[str, Any]) -> str:
+    impacts = result["impacts"]
+    return f"{max(i['measured_j'] for i in impacts):.2f} J" if impacts else "0 J (no impact)"
+
+
+def _outcome(result: dict[str, Any]) -> str:
+    if result["outcome"] == "goal":
+        return f"goal in {result['sim_time_s']:.1f} s"
+    return result["outcome"]
+
+
+def paper_table(data: dict[str, Any]) -> str:
+    rows = ["| run | outcome | at the bump | largest exact E[r] of an executed plan | largest "
+            "measured tyre energy of an impact |", "| --- | --- | --- | --- | --- |"]
+    for r in data["runs"]:
+        rows.append(f"| {r['label']} | {_outcome(r)} | {_bump(r)} | "
+                    f"{r['max_predicted_risk_j']:.2f} J | {_measured(r)} |")
+    return "\n".join(rows) + f"\n\nMeasured {_where(data)}.\n"
+
+
+def controllers_table(data: dict[str, Any]) -> str:
+    rows = ["| controller | options | shield | outcome | at the bump | largest exact E[r] "
+            "executed | largest measured impact | shield fallbacks |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in data["runs"]:
+        shield = r["shield"]
+        given = dict(CONTROLLER_RUNS_OPTIONS.get(r["label"], {}))
+        options = ", ".join(f"{k} = {v}" for k, v in given.items()) or "defaults"
+        rows.append(
+            f"| `{r['controller']['name']}` | {options} "
+            f"| {'on' if r['shielded'] else 'off'} | {_outcome(r)} | {_bump(r)} | "
+            f"{r['max_predicted_risk_j']:.2f} J | {_measured(r)} | "
+            f"{shield['fallbacks'] if r['shielded'] else '-'} |")
+    return "\n".join(rows) + f"\n\nAt {data['threshold_j']:g} J, measured {_where(data)}.\n"
+
+
+def _series(values: list[float], fmt: str = "{:.2f}") -> str:
+    med = statistics.median(values)
+    lo, hi = min(values), max(values)
+    return f"{fmt.format(med)} ({fmt.format(lo)}-{fmt.format(hi)})"
+
+
+def bench_table(data: dict[str, Any]) -> str:
+    b = data["bench"]
+    n = data["runs_each"]
+    rows = ["| benchmark | figure | median (range) | target |", "| --- | --- | --- | --- |"]
+
+    def row(bench: str, figure: str, values: list[float], target: str, fmt: str = "{:.2f}"):
+        rows.append(f"| `bench {bench}` | {figure} | {_series(values, fmt)} | {target} |")
+
+    if "physics" in b:
+        row("physics", "wall s per simulated s at 2 kHz",
+            [r["wall_s_per_sim_s"] for r in b["physics"]], "<= 0.1", "{:.3f}")
+        row("physics", "stepSimulation alone, wall s per simulated s",
+            [r["step_only_wall_s_per_sim_s"] for r in b["physics"]], "", "{:.3f}")
+    if "lidar" in b:
+        row("lidar", "Embree, M rays/s through the sensor (VLP-16, 28,800 rays)",
+            [r["backends"]["embree"]["rays_per_s"] / 1e6 for r in b["lidar"]], ">= 3")
+        row("lidar", "Embree, sensor overhead over the bare ray cast [%]",
+            [100 * r["backends"]["embree"]["overhead"] for r in b["lidar"]], "<= 10", "{:.1f}")
+        row("lidar", "PyBullet, M rays/s",
+            [r["backends"]["pybullet"]["rays_per_s"] / 1e6 for r in b["lidar"]], "")
+    if "mapping" in b:
+        row("mapping", "M points/s, 130k-point clouds",
+            [r["points_per_s"]["130000"] / 1e6 for r in b["mapping"]], ">= 10", "{:.0f}")
+        row("mapping", "exact path risk of a plan [ms]",
+            [r["path_risk_ms"] for r in b["mapping"]], "", "{:.3f}")
+    if "nmpc" in b:
+        nm = b["nmpc"]
+        row("nmpc", "control step p50 [ms] (150 replayed steps at 3 J)",
+            [r["solve_ms"]["p50"] for r in nm], "<= 5")
+        row("nmpc", "control step p99 [ms]", [r["solve_ms"]["p99"] for r in nm], "<= 20")
+        row("nmpc", "control step max [ms]", [r["solve_ms"]["max"] for r in nm], "< 100")
+        row("nmpc", "shield p50 [ms] (its check of each command)",
+            [r["shield_ms"]["p50"] for r in nm], "<= 0.5", "{:.3f}")
+        row("nmpc", "IPOPT alone p50 [ms]", [r["solver_only_ms"]["p50"] for r in nm], "")
+        row("nmpc", "faster per step than a plain Opti + IPOPT baseline [x]",
+            [r["baseline_solve_ms"]["p50"] / r["solve_ms"]["p50"] for r in nm], ">= 3", "{:.1f}")
+    if "loop" in b:
+        lp = b["loop"]
+        for name in lp[0]["controllers"]:
+            emb = [r["controllers"][name]["embree"] for r in lp]
+            row("loop", f"`{name}`: real-time factor of the loop (3 J run, Embree)",
+                [e["real_time_factor"] for e in emb], ">= 5" if name == "nmpc" else "", "{:.1f}")
+            row("loop", f"`{name}`: shield p50 in the loop [ms]",
+                [e["shield_ms"]["p50"] for e in emb], "", "{:.3f}")
+        row("loop", "`nmpc`: real-time factor with the run's set-up",
+            [r["real_time_factor_with_setup"] for r in lp], "", "{:.1f}")
+        row("loop", "`nmpc`: controller step p50 in the loop [ms]",
+            [r["controller_step_ms"]["p50"] for r in lp], "")
+        row("loop", "`nmpc`: real-time factor with the PyBullet lidar",
+            [r["backends"]["pybullet"]["real_time_factor"] for r in lp
+             if "pybullet" in r["backends"]], "", "{:.2f}")
+    return "\n".join(rows) + f"\n\n{n} runs of each, measured {_where(data)}.\n"
+
+
+def _where(data: dict[str, Any]) -> str:
+    m = data["machine"]
+    return (f"on {data['measured_at'][:10]} on a {m['cores']}-core {m['cpu']} "
+            f"({m['system']}, Python {m['python']}; a shared virtual machine: figures vary "
+            "with its neighbours' load)")
+
+
+RENDERERS: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
+    "paper-runs": ("paper.json", paper_table),
+    "controllers": ("controllers.json", controllers_table),
+    "benchmarks": ("bench.json", bench_table),
+}
+
+
+def rendered(text: str) -> str:
+    """``text`` (the README) with every generated block rewritten from docs/results/."""
+
+    def replace(m: re.Match) -> str:
+        name = m.group("name")
+        if name not in RENDERERS:
+            raise ValueError(f"README: unknown generated block {name!r}")
+        file, render = RENDERERS[name]
+        data = _load(file)
+        if data is None:
+            raise FileNotFoundError(f"docs/results/{file} is missing: run `testbed report "
+                                    "measure` first")
+        return m.group(1) + render(data) + m.group(4)
+
+    return _BLOCK.sub(replace, text)
+
+
+def render() -> bool:
+    """Rewrite the README's generated blocks; whether anything changed."""
+    text = README.read_text(encoding="utf-8")
+    new = rendered(text)
+    if new != text:
+        README.write_text(new, encoding="utf-8")
+    return new != text
+
+
+def check() -> list[str]:
+    """The names of the README's generated blocks that differ from their rendering."""
+    text = README.read_text(encoding="utf-8")
+    new = rendered(text)
+    return [m.group("name") for m, n in zip(_BLOCK.finditer(text), _BLOCK.finditer(new),
+                                            strict=True) if m.group(0) != n.group(0)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m testbed.docs measure|render|check``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m testbed.docs", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="action", required=True)
+    m = sub.add_parser("measure", help="run the paper's runs, the controllers and the "
+                       "benchmarks; write docs/results/*.json")
+    m.add_argument("--runs", type=int, default=5, help="runs of each benchmark (default 5)")
+    m.add_argument("--only", choices=("paper", "controllers", "bench"), action="append",
+                   help="measure only this part (repeatable)")
+    sub.add_parser("render", help="rewrite the README's generated blocks")
+    sub.add_parser("check", help="exit 1 when the README's generated blocks are stale")
+    args = parser.parse_args(argv)
+    if args.action == "measure":
+        measure(args.runs, tuple(args.only or ("paper", "controllers", "bench")))
+        render()
+        return 0
+    if args.action == "render":
+        print("README updated" if render() else "README already up to date")
+        return 0
+    stale = check()
+    if stale:
+        print("stale generated blocks: " + ", ".join(stale) + " (python -m testbed.docs render)")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
