@@ -26,6 +26,11 @@ The NMPC's NLP functions are native code (``--native``, default ``build``: compi
 the runs when missing, see :mod:`testbed.control.native`; ``nmpc_functions`` says which were
 used, in ``controller_info``; ``--native off`` benchmarks the expression graphs).
 
+``--end-to-end`` also times ``testbed run`` as a whole process, from start to exit, as a user
+at a shell sees it: ``end_to_end_real_time_factor`` with the caches of an earlier run in place
+(numba's compiled kernels, the native NLP library), and ``first_run_s`` with both caches empty
+(a fresh clone's first run: the kernels are compiled and the NLP is evaluated from its graphs).
+
 ``--map-latency 0`` benchmarks the loop whose planner waits for the map of the scan taken at
 the same instant; ``--no-worker`` the loop with everything in one process (then the breakdown
 has ``lidar``, ``mapping`` and ``logging`` in full).
@@ -52,6 +57,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--backends", default="embree,pybullet", help="comma-separated lidar backends to run"
     )
+    parser.add_argument(
+        "--end-to-end", action="store_true",
+        help="also time `testbed run` as a whole process: warm (end_to_end_real_time_factor, "
+        "after one untimed run) and with cold caches (first_run_s: empty numba and native "
+        "caches, as on a fresh clone)")
     parser.add_argument(
         "--controllers", default="nmpc",
         help="comma-separated controllers to run (the first on every backend, the others on "
@@ -80,7 +90,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                       for k, name in enumerate(names)}
     per_backend = per_controller[names[0]]
     first = next(iter(per_backend.values()))
+    whole = _end_to_end(scenario, args.risk, args.duration) if args.end_to_end else {}
     return {
+        **whole,
         "scenario": scenario.stem,
         "risk_threshold_j": args.risk,
         "controller": names[0],
@@ -145,6 +157,41 @@ def _runs(args: argparse.Namespace, scenario: Path, controller: str,
                 "log_bytes": (Path(tmp) / f"bench-{backend}.mcap").stat().st_size,
             }
     return per_backend
+
+
+def _end_to_end(scenario: Path, risk: float, duration: float | None) -> dict[str, Any]:
+    """``testbed run`` timed from the shell's side: its process from start to exit, warm (the
+    caches of an earlier run in place; one untimed run first) and cold (numba's and the native
+    library's caches empty, as on a fresh clone)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import time
+
+    # the console script, as a user runs it (it re-executes itself for the allocator setting)
+    script = Path(sys.executable).with_name("testbed")
+    command = [str(script)] if script.exists() else [sys.executable, "-m", "testbed.cli.main"]
+
+    def once(env: dict[str, str], out: Path) -> tuple[float, float]:
+        cmd = [*command, "run", str(scenario), "--risk",
+               f"{risk:g}", "--out", str(out), "--json",
+               *([] if duration is None else ["--duration", f"{duration:g}"])]
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+        wall = time.perf_counter() - t0
+        return wall, float(json.loads(proc.stdout.strip().splitlines()[-1])["sim_time_s"])
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run.mcap"
+        env = dict(os.environ)
+        once(env, out)  # warms the caches this machine keeps between runs
+        wall, sim = once(env, out)
+        cold = {**env, "NUMBA_CACHE_DIR": str(Path(tmp) / "numba"),
+                "TESTBED_CACHE_DIR": str(Path(tmp) / "native")}
+        first_wall, _ = once(cold, out)
+    return {"end_to_end_wall_s": wall, "end_to_end_real_time_factor": sim / wall,
+            "first_run_s": first_wall, "end_to_end_sim_time_s": sim}
 
 
 def _prebuild_native(scenario: Path) -> float:
