@@ -110,6 +110,12 @@ def measure(runs: int = 5, parts: tuple[str, ...] = ("paper", "controllers", "be
                     capture_output=True, text=True, check=True, cwd=ROOT)
                 series.append(json.loads(proc.stdout.strip().splitlines()[-1]))
             out["bench"][name] = series
+        note("testbed run end to end, warm and with cold caches")
+        proc = subprocess.run(
+            [sys.executable, "-m", "testbed.cli.main", "bench", "loop", "--json",
+             "--backends", "embree", "--end-to-end"],
+            capture_output=True, text=True, check=True, cwd=ROOT)
+        out["bench"]["end_to_end"] = [json.loads(proc.stdout.strip().splitlines()[-1])]
         _write("bench.json", out)
 
 
@@ -221,6 +227,13 @@ def bench_table(data: dict[str, Any]) -> str:
             [r["real_time_factor_with_setup"] for r in lp], "", "{:.1f}")
         row("loop", "`nmpc`: controller step p50 in the loop [ms]",
             [r["controller_step_ms"]["p50"] for r in lp], "")
+        if "end_to_end" in b:
+            e2e = b["end_to_end"]
+            row("loop --end-to-end", "`testbed run` (3 J) from the shell, warm caches: "
+                "real-time factor", [r["end_to_end_real_time_factor"] for r in e2e], ">= 5",
+                "{:.1f}")
+            row("loop --end-to-end", "the first run with cold caches (fresh clone) [s]",
+                [r["first_run_s"] for r in e2e], "<= 15", "{:.1f}")
         row("loop", "`nmpc`: real-time factor with the PyBullet lidar",
             [r["backends"]["pybullet"]["real_time_factor"] for r in lp
              if "pybullet" in r["backends"]], "", "{:.2f}")
