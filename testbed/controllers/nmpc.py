@@ -60,7 +60,10 @@ class NMPCController:
 
         c = self.config
         native: NativeMode = c.native
-        if self._nmpc is None or self._nmpc.robot is not context.robot:
+        # the solver is built once per robot and time budget: later runs of the same robot in
+        # one process (an evaluation's job) reuse it
+        if (self._nmpc is None or self._nmpc.robot != context.robot
+                or self._nmpc.config.time_budget_ms != context.time_budget_ms):
             self._nmpc = CorridorNMPC(
                 NMPCConfig(time_budget_ms=context.time_budget_ms), context.robot,
                 lateral_margin_m=c.lateral_margin_m, contact_lead_m=c.contact_lead_m,
