@@ -29,7 +29,7 @@ def test_the_tuned_environment_adds_the_tcache_setting_only_when_it_is_ours_to_s
 _PROBE = (
     "import os, sys\n"
     "print('tunables:', os.environ.get('GLIBC_TUNABLES'), flush=True)\n"
-    "sys.argv = ['testbed', '--version']\n"
+    "sys.argv = ['testbed', 'compile', 'worlds/nope.toml']\n"
     "from testbed.cli.main import entry\n"
     "entry()\n"
 )
@@ -39,16 +39,17 @@ _PROBE = (
                     reason="glibc only")
 def test_the_command_reexecutes_itself_once_under_the_tuned_allocator() -> None:
     env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "TESTBED_ALLOCATOR")}
+    # a command that runs the NMPC (compile; its missing scenario then ends it with one error
+    # line on stderr): the first process prints no setting and replaces itself once parsing
+    # succeeded; the second runs the command
     out = _probe(env)
-    # the first process prints no setting and replaces itself; the second runs the command
-    assert out[0] == "tunables: None"
-    assert out[1] == f"tunables: glibc.malloc.tcache_count={allocator.TCACHE_COUNT}"
-    assert out[2].startswith("testbed ") and len(out) == 3
+    tuned = f"tunables: glibc.malloc.tcache_count={allocator.TCACHE_COUNT}"
+    assert out == ["tunables: None", tuned]
     # opted out: one process, its own allocator
     out = _probe({**env, "TESTBED_ALLOCATOR": "default"})
-    assert out[0] == "tunables: None" and out[1].startswith("testbed ") and len(out) == 2
+    assert out == ["tunables: None"]
 
 
 def _probe(env: dict) -> list[str]:
     return subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True,
-                          text=True, check=True, timeout=120).stdout.splitlines()
+                          text=True, check=False, timeout=120).stdout.splitlines()

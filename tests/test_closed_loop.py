@@ -36,6 +36,8 @@ from testbed.risk import max_speed_for_energy_mps
 from testbed.robot.config import load_robot
 from testbed.world import load_scenario
 
+pytestmark = pytest.mark.slow  # closed-loop runs: `pytest -m "not slow"` skips them
+
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 BUMP = "speed_bump"
 #: physical speed tracking of the commanded speed (motor lag, pitch on the ramp)
@@ -47,7 +49,7 @@ RISK_TOLERANCE_J = 1e-6
 def _run(tmp_path_factory, scenario: str, risk: float, seed: int = 0, **kw) -> tuple:
     out = tmp_path_factory.mktemp("runs") / f"{scenario}-{risk}.mcap"
     options = RunOptions(scenario_path=WORLDS / f"{scenario}.toml", out_path=out,
-                         risk_threshold_j=risk, seed=seed, log_point_clouds=False, **kw)
+                         risk_threshold_j=risk, seed=seed, log_points_every=0, **kw)
     result = ClosedLoop(options).run()
     return result, read_log(out)
 

@@ -23,6 +23,8 @@ from testbed.risk import max_speed_for_energy_mps
 from testbed.robot.config import load_robot
 from testbed.world import load_scenario
 
+pytestmark = pytest.mark.slow  # closed-loop runs: `pytest -m "not slow"` skips them
+
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 SCENE = WORLDS / "speed_bump.toml"
 BUMP = "speed_bump"
@@ -34,7 +36,7 @@ ROBOT = load_robot(load_scenario(SCENE).robot_path)
 def _run(tmp_path: Path, risk: float, controller=None, name: str = "nmpc", **kw):
     out = tmp_path / f"{name}-{risk:g}-{'bare' if kw.get('shield') is False else 'shield'}.mcap"
     options = RunOptions(scenario_path=SCENE, out_path=out, risk_threshold_j=risk,
-                         log_point_clouds=False, controller=name, **kw)
+                         log_points_every=0, controller=name, **kw)
     result = ClosedLoop(options, controller=controller).run()
     return result, read_log(out)
 

@@ -8,6 +8,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow  # closed-loop runs of the examples
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -36,7 +36,7 @@ def test_paper_parameters() -> None:
 def test_committed_urdf_is_the_regenerated_one() -> None:
     assert ROBOT.urdf_path is not None
     assert ROBOT.urdf_path.read_text(encoding="utf-8") == car_urdf(ROBOT), (
-        "robots/ackermann_car.urdf is stale: run python -m testbed.robot.urdf"
+        "robots/ackermann_car.urdf is stale: run testbed urdf"
     )
 
 

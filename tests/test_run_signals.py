@@ -16,6 +16,8 @@ from testbed.logs.reader import read_log
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 
+pytestmark = pytest.mark.slow  # closed-loop runs interrupted by a signal
+
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_finishes_the_log(tmp_path, sig) -> None:

@@ -40,6 +40,7 @@ def _rows(path) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.slow
 def test_quick_sweep_findings_and_resume(quick, capsys) -> None:
     out, argv = quick
     f = _run_json(argv, capsys)

@@ -24,16 +24,20 @@ import argparse
 import time
 from typing import Any
 
-import numpy as np
-
 NAME = "lidar"
 HELP = "lidar rays per second: sensor vs bare backend, PyBullet and Embree"
 
+def _import_heavy() -> None:
+    """The stack the benchmark runs on, imported when it runs (``--help`` stays light)."""
+    global np
+    import numpy as np
+
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from testbed.world import WORLDS_DIR
+    from testbed.cli.commands.run import DEFAULT_SCENARIO
 
-    parser.add_argument("--scenario", default=str(WORLDS_DIR / "speed_bump.toml"))
+    parser.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     parser.add_argument("--pattern", default="vlp16", help="preset name or pattern TOML")
     parser.add_argument("--scans", type=int, default=100, help="Embree scans (each way)")
     parser.add_argument("--pybullet-scans", type=int, default=12, help="PyBullet scans (each way)")
@@ -90,6 +94,7 @@ def _measure(sensor: Any, backend: Any, pos: np.ndarray, quat: np.ndarray, n: in
 
 
 def run(args: argparse.Namespace) -> dict:
+    _import_heavy()
     import pybullet
     from pybullet_utils.bullet_client import BulletClient
 

@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from testbed.cli import note
-from testbed.compiled import NATIVE_MODES
+from testbed.cli.commands.run import NATIVE_MODES
 
 NAME = "loop"
 HELP = "closed-loop real-time factor (3 J speed bump) per lidar backend, with breakdown"

@@ -20,35 +20,41 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
-
-from testbed.mapping import LambdaFieldMapper, MapperConfig
-from testbed.mapping.synthetic import BoxScene, ring_directions, scan
-from testbed.risk import Footprint, WheelModel, path_risk
-
 NAME = "mapping"
 HELP = "Lambda-Field mapper ingest: points per second for 30k..260k-point clouds"
 
 SIZES = {30000: (16, 15.0), 70000: (32, 22.5), 130000: (64, 22.5), 260000: (128, 22.5)}
 
-_SCENE = BoxScene(
-    (
-        (-40.0, 60.0, -3.15, -3.0, 0.0, 0.13),  # curbs + sidewalks
-        (-40.0, 60.0, 3.0, 3.15, 0.0, 0.13),
-        (-40.0, 60.0, -5.15, -3.15, 0.0, 0.13),
-        (-40.0, 60.0, 3.15, 5.15, 0.0, 0.13),
-        (10.13, 10.87, -3.0, 0.0, 0.0, 0.09),  # speed bump
-        (5.9, 6.1, -4.0, -3.8, 0.0, 6.0),  # poles
-        (15.9, 16.1, 3.8, 4.0, 0.0, 6.0),
-        (8.6, 9.0, -2.85, -2.45, 0.0, 0.5),  # cones
-        (12.0, 12.4, -2.85, -2.45, 0.0, 0.5),
-        (-40.0, 60.0, -9.0, -5.5, 0.0, 10.0),  # buildings
-        (-40.0, 60.0, 5.5, 9.0, 0.0, 10.0),
-        (-41.0, -40.0, -9.0, 9.0, 0.0, 10.0),  # closing walls and a far ceiling
-        (60.0, 61.0, -9.0, 9.0, 0.0, 10.0),
-        (-41.0, 61.0, -9.0, 9.0, 10.0, 11.0),
-    )
+#: the boxes of the scene the clouds are cast on: (x0, x1, y0, y1, z0, z1) [m]
+_BOXES = (
+    (-40.0, 60.0, -3.15, -3.0, 0.0, 0.13),  # curbs + sidewalks
+    (-40.0, 60.0, 3.0, 3.15, 0.0, 0.13),
+    (-40.0, 60.0, -5.15, -3.15, 0.0, 0.13),
+    (-40.0, 60.0, 3.15, 5.15, 0.0, 0.13),
+    (10.13, 10.87, -3.0, 0.0, 0.0, 0.09),  # speed bump
+    (5.9, 6.1, -4.0, -3.8, 0.0, 6.0),  # poles
+    (15.9, 16.1, 3.8, 4.0, 0.0, 6.0),
+    (8.6, 9.0, -2.85, -2.45, 0.0, 0.5),  # cones
+    (12.0, 12.4, -2.85, -2.45, 0.0, 0.5),
+    (-40.0, 60.0, -9.0, -5.5, 0.0, 10.0),  # buildings
+    (-40.0, 60.0, 5.5, 9.0, 0.0, 10.0),
+    (-41.0, -40.0, -9.0, 9.0, 0.0, 10.0),  # closing walls and a far ceiling
+    (60.0, 61.0, -9.0, 9.0, 0.0, 10.0),
+    (-41.0, 61.0, -9.0, 9.0, 10.0, 11.0),
 )
+
+
+def _import_heavy() -> None:
+    """The stack the benchmark runs on, imported when it runs (``--help`` stays light)."""
+    global np, LambdaFieldMapper, MapperConfig, BoxScene, ring_directions, scan, Footprint
+    global WheelModel, path_risk, _SCENE
+    import numpy as np
+
+    from testbed.mapping import LambdaFieldMapper, MapperConfig
+    from testbed.mapping.synthetic import BoxScene, ring_directions, scan
+    from testbed.risk import Footprint, WheelModel, path_risk
+
+    _SCENE = BoxScene(_BOXES)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,6 +78,7 @@ def _clouds(n_points: int, n_scans: int, rng: np.random.Generator) -> list:
 
 
 def run(args: argparse.Namespace) -> dict:
+    _import_heavy()
     rng = np.random.default_rng(args.seed)
     rates: dict[str, float] = {}
     update_ms: dict[str, float] = {}

@@ -31,17 +31,22 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from testbed.cli import note
-from testbed.compiled import NATIVE_MODES
-from testbed.control import NMPCConfig
-from testbed.control.kinematics import rollout
-from testbed.risk import path_risk
-from testbed.timing import step_stats
+from testbed.cli.commands.run import NATIVE_MODES
 
 NAME = "nmpc"
 HELP = "NMPC solve times (p50/p99/max) vs a plain Opti + IPOPT baseline, 3 J speed bump replay"
+
+def _import_heavy() -> None:
+    """The stack the benchmark runs on, imported when it runs (``--help`` stays light)."""
+    global np, note, NMPCConfig, rollout, path_risk, step_stats
+    import numpy as np
+
+    from testbed.cli import note
+    from testbed.control import NMPCConfig
+    from testbed.control.kinematics import rollout
+    from testbed.risk import path_risk
+    from testbed.timing import step_stats
+
 
 _WORLD = Path(__file__).resolve().parents[2] / "worlds" / "speed_bump.toml"
 
@@ -126,6 +131,7 @@ class _MappedWorld:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    _import_heavy()
     from testbed.robot import DEFAULT_ROBOT_PATH, load_robot
 
     robot = load_robot(DEFAULT_ROBOT_PATH)

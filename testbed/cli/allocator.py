@@ -11,11 +11,15 @@ about half of that, 1000 no more). The allocator does not touch the numbers: the
 closed-loop run's log, are the same.
 
 glibc reads the setting (``GLIBC_TUNABLES``) only when a process starts, so the command
-re-executes itself once with it, before it imports anything heavy (:func:`reexec_tuned`). It
-does not when ``GLIBC_TUNABLES`` is already set (the user's own choice, and how the re-executed
-process knows it is one), when ``TESTBED_ALLOCATOR=default``, or off glibc. Child processes (the
-loop's worker, the validation's jobs) inherit it. Code that imports ``testbed`` as a library
-(the tests) runs with the allocator it was started with.
+re-executes itself once with it (:func:`reexec_tuned`), once its arguments are parsed and before
+it imports anything heavy, and only for the commands that solve the NMPC (``run``, ``bench``,
+``validate``, ``compile``: their parsers set ``tuned_allocator=True``; see
+:func:`testbed.cli.main.main`): ``--help``, ``--version``, a usage error and the light commands
+(``worlds``, ``inspect``, ``controllers``, ...) answer from the first process. It does not
+re-execute when ``GLIBC_TUNABLES`` is already set (the user's own choice, and how the
+re-executed process knows it is one), when ``TESTBED_ALLOCATOR=default``, or off glibc. Child
+processes (the loop's worker, the validation's jobs) inherit it. Code that imports ``testbed``
+as a library (the tests) runs with the allocator it was started with.
 """
 
 from __future__ import annotations

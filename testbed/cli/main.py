@@ -3,6 +3,18 @@
 Error policy: any :class:`~testbed.errors.TestbedError` (bad scenario, bad flag value, unreadable
 log, ...) is printed as one line ``testbed: error: ...`` on stderr with exit code 2 and no
 traceback. argparse's own usage errors also exit 2. Ctrl-C exits 130.
+
+Answering at once: building the parser imports every module of :mod:`testbed.cli.commands`
+(each adds its sub-command with ``register(subparsers)``), so those modules import nothing heavy
+at module level (no numpy, pybullet, casadi, trimesh, numba, scipy, matplotlib, rich, mcap):
+their handlers import what they need. ``--help``, ``--version`` and a refused flag therefore
+never pay for the simulator stack (``testbed bench cli`` times them; the target is 0.3 s), and
+``tests/test_cli_speed.py`` checks that building the parser imports none of those packages.
+
+The tuned allocator (:mod:`testbed.cli.allocator`) costs one re-execution of the interpreter;
+:func:`entry` pays it only once the arguments are parsed and only for the commands that solve
+the NMPC (their parsers set ``tuned_allocator=True``: ``run``, ``bench``, ``validate``,
+``compile``), never for ``--help``, ``--version``, a usage error or the light commands.
 """
 
 from __future__ import annotations
@@ -36,11 +48,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, *, tune_allocator: bool = False) -> int:
+    """Parse ``argv`` (default: the process's arguments) and run the command's handler.
+
+    ``tune_allocator``: re-execute the process under the tuned allocator first when the
+    command asks for it (:func:`entry` does; a library caller such as the tests does not)."""
     try:
         # inside the try: a Ctrl-C while the commands' modules are still imported is one line too
         parser = build_parser()
         args = parser.parse_args(argv)
+        if tune_allocator and getattr(args, "tuned_allocator", False):
+            from testbed.cli.allocator import reexec_tuned
+
+            reexec_tuned()  # returns when it does not apply (or in the re-executed process)
         return int(args.handler(args) or 0)
     except TestbedError as exc:
         print(f"testbed: error: {exc}", file=sys.stderr)
@@ -51,12 +71,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def entry() -> None:
-    """The ``testbed`` command: :func:`main` on the process's arguments, under the tuned
-    allocator (:mod:`testbed.cli.allocator`; re-executes itself once to get it)."""
-    from testbed.cli.allocator import reexec_tuned
-
-    reexec_tuned()
-    sys.exit(main())
+    """The ``testbed`` command: :func:`main` on the process's arguments; the commands that solve
+    the NMPC run under the tuned allocator (:mod:`testbed.cli.allocator`; the process
+    re-executes itself once, after parsing, to get it)."""
+    sys.exit(main(tune_allocator=True))
 
 
 if __name__ == "__main__":  # pragma: no cover

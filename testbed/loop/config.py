@@ -44,7 +44,13 @@ class RunOptions:
         stop_patience_s: the car is "stopped for good" after this long at rest with a zero
             speed command short of the goal.
         gui: open the PyBullet GUI (needs a display).
-        log_point_clouds: write every scan to ``/lidar/points``.
+        live: ``"[host:]port"``: also stream every topic to the Foxglove app over its
+            WebSocket protocol while the run goes (:mod:`testbed.logs.live`, the extra
+            ``live``), or None.
+        log_points_every: which scans' clouds go to ``/lidar/points`` (most of a log's size,
+            ~1.3 MB per simulated second): 1 (default) every scan, N every N-th scan (the
+            run's first scan, then every N-th after it), 0 none. The map grids are logged the
+            same either way.
         nmpc_time_budget_ms: wall-clock budget of one controller step (the NMPC's deadline:
             a plan from a later solve is not executed). The simulation waits for the
             controller, so by default the budget is generous and runs are reproducible
@@ -76,7 +82,8 @@ class RunOptions:
     lidar_backend: Literal["embree", "pybullet"] = "embree"
     stop_patience_s: float = param(3.0, gt=0.0)
     gui: bool = False
-    log_point_clouds: bool = True
+    live: str | None = None
+    log_points_every: int = param(1, ge=0)
     nmpc_time_budget_ms: float = param(5000.0, gt=0.0)
     controller: str = "nmpc"
     controller_options: dict[str, Any] = dataclasses.field(default_factory=dict)
@@ -86,6 +93,9 @@ class RunOptions:
     rates: LogRates = dataclasses.field(default_factory=LogRates)
 
     def __post_init__(self) -> None:
+        n = self.log_points_every
+        if isinstance(n, bool) or not isinstance(n, int):
+            raise ConfigError("", "log_points_every", "must be an integer >= 0 (0: off)", n)
         validate_fields(self)
         if self.seed is not None and self.seed < 0:
             raise ConfigError("", "seed", "must be >= 0", self.seed)

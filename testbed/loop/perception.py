@@ -44,7 +44,8 @@ class PerceptionSpec:
         steps_per_grid_log: physics steps per ``/map/lambda`` + ``/map/elevation`` message; the
             grids are logged with the first scan of each such period (the map changes only at
             scans).
-        log_point_clouds: log every scan to ``/lidar/points``.
+        log_points_every: log the cloud of every N-th scan to ``/lidar/points`` (the first
+            scan, then every N-th after it; 1: all, 0: none).
     """
 
     world: Any
@@ -60,7 +61,12 @@ class PerceptionSpec:
     prior_elevation_m: float
     dt_s: float
     steps_per_grid_log: int
-    log_point_clouds: bool = True
+    log_points_every: int = 1
+
+    def __post_init__(self) -> None:
+        n = self.log_points_every
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ConfigError("", "log_points_every", "must be an integer >= 0", n)
 
 
 def make_sensor(spec: PerceptionSpec, backend: Any, rng: np.random.Generator) -> Any:
@@ -96,6 +102,7 @@ class Perception:
         self.mapper.seed_flat_ground(spec.prior_center_xy, spec.prior_radius_m,
                                      elevation_m=spec.prior_elevation_m)
         self._last_grid_period = -1
+        self._scans_logged = 0  # scans passed through log_scan (which clouds are logged)
         self._unlogged: tuple[int, np.ndarray, MapSnapshot] | None = None
         self._forbidden: tuple[tuple[float, float], np.ndarray] | None = None
         # wall time per part (s), named as the loop's breakdown
@@ -171,8 +178,10 @@ class Perception:
         self._unlogged = None
         spec, t0 = self.spec, time.perf_counter()
         t = step * spec.dt_s
-        if spec.log_point_clouds:
+        every = spec.log_points_every
+        if every and self._scans_logged % every == 0:
             self.logger.log_point_cloud(t, points)
+        self._scans_logged += 1
         period = step // spec.steps_per_grid_log
         if period != self._last_grid_period:
             self._last_grid_period = period

@@ -1,8 +1,8 @@
 """URDF generation from :class:`~testbed.robot.config.RobotConfig` (no simulator needed).
 
 ``robots/ackermann_car.urdf`` is produced by :func:`car_urdf` and committed; regenerate it with
-``python -m testbed.robot.urdf [ROBOT_TOML]`` after editing the TOML (a test fails while the
-committed file differs from the regenerated one).
+``testbed urdf [ROBOT_TOML]`` (or ``python -m testbed.robot.urdf``, the same) after editing the
+TOML (a test fails while the committed file differs from the regenerated one).
 
 Model (x forward, y left, z up; the base frame is the rear-axle centre at wheel-centre height):
 
@@ -30,7 +30,7 @@ import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from testbed.robot.config import DEFAULT_ROBOT_PATH, RobotConfig, load_robot
+from testbed.robot.config import RobotConfig
 
 WHEEL_NAMES = ("front_left_wheel", "front_right_wheel", "rear_left_wheel", "rear_right_wheel")
 KNUCKLE_NAMES = ("front_left_knuckle", "front_right_knuckle")
@@ -224,10 +224,12 @@ def write_car_urdf(robot: RobotConfig) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    path = write_car_urdf(load_robot(args[0] if args else DEFAULT_ROBOT_PATH))
-    print(f"wrote {path}")
-    return 0
+    """``python -m testbed.robot.urdf [ROBOT_TOML] [--out FILE]``: the same as
+    ``testbed urdf`` (:mod:`testbed.cli.commands.urdf`), with its ``--help`` and its one-line
+    errors."""
+    from testbed.cli.main import main as cli_main
+
+    return cli_main(["urdf", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -64,13 +64,13 @@ class WheelRig:
                  payload_kg: float, planar: bool, gravity: bool,
                  step_height_m: float | None = None, step_x_m: float = 0.5,
                  wheel_collision: str = "sphere") -> None:
-        import pybullet as p
-        from pybullet_utils import bullet_client
+        from testbed.sim.simulation import connect, import_pybullet
 
+        p = import_pybullet()
         ph = physics or PhysicsConfig()
         self.robot, self.physics, self.payload_kg = robot, ph, payload_kg
         self.dt_s = ph.timestep_s
-        c = self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
+        c = self.client = connect()
         c.setGravity(0.0, 0.0, -ph.gravity_mps2 if gravity else 0.0)
         c.setPhysicsEngineParameter(fixedTimeStep=ph.timestep_s, numSubSteps=0,
                                     numSolverIterations=ph.solver_iterations,

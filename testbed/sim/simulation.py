@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import sys
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -27,6 +28,67 @@ from testbed.sim.static_objects import StaticObjectLike, load_static_objects
 
 #: Half-size of the flat ground used when no scenario is given (m).
 FLAT_GROUND_HALF_SIZE_M = 100.0
+
+
+@contextlib.contextmanager
+def _fd_to_devnull(fd: int):
+    """The process's file descriptor ``fd`` (1 or 2) pointed at /dev/null for the block, then
+    restored. pybullet's C code prints on the descriptors themselves (``printf``), past
+    ``sys.stdout``/``sys.stderr``: Python's buffer is flushed first (nothing of ours is lost),
+    and the C library's before restoring (a pipe's ``printf`` output waits in it). Whatever
+    another thread of this process writes to ``fd`` meanwhile (a few ms) is dropped too."""
+    stream = sys.stdout if fd == 1 else sys.stderr
+    with contextlib.suppress(Exception):
+        if stream is not None:
+            stream.flush()
+    try:
+        saved = os.dup(fd)
+    except OSError:  # the descriptor is closed: nothing to silence
+        saved = None
+    if saved is None:
+        yield
+        return
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(devnull, fd)
+        finally:
+            os.close(devnull)
+        yield
+    finally:
+        _flush_c_stdio()
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+def _flush_c_stdio() -> None:
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+
+
+def import_pybullet() -> Any:
+    """``import pybullet``, without the ``pybullet build time: ...`` line it prints on stderr
+    the first time."""
+    if "pybullet" in sys.modules:
+        import pybullet
+
+        return pybullet
+    with _fd_to_devnull(2):
+        import pybullet
+    return pybullet
+
+
+def connect(gui: bool = False) -> Any:
+    """A new ``BulletClient`` (``DIRECT``, or ``GUI``), without the ``argv[0]=`` line (and, with
+    the GUI, the OpenGL report) pybullet prints on stdout for every connection: stdout stays for
+    a command's result (``testbed run --json``). Errors are raised as usual."""
+    p = import_pybullet()
+    from pybullet_utils import bullet_client
+
+    with _fd_to_devnull(1):
+        return bullet_client.BulletClient(connection_mode=p.GUI if gui else p.DIRECT)
 
 
 class _FlatGround:
@@ -74,15 +136,14 @@ class Simulation:
         start: tuple[float, float, float] | None = None,
         extra_objects: Iterable[StaticObjectLike] = (),
     ) -> None:
-        import pybullet as p
-        from pybullet_utils import bullet_client
+        p = import_pybullet()
 
         self.scenario = scenario
         self.robot = robot
         self.physics = physics or PhysicsConfig()
         self.dt_s = self.physics.timestep_s
         self._steps = 0
-        self.client = bullet_client.BulletClient(connection_mode=p.GUI if gui else p.DIRECT)
+        self.client = connect(gui)
         self._closed = False
         try:
             self._setup(p, scenario, start, list(extra_objects), gui)
@@ -130,11 +191,12 @@ class Simulation:
         path = self.robot.urdf_path
         if path is not None:
             if not path.exists():
-                raise ConfigError(str(path), "", "URDF missing; run python -m testbed.robot.urdf")
+                raise ConfigError(str(path), "", "URDF missing; generate it with testbed urdf "
+                                  f"{self.robot.source_path}")
             if path.read_text(encoding="utf-8") != text:
                 raise ConfigError(
                     str(path), "", "URDF differs from the robot TOML; regenerate it with "
-                    f"python -m testbed.robot.urdf {self.robot.source_path}",
+                    f"testbed urdf {self.robot.source_path}",
                 )
             return str(path), False
         fd, name = tempfile.mkstemp(suffix=".urdf", prefix="testbed_car_")

@@ -12,8 +12,6 @@ from __future__ import annotations
 import argparse
 import math
 
-from testbed.robot.config import DEFAULT_ROBOT_PATH
-
 
 def _run(args: argparse.Namespace) -> int:
     from testbed.robot import load_robot
@@ -26,7 +24,7 @@ def _run(args: argparse.Namespace) -> int:
         static_car,
     )
 
-    robot = load_robot(args.robot)
+    robot = load_robot(args.robot) if args.robot else load_robot()
     physics = PhysicsConfig() if args.timestep is None else PhysicsConfig(timestep_s=args.timestep)
     ok = True
     k_r = robot.tyre_stiffness_n_per_m
@@ -44,7 +42,7 @@ def _run(args: argparse.Namespace) -> int:
     print(f"  calibrated k per point     {k_cal:12.1f} N/m  -> measured k_r {k_meas_cal:12.1f} N/m")
     if abs(meas.stiffness_n_per_m / k_r - 1) > 0.005:
         print("  FAIL: configured per-point stiffness off by more than 0.5 %; put the calibrated "
-              "value in the TOML and regenerate the URDF")
+              "value in the TOML and regenerate the URDF (testbed urdf)")
         ok = False
     sc = static_car(robot, physics)
     print("\nstatic load, whole car on flat ground after 1 s:")
@@ -79,7 +77,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("check-robot", help="print the tyre calibration of a robot")
-    parser.add_argument("robot", nargs="?", default=str(DEFAULT_ROBOT_PATH),
+    parser.add_argument("robot", nargs="?", default=None,
                         help="robot TOML (default robots/ackermann_car.toml)")
     parser.add_argument("--timestep", type=float, default=None,
                         help="physics step in s (default: the PhysicsConfig default)")

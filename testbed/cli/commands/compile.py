@@ -47,4 +47,4 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("scenarios", nargs="*", metavar="SCENARIO",
                         help="scenario TOMLs whose robots to build for (default speed_bump)")
-    parser.set_defaults(handler=_run)
+    parser.set_defaults(handler=_run, tuned_allocator=True)

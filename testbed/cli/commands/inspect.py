@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 
-from testbed.logs.summary import format_summary, summarize
-
 
 def _handle(args: argparse.Namespace) -> int:
+    from testbed.logs.summary import format_summary, summarize  # mcap: imported when used
+
     summary = summarize(args.log)
     print(json.dumps(summary) if args.json else format_summary(summary))
     return 0

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from testbed.logs.plot import plot_log
-
 
 def _handle(args: argparse.Namespace) -> int:
+    from testbed.logs.plot import plot_log  # matplotlib: imported when used
+
     out = Path(args.out) if args.out else Path(args.log).parent
     for path in plot_log(args.log, out):
         print(path)

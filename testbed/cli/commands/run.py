@@ -13,12 +13,15 @@ import time
 from pathlib import Path
 
 from testbed.cli import note
-from testbed.compiled import NATIVE_MODES
+from testbed.cli.commands.worlds import WORLDS_DIR
 from testbed.errors import ConfigError
-from testbed.world.scenario import WORLDS_DIR
 
+# Nothing heavy at import: `testbed run --help` and a refused flag answer at once (the simulator
+# stack is imported by the handler once the flags are checked).
 DEFAULT_SCENARIO = WORLDS_DIR / "speed_bump.toml"
 DEFAULT_LOG_DIR = Path("logs")
+#: testbed.compiled.NATIVE_MODES (that module imports numpy; a test keeps the two equal)
+NATIVE_MODES = ("off", "cached", "build")
 
 
 def _number(flag: str, text: str | None, *, minimum: float, integer: bool = False):
@@ -52,6 +55,21 @@ def controller_options(items: list[str]) -> dict:
         except tomllib.TOMLDecodeError:
             out[key] = text
     return out
+
+
+def log_points_every(text: str) -> int:
+    """``--log-points``: ``every`` (each scan, 1), ``every-N`` (each N-th scan, N >= 1) or
+    ``off`` (0) as :attr:`~testbed.loop.config.RunOptions.log_points_every`."""
+    value = text.strip().lower()
+    if value == "off":
+        return 0
+    if value == "every":
+        return 1
+    head, sep, n = value.partition("-")
+    if head == "every" and sep and n.isdigit() and int(n) >= 1:
+        return int(n)
+    raise ConfigError("command line", "--log-points", "must be every, every-N (N >= 1) or off",
+                      text)
 
 
 def default_log_path(scenario: Path, risk_j: float | None) -> Path:
@@ -100,6 +118,33 @@ def _summary_lines(result) -> list[str]:
     return lines
 
 
+def _live_address(text: str) -> str:
+    """``[HOST:]PORT`` checked before the run: a port, free on that host (the server starts in
+    the worker process, where a busy port could only end the run)."""
+    import socket
+
+    host, _, port_text = text.rpartition(":")
+    host = host or "127.0.0.1"
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ConfigError("command line", "--live", "must be [HOST:]PORT", text) from None
+    if not 1 <= port <= 65535:
+        raise ConfigError("command line", "--live", "port must be in 1..65535", text)
+    try:
+        import foxglove  # noqa: F401  (the optional extra)
+    except ImportError:
+        raise ConfigError("command line", "--live", "needs the extra: pip install -e "
+                          "'.[live]' (foxglove-sdk)", text) from None
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            raise ConfigError("command line", "--live", f"cannot serve on {host}:{port}: "
+                              f"{exc.strerror}", text) from None
+    return f"{host}:{port}"
+
+
 def _handle(args: argparse.Namespace) -> int:
     scenario = Path(args.scenario) if args.scenario else DEFAULT_SCENARIO
     risk = _number("--risk", args.risk, minimum=0.0)
@@ -107,6 +152,8 @@ def _handle(args: argparse.Namespace) -> int:
     duration = _number("--duration", args.duration, minimum=1e-9)
     budget = _number("--nmpc-budget-ms", args.nmpc_budget_ms, minimum=1e-9)
     latency = _number("--map-latency", args.map_latency, minimum=0, integer=True)
+    points_every = log_points_every(args.log_points)
+    live = _live_address(args.live) if args.live is not None else None
     options = controller_options(args.controller_option)
     if args.native is not None:
         options["native"] = args.native
@@ -138,9 +185,13 @@ def _handle(args: argparse.Namespace) -> int:
         shield=not args.no_shield,
         gui=args.gui,
         worker="inline" if args.no_worker else "process",
+        log_points_every=points_every,
+        live=live,
         **({} if budget is None else {"nmpc_time_budget_ms": budget}),
         **({} if latency is None else {"map_latency_scans": latency}),
     )
+    if live is not None:
+        note(f"live: ws://{live} (Foxglove: Open connection -> Foxglove WebSocket)")
     if args.json:
         loop = ClosedLoop(run_options, on_note=note)
         result = loop.run()
@@ -156,6 +207,7 @@ def _handle(args: argparse.Namespace) -> int:
 
 
 def _run_with_progress(loop_cls, options, note):
+    from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(
@@ -164,7 +216,7 @@ def _run_with_progress(loop_cls, options, note):
         TextColumn("{task.completed:.1f}/{task.total:.0f} s sim"),
         TimeElapsedColumn(),
         TextColumn("{task.fields[status]}"),
-        console=None,
+        console=Console(stderr=True),  # on stderr, with the notes: stdout is the summary's
         transient=True,
         redirect_stdout=False,
         # rich redraws from a thread of the loop's process: 2 Hz is enough to watch, and at
@@ -231,6 +283,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "'cached' (default) if `testbed compile` built them before, 'build' compiles them "
         "first when missing (C compiler, about 10 s, once), 'off' never",
     )
+    p.add_argument(
+        "--log-points", metavar="every-N|off", default="every",
+        help="log the lidar's point cloud (/lidar/points, most of a log's size: ~1.3 MB per "
+        "simulated second) with every scan (default), every N-th scan (every-N), or never (off); "
+        "the map grids are logged either way",
+    )
     p.add_argument("--gui", action="store_true", help="open the PyBullet GUI (needs a display)")
+    p.add_argument(
+        "--live", nargs="?", const="127.0.0.1:8765", metavar="[HOST:]PORT",
+        help="also stream the run to the Foxglove app (WebSocket, default 127.0.0.1:8765; "
+        "needs the extra: pip install -e '.[live]')")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
-    p.set_defaults(handler=_handle)
+    p.set_defaults(handler=_handle, tuned_allocator=True)

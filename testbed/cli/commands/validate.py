@@ -15,7 +15,6 @@ import re
 from pathlib import Path
 
 from testbed.errors import ConfigError
-from testbed.robot.config import DEFAULT_ROBOT_PATH
 
 DEFAULT_OUT = Path("logs") / "validation"
 
@@ -26,6 +25,10 @@ def _handle(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise ConfigError("", "--jobs", "must be >= 1", args.jobs)
     out = Path(args.out) if args.out else (DEFAULT_OUT / "quick" if args.quick else DEFAULT_OUT)
+    if args.robot is None:
+        from testbed.robot.config import DEFAULT_ROBOT_PATH
+
+        args.robot = str(DEFAULT_ROBOT_PATH)
     robot = Path(args.robot)
     if not robot.is_file():
         raise ConfigError(str(robot), "", "robot file not found")
@@ -101,7 +104,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--executor", choices=("local", "ray"), default="local")
     p.add_argument("--address", metavar="ADDR",
                    help="Ray cluster to join (e.g. auto or ray://host:10001); --executor ray")
-    p.add_argument("--robot", metavar="TOML", default=str(DEFAULT_ROBOT_PATH),
+    p.add_argument("--robot", metavar="TOML", default=None,
                    help="robot file (default robots/ackermann_car.toml)")
     p.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop runs")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -112,4 +115,4 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="rerun the closed-loop runs even if cached")
     p.add_argument("--json", action="store_true",
                    help="print the findings as one JSON object on the last line")
-    p.set_defaults(handler=_handle)
+    p.set_defaults(handler=_handle, tuned_allocator=True)

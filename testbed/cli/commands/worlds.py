@@ -6,10 +6,15 @@ import argparse
 from pathlib import Path
 
 from testbed.errors import ConfigError
-from testbed.world.scenario import WORLDS_DIR, list_scenarios, load_scenario
+
+#: where the scenario files are (testbed.world.scenario.WORLDS_DIR, whose package imports
+#: trimesh: a test keeps the two equal)
+WORLDS_DIR = Path(__file__).resolve().parents[3] / "worlds"
 
 
 def _run(args: argparse.Namespace) -> int:
+    from testbed.world.scenario import list_scenarios, load_scenario
+
     directory = Path(args.directory)
     if not directory.is_dir():
         raise ConfigError(str(directory), "", "not a directory")
