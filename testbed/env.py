@@ -56,15 +56,15 @@ class Env:
         out_path: MCAP log of the runs (default ``logs/env-<scenario>-<time>.mcap``).
         shield: verify every command and fall back (False: bare, verified and logged only).
         duration_s: simulated-time limit of a run (None: the scenario's).
-        log_point_clouds: write every scan to ``/lidar/points`` (off by default: ~1 MB per
-            simulated second).
+        log_points_every: write every N-th scan's cloud to ``/lidar/points`` (0, the default:
+            none; a cloud a scan is ~1.3 MB per simulated second).
         lidar_backend: ``"embree"`` or ``"pybullet"``.
     """
 
     def __init__(self, scenario: str | Path = DEFAULT_SCENARIO, *,
                  risk_threshold_j: float | None = None, out_path: str | Path | None = None,
                  shield: bool = True, duration_s: float | None = None,
-                 log_point_clouds: bool = False, lidar_backend: str = "embree") -> None:
+                 log_points_every: int = 0, lidar_backend: str = "embree") -> None:
         from testbed.loop.config import RunOptions
 
         scenario = Path(scenario)
@@ -74,7 +74,7 @@ class Env:
         self.out_path = Path(out_path)
         self._options = RunOptions(
             scenario_path=scenario, out_path=self.out_path, risk_threshold_j=risk_threshold_j,
-            duration_s=duration_s, shield=shield, log_point_clouds=log_point_clouds,
+            duration_s=duration_s, shield=shield, log_points_every=log_points_every,
             lidar_backend=lidar_backend,  # type: ignore[arg-type]
             worker="inline",  # the period's impacts and contacts are known when step returns
             controller="env")

@@ -59,9 +59,11 @@ class RiskNavEnv(gym.Env):
                                        np.array([v_max, d_max], np.float32), dtype=np.float32)
         n = self.patch_cells
         self.observation_space = spaces.Dict({
-            "state": spaces.Box(-np.inf, np.inf, (7,), np.float32),
-            "height": spaces.Box(-1.0, np.inf, (n, n), np.float32),
-            "lambda": spaces.Box(-1.0, np.inf, (n, n), np.float32),
+            # finite bounds: a world is at most kilometres wide, H at most metres, lambda at
+            # most the mapper's cap (1e5 per m^2)
+            "state": spaces.Box(-1e4, 1e4, (7,), np.float32),
+            "height": spaces.Box(-1.0, 1e3, (n, n), np.float32),
+            "lambda": spaces.Box(-1.0, 1e6, (n, n), np.float32),
         })
         half = 0.5 * (n - 1) * self.patch_resolution_m
         grid = np.arange(n) * self.patch_resolution_m

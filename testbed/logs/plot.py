@@ -3,8 +3,9 @@
 - ``path_lambda.png`` (paper Fig. 3 / top of Fig. 2): the driven path and the reference path over
   the Lambda-Field (a mosaic of every ``/map/lambda`` grid in the log, latest value per cell),
   with the static obstacles of ``/scene`` outlined.
-- ``timeseries.png`` (bottom of Fig. 2): speed, predicted risk of the executed plan and measured
-  wheel energy over time, with the time any wheel spends on each obstacle shaded.
+- ``timeseries.png`` (bottom of Fig. 2): speed (measured and commanded), predicted risk of the
+  executed plan (the shield's fallbacks marked) and measured wheel energy over time, with the
+  time any wheel spends on each obstacle shaded.
 """
 
 from __future__ import annotations
@@ -141,13 +142,24 @@ def plot_log(log_path: str | Path, out_dir: str | Path) -> list[Path]:
 
     fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
     t_state = np.array([m.time_s for m in states])
-    axes[0].plot(t_state, [m.data["speed_mps"] for m in states], color="tab:purple")
+    axes[0].plot(t_state, [m.data["speed_mps"] for m in states], color="tab:purple",
+                 label="measured")
     axes[0].set_ylabel("speed [m/s]")
     controls = log.topic("/control")
     if controls:
-        axes[1].step([m.time_s for m in controls],
-                     [m.data["predicted_risk_j"] or 0.0 for m in controls],
-                     where="post", color="tab:red", label="predicted E[r] of executed plan")
+        t_ctl = [m.time_s for m in controls]
+        axes[0].step(t_ctl, [m.data["speed_cmd_mps"] for m in controls], where="post",
+                     color="tab:blue", lw=0.8, label="commanded")
+        axes[0].legend(loc="upper right")
+        risk = [m.data.get("predicted_risk_j") or 0.0 for m in controls]
+        axes[1].step(t_ctl, risk, where="post", color="tab:red",
+                     label="predicted E[r] of executed plan")
+        # the shield's fallbacks ("shield": "fallback", "fallback": "name: reason")
+        fell = [(t, r) for t, r, m in zip(t_ctl, risk, controls, strict=True)
+                if m.data.get("shield") == "fallback" or m.data.get("fallback")]
+        if fell:
+            axes[1].plot(*zip(*fell, strict=True), "x", color="tab:orange", ms=5,
+                         label=f"shield fallback ({len(fell)})")
         thr = controls[0].data["risk_threshold_j"]
         axes[1].axhline(thr, color="k", ls=":", lw=1, label=f"threshold {thr:g} J")
         axes[1].legend(loc="upper right")

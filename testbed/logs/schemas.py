@@ -16,6 +16,8 @@ from typing import Any
 
 _NUM = {"type": "number"}
 _STR = {"type": "string"}
+_NUM_OR_NULL = {"type": ["number", "null"]}
+_STR_OR_NULL = {"type": ["string", "null"]}
 
 
 def _obj(props: dict[str, Any], required: list[str] | None = None, title: str = "") -> dict:
@@ -46,17 +48,22 @@ CONTROL = _obj(
         "time_s": _NUM,
         "speed_cmd_mps": _NUM,
         "steer_cmd_rad": _NUM,
+        "controller_speed_mps": _NUM_OR_NULL,
+        "controller_steer_rad": _NUM_OR_NULL,
         "solve_ms": _NUM,
-        "solver_ms": _NUM,
-        "iterations": {"type": "integer"},
-        "guess": _STR,
-        "attempts": _STR,
-        "status": _STR,
-        "fallback": {"type": ["string", "null"]},
-        "predicted_risk_j": _NUM,
+        "shield_ms": _NUM,
+        "shield": {"type": "string", "enum": ["passed", "fallback", "bare"]},
+        "rejected": _STR_OR_NULL,
+        "fallback": _STR_OR_NULL,
+        "fault": _STR_OR_NULL,
+        "predicted_risk_j": _NUM_OR_NULL,
+        "controller_risk_j": _NUM_OR_NULL,
+        "plan_deviation_m": _NUM_OR_NULL,
         "risk_threshold_j": _NUM,
+        "diagnostics": {"type": "object"},
     },
-    title="testbed.Control (one NMPC step)",
+    title="testbed.Control (one control step: the controller's proposal, the shield's verdict "
+    "and the executed command; fallback is \"name: reason\")",
 )
 
 _WHEEL = _obj(
@@ -88,6 +95,13 @@ IMPACT = _obj(
         "peak_compression_m": _NUM,
         "predicted_j": _NUM,
         "measured_j": _NUM,
+        "contact_xyz_m": {
+            "type": ["array", "null"],
+            "items": _NUM,
+            "minItems": 3,
+            "maxItems": 3,
+            "description": "world (x, y, z) of the first contact point on the obstacle",
+        },
     },
     title="testbed.Impact (one wheel impact event)",
 )

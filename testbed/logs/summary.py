@@ -15,16 +15,22 @@ def summarize(log: LogContents | str | Path) -> dict[str, Any]:
     t0, t1 = log.time_range_s
     result = log.metadata_json("result")
     controls = log.topic("/control")
-    risks = [m.data["predicted_risk_j"] for m in controls if m.data["predicted_risk_j"] is not None]
+    risks = [m.data["predicted_risk_j"] for m in controls
+             if m.data.get("predicted_risk_j") is not None]
     wheel_peaks: dict[str, float] = {}
     for m in log.topic("/wheels/contact"):
         for name, w in m.data["wheels"].items():
             wheel_peaks[name] = max(wheel_peaks.get(name, 0.0), w["energy_j"] or 0.0)
     fallbacks: dict[str, int] = {}
+    shield: dict[str, int] = {}  # verdicts: passed | fallback | bare (absent in older logs)
     for m in controls:
-        if m.data["fallback"]:
-            kind = m.data["fallback"].split(":")[0]  # by kind; /control has the full reasons
+        fallback = m.data.get("fallback")
+        if fallback:  # "name: reason": counted by name; /control has the full reasons
+            kind = fallback.split(":")[0].strip()
             fallbacks[kind] = fallbacks.get(kind, 0) + 1
+        verdict = m.data.get("shield")
+        if verdict is not None:
+            shield[verdict] = shield.get(verdict, 0) + 1
     return {
         "path": str(log.path),
         "finished": log.finished,
@@ -40,6 +46,7 @@ def summarize(log: LogContents | str | Path) -> dict[str, Any]:
         "max_wheel_energy_j": max(wheel_peaks.values()) if wheel_peaks else None,
         "wheel_peak_energy_j": wheel_peaks,
         "fallbacks": fallbacks,
+        "shield": shield,
         "impacts": [m.data for m in log.topic("/impacts")],
     }
 
@@ -58,6 +65,9 @@ def format_summary(summary: dict[str, Any]) -> str:
     if summary["max_wheel_energy_j"] is not None:
         peaks = ", ".join(f"{k} {v:.3f}" for k, v in sorted(summary["wheel_peak_energy_j"].items()))
         lines.append(f"max measured wheel energy: {summary['max_wheel_energy_j']:.3f} J ({peaks})")
+    if summary.get("shield"):
+        counted = ", ".join(f"{k} x{v}" for k, v in sorted(summary["shield"].items()))
+        lines.append(f"shield: {counted}")
     if summary["fallbacks"]:
         counted = ", ".join(f"{k} x{v}" for k, v in summary["fallbacks"].items())
         lines.append(f"fallbacks: {counted}")

@@ -5,7 +5,13 @@ Contract:
 - Times passed in are **simulation seconds**; they become the MCAP ``log_time`` and
   ``publish_time`` (unsigned nanoseconds) and the messages' own ``timestamp``.
 - Frames: ``world`` (z up) is the fixed frame, ``base_link`` the car's chassis, ``lidar`` the
-  sensor. Grids, clouds, plans and the scene are published in ``world``.
+  sensor. Grids, clouds, plans, the static scene and the impact markers are published in
+  ``world``; the car's entities on ``/scene`` (:meth:`McapLogger.log_car`) in ``base_link``.
+- Every log carries the Foxglove layout of :func:`testbed.logs.layout.foxglove_layout` as the
+  metadata record ``foxglove.layout`` (``{"layout": <JSON text>}``), written first.
+- Live view: with ``live=`` (a :class:`~testbed.logs.live.LiveAddress` or a started
+  :class:`~testbed.logs.live.LiveServer`) every message written is also sent, with the same
+  topic, schema and encoding, to a Foxglove WebSocket server (:mod:`testbed.logs.live`).
 - Durability: the stream is flushed (finished chunk + OS flush) at least every
   ``flush_interval_s`` of wall time, so a hard kill loses at most that much; :meth:`close`
   (also on exceptions through the context manager) writes the summary and index. After a hard
@@ -14,6 +20,7 @@ Contract:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -39,14 +46,23 @@ from foxglove_schemas_protobuf.Vector2_pb2 import Vector2
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.writer import CompressionType, Writer
-from mcap_protobuf.schema import register_schema
+from mcap_protobuf.schema import build_file_descriptor_set
 
 from testbed.errors import LogError
+from testbed.logs.entities import car_entities, impact_entity
+from testbed.logs.layout import foxglove_layout
 from testbed.logs.schemas import JSON_TOPICS
+from testbed.logs.topics import (
+    BASE_FRAME,
+    IMPACT_MARKERS_TOPIC,
+    LAYOUT_METADATA_NAME,
+    LIDAR_FRAME,
+    SCENE_TOPIC,
+    WORLD_FRAME,
+)
 
-WORLD_FRAME = "world"
-BASE_FRAME = "base_link"
-LIDAR_FRAME = "lidar"
+__all__ = ["BASE_FRAME", "LIDAR_FRAME", "WORLD_FRAME", "McapLogger", "SceneMesh",
+           "check_writable", "to_ns", "yaw_to_quat"]
 
 _KIND_COLORS: dict[str, tuple[float, float, float, float]] = {
     "ground": (0.35, 0.35, 0.38, 1.0),
@@ -121,6 +137,32 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def _proto_info(topic: str, message_class: Any) -> tuple[str, str, str, str, bytes]:
+    """(topic, message encoding, schema name, schema encoding, schema bytes) of a protobuf
+    channel: the FileDescriptorSet mcap_protobuf writes."""
+    data = build_file_descriptor_set(message_class).SerializeToString()
+    return (topic, "protobuf", message_class.DESCRIPTOR.full_name, "protobuf", data)
+
+
+def _json_info(topic: str, schema: Mapping[str, Any]) -> tuple[str, str, str, str, bytes]:
+    return (topic, "json", topic.strip("/").replace("/", "."), "jsonschema",
+            json.dumps(schema).encode())
+
+
+#: The Foxglove-typed topics a run logs, and their message types.
+PROTO_TOPICS: dict[str, Any] = {
+    "/tf": FrameTransform, "/lidar/points": PointCloud, "/map/lambda": Grid,
+    "/map/elevation": Grid, "/plan": PosesInFrame, SCENE_TOPIC: SceneUpdate,
+    IMPACT_MARKERS_TOPIC: SceneUpdate,
+}
+
+
+def _known_channels() -> list[tuple[str, str, str, str, bytes]]:
+    """Every channel a run logs (the live view advertises them up front)."""
+    return ([_proto_info(t, cls) for t, cls in PROTO_TOPICS.items()]
+            + [_json_info(t, schema) for t, schema in JSON_TOPICS.items()])
+
+
 def _open_for_writing(path: Path) -> Any:
     try:
         return open(path, "wb")  # the caller closes it
@@ -141,6 +183,14 @@ class McapLogger:
         path: output file; its parent directory must exist and be writable.
         chunk_size_bytes: uncompressed chunk size before a chunk is closed.
         flush_interval_s: wall-clock period of forced flushes (durability after a hard kill).
+        live: also stream every message to the Foxglove app: a
+            :class:`~testbed.logs.live.LiveAddress` (a :class:`~testbed.logs.live.LiveServer`
+            is started there, and stopped by :meth:`close`) or a sink object with the
+            ``add_channel``/``write``/``close`` methods of :class:`~testbed.logs.live.LiveServer`
+            (the logger closes it too). See :meth:`attach_live`.
+
+    Raises:
+        LogError: the file cannot be written, or the live server cannot start.
     """
 
     def __init__(
@@ -149,6 +199,7 @@ class McapLogger:
         *,
         chunk_size_bytes: int = 512 * 1024,
         flush_interval_s: float = 1.0,
+        live: Any = None,
     ) -> None:
         self.path = Path(path)
         self._stream = _open_for_writing(self.path)
@@ -158,12 +209,80 @@ class McapLogger:
         self._writer.start(profile="", library="testbed")
         self._proto_channels: dict[str, tuple[int, str]] = {}
         self._json_channels: dict[str, int] = {}
+        # channel id -> (topic, message encoding, schema name, schema encoding, schema bytes)
+        self._channel_info: dict[int, tuple[str, str, str, str, bytes]] = {}
+        self._live: Any = None
+        self.live_error: str | None = None
+        self._impact_markers = 0
         self._flush_interval_s = flush_interval_s
         self._last_flush_wall = time.monotonic()
         self._closed = False
         self.message_count = 0
+        self._writer.add_metadata(LAYOUT_METADATA_NAME, {"layout": json.dumps(foxglove_layout())})
+        if live is not None:
+            try:
+                self.attach_live(live)
+            except BaseException:
+                self.close()
+                raise
+
+    # -- live mirror ----------------------------------------------------------------------
+    def attach_live(self, live: Any) -> Any:
+        """Mirror every message from now on (and advertise every channel so far) to ``live``:
+        a :class:`~testbed.logs.live.LiveAddress` (starts a
+        :class:`~testbed.logs.live.LiveServer`) or a sink object. Returns the sink; the
+        logger closes it in :meth:`close`.
+
+        Raises:
+            LogError: a live sink is already attached, or the server cannot start.
+        """
+        if self._live is not None:
+            raise LogError("a live sink is already attached")
+        if isinstance(live, tuple):  # LiveAddress (a NamedTuple): start the server here
+            from testbed.logs.live import LiveServer
+
+            live = LiveServer(*live)
+        # Every topic a run logs is advertised now, before any client can connect: a channel
+        # advertised while a client is connected can miss that client's subscription
+        # (foxglove-sdk 0.30 answers a subscribe sent right after an advertise with "Unknown
+        # channel ID" at times), and the log's channels appear one by one during the run.
+        for info in [*self._channel_info.values(), *_known_channels()]:
+            live.add_channel(*info)
+        self._live = live
+        return live
+
+    @property
+    def channels(self) -> dict[str, tuple[str, str, str]]:
+        """Each topic written so far: (message encoding, schema name, schema encoding)."""
+        return {info[0]: info[1:4] for info in self._channel_info.values()}
+
+    @property
+    def live(self) -> Any:
+        """The attached live sink, or None (also after it failed: see :attr:`live_error`)."""
+        return self._live
+
+    def _live_failed(self, exc: Exception) -> None:
+        # The live view is a convenience: its failure must never cost the run its log.
+        self.live_error = f"live view stopped: {type(exc).__name__}: {exc}"
+        live, self._live = self._live, None
+        with contextlib.suppress(Exception):
+            live.close()
 
     # -- channels -------------------------------------------------------------------------
+    def _register(self, topic: str, message_encoding: str, schema_name: str,
+                  schema_encoding: str, schema_data: bytes) -> int:
+        schema_id = self._writer.register_schema(
+            name=schema_name, encoding=schema_encoding, data=schema_data)
+        channel_id = self._writer.register_channel(topic, message_encoding, schema_id)
+        info = (topic, message_encoding, schema_name, schema_encoding, schema_data)
+        self._channel_info[channel_id] = info
+        if self._live is not None:
+            try:
+                self._live.add_channel(*info)
+            except Exception as exc:
+                self._live_failed(exc)
+        return channel_id
+
     def _proto_channel(self, topic: str, message: Any) -> int:
         name = type(message).DESCRIPTOR.full_name
         if topic in self._proto_channels:
@@ -171,8 +290,7 @@ class McapLogger:
             if existing != name:
                 raise LogError(f"topic {topic} carries {existing}, cannot write {name}")
             return channel_id
-        schema_id = register_schema(self._writer, type(message))
-        channel_id = self._writer.register_channel(topic, "protobuf", schema_id)
+        channel_id = self._register(*_proto_info(topic, type(message)))
         self._proto_channels[topic] = (channel_id, name)
         return channel_id
 
@@ -182,21 +300,23 @@ class McapLogger:
         schema = schema if schema is not None else JSON_TOPICS.get(topic)
         if schema is None:
             raise LogError(f"no JSON schema known for topic {topic}")
-        schema_id = self._writer.register_schema(
-            name=topic.strip("/").replace("/", "."),
-            encoding="jsonschema",
-            data=json.dumps(schema).encode(),
-        )
-        channel_id = self._writer.register_channel(topic, "json", schema_id)
+        channel_id = self._register(*_json_info(topic, schema))
         self._json_channels[topic] = channel_id
         return channel_id
 
-    def _add(self, channel_id: int, time_s: float, data: bytes) -> None:
+    def _add(self, channel_id: int, time_s: float, data: bytes, latch: str | None = None) -> None:
+        """One message; ``latch`` keys the messages the live view re-sends to late subscribers
+        (see :meth:`testbed.logs.live.LiveServer.write`)."""
         if self._closed:
             raise LogError(f"log {self.path} is already closed")
         ns = to_ns(time_s)
         self._writer.add_message(channel_id=channel_id, log_time=ns, data=data, publish_time=ns)
         self.message_count += 1
+        if self._live is not None:
+            try:
+                self._live.write(self._channel_info[channel_id][0], ns, data, latch)
+            except Exception as exc:
+                self._live_failed(exc)
         now = time.monotonic()
         if now - self._last_flush_wall >= self._flush_interval_s:
             self.flush()
@@ -232,7 +352,8 @@ class McapLogger:
             translation=Vector3(x=tx, y=ty, z=tz),
             rotation=Quaternion(x=qx, y=qy, z=qz, w=qw),
         )
-        self._add(self._proto_channel("/tf", msg), time_s, msg.SerializeToString())
+        # latched per child frame: a late live subscriber still gets the one-off lidar mount
+        self._add(self._proto_channel("/tf", msg), time_s, msg.SerializeToString(), latch=child)
 
     def log_point_cloud(
         self, time_s: float, points_world: np.ndarray, topic: str = "/lidar/points"
@@ -313,7 +434,32 @@ class McapLogger:
                 )
             )
         msg = SceneUpdate(entities=entities)
-        self._add(self._proto_channel("/scene", msg), time_s, msg.SerializeToString())
+        self._add(self._proto_channel(SCENE_TOPIC, msg), time_s, msg.SerializeToString(),
+                  latch="world")
+
+    def log_car(self, robot: Any, time_s: float = 0.0) -> None:
+        """``/scene``: the car's body, four wheels and lidar as entities attached to
+        ``base_link`` (:func:`testbed.logs.entities.car_entities`: boxes and cylinders of the
+        ``RobotConfig``'s dimensions); call once, they follow the ``/tf`` transforms."""
+        msg = SceneUpdate(entities=car_entities(robot, to_ns(time_s)))
+        self._add(self._proto_channel(SCENE_TOPIC, msg), time_s, msg.SerializeToString(),
+                  latch="car")
+
+    def log_impact_marker(self, time_s: float, record: Mapping[str, Any]) -> bool:
+        """``/impacts/markers``: the marker of one ``/impacts`` record (a sphere at its
+        ``contact_xyz_m`` coloured by measured / predicted energy, and a text of both in
+        Joules; :func:`testbed.logs.entities.impact_entity`), logged at ``time_s`` (when the
+        impact is reported, as its ``/impacts`` message) and stamped with the impact's own
+        ``time_s``. Returns False (nothing logged) for a record without a contact point."""
+        index = self._impact_markers
+        entity = impact_entity(record, index, to_ns(float(record.get("time_s", time_s))))
+        if entity is None:
+            return False
+        self._impact_markers += 1
+        msg = SceneUpdate(entities=[entity])
+        self._add(self._proto_channel(IMPACT_MARKERS_TOPIC, msg), time_s,
+                  msg.SerializeToString(), latch=entity.id)
+        return True
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """A metadata record; non-string values are stored as JSON text."""
@@ -341,6 +487,9 @@ class McapLogger:
         finally:
             self._closed = True
             self._stream.close()
+            if self._live is not None:
+                live, self._live = self._live, None
+                live.close()
 
     @property
     def closed(self) -> bool:

@@ -77,6 +77,9 @@ def impact_record(impact: Impact) -> dict[str, Any]:
         "peak_compression_m": impact.peak_compression_m,
         "predicted_j": impact.predicted_j,
         "measured_j": impact.peak_energy_j,
+        # where the wheel first touched the obstacle (world; the impact marker's position)
+        "contact_xyz_m": (None if impact.contact_point_m is None
+                          else [float(v) for v in impact.contact_point_m]),
     }
 
 
@@ -85,7 +88,8 @@ class ContactMonitor:
 
     Args:
         spec: see :class:`ContactSpec`.
-        logger: where ``/impacts`` and ``/wheels/contact`` go.
+        logger: where ``/impacts`` (and each impact's marker on ``/impacts/markers``) and
+            ``/wheels/contact`` go.
     """
 
     def __init__(self, spec: ContactSpec, logger: McapLogger) -> None:
@@ -108,8 +112,13 @@ class ContactMonitor:
         time_s = step * spec.dt_s
         contacts = self.decoder.decode(time_s, points, states)
         for impact in self.detector.update(time_s, contacts):
-            self.impacts.append(impact_record(impact))
-            self.logger.log_json("/impacts", time_s, self.impacts[-1])
+            record = impact_record(impact)
+            if record["contact_xyz_m"] is None:  # not recorded: the wheel's lowest point now
+                record["contact_xyz_m"] = _wheel_bottom(contacts, impact.wheel,
+                                                        spec.robot.wheel_radius_m)
+            self.impacts.append(record)
+            self.logger.log_json("/impacts", time_s, record)
+            self.logger.log_impact_marker(time_s, record)
         peaks = self._peaks
         for w in contacts.wheels:
             peak = peaks.get(w.name)
@@ -160,6 +169,15 @@ class ContactMonitor:
                     speeds[obj.name] = max(speeds.get(obj.name, 0.0), speed_mps)
 
 
+def _wheel_bottom(contacts: WheelContacts, wheel: str, radius_m: float) -> list[float] | None:
+    """The point a wheel radius below the wheel's centre (world), if the decoder had it."""
+    for w in contacts.wheels:
+        if w.name == wheel and w.center_position_m is not None:
+            x, y, z = w.center_position_m
+            return [float(x), float(y), float(z) - radius_m]
+    return None
+
+
 def pack_contacts(step: int, points: tuple, states: tuple | None) -> bytes:
     """One step's raw measurement as bytes (``marshal``: the tuples of Python floats and ints
     that ``getContactPoints`` and ``getLinkStates`` return, exactly, in ~2 us; pickling them
@@ -187,16 +205,28 @@ class InlineRecorder(McapLogger):
 
     Args:
         path: the MCAP file (see :class:`McapLogger`).
+        live: stream the log live to the Foxglove app as well: a
+            :class:`~testbed.logs.live.LiveAddress` (see :class:`McapLogger`), or None.
     """
 
-    def __init__(self, path: str | Path) -> None:
-        super().__init__(path)
+    def __init__(self, path: str | Path, live: Any = None) -> None:
+        super().__init__(path, live=live)
         self.monitor: ContactMonitor | None = None
+        self._car_logged = False
         self.busy_s = 0.0
 
     def start_contacts(self, spec: ContactSpec) -> None:
-        """Start the contact analysis (once the simulation, and so the car, exists)."""
+        """Start the contact analysis (once the simulation, and so the car, exists), and draw
+        the car: its body and wheels on ``/scene`` in ``base_link`` (:meth:`McapLogger.log_car`
+        with ``spec.robot``, at time 0), once per log."""
         self.monitor = ContactMonitor(spec, self)
+        if not self._car_logged:
+            self.log_car(spec.robot, 0.0)
+
+    def log_car(self, robot: RobotConfig, time_s: float = 0.0) -> None:
+        """See :meth:`McapLogger.log_car`; :meth:`start_contacts` already calls it."""
+        super().log_car(robot, time_s)
+        self._car_logged = True
 
     def contacts(self, step: int, points: tuple, states: tuple | None) -> None:
         """The raw measurement after physics step ``step`` (see :meth:`ContactMonitor.step`)."""

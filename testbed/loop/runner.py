@@ -54,6 +54,7 @@ from testbed.config import to_mapping
 from testbed.control.api import Command, Observation, Plan, RunContext
 from testbed.control.shield import Shield, ShieldConfig, ShieldDecision
 from testbed.errors import TestbedError
+from testbed.logs.live import parse_live_address
 from testbed.logs.writer import BASE_FRAME, LIDAR_FRAME, WORLD_FRAME, SceneMesh
 from testbed.loop.config import RunOptions
 from testbed.loop.perception import InlinePerception, MapLatency, PerceptionSpec, make_sensor
@@ -189,9 +190,11 @@ class Episode:
         rng = np.random.default_rng(self.seed)  # the sensor's noise: the run's first stream
         static_objects = build_static_objects(self.scenario.world)
         # the worker process starts first: it imports and builds its part meanwhile
-        self._worker = LoopWorker(opts.out_path) if opts.worker == "process" else None
+        live = None if opts.live is None else parse_live_address(opts.live)
+        self._worker = (LoopWorker(opts.out_path, live=live) if opts.worker == "process"
+                        else None)
         self._recorder = recorder = (self._worker if self._worker is not None
-                                     else InlineRecorder(opts.out_path))
+                                     else InlineRecorder(opts.out_path, live=live))
         recorder.add_metadata("run", self.metadata())
         self._sim = sim = Simulation(self.scenario, self.robot, gui=opts.gui)
         car = sim.car
@@ -218,7 +221,7 @@ class Episode:
             prior_center_xy=(float(lidar_xy[0]), float(lidar_xy[1])),
             prior_radius_m=START_CLEAR_RADIUS_M,
             prior_elevation_m=vs0.z_m - self.robot.wheel_radius_m,
-            dt_s=dt, steps_per_grid_log=steps_grid, log_point_clouds=opts.log_point_clouds,
+            dt_s=dt, steps_per_grid_log=steps_grid, log_points_every=opts.log_points_every,
         )
         latency = MapLatency(opts.map_latency_scans, self.steps_lidar)
         if self._worker is not None:

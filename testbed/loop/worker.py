@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from testbed.errors import LogError
+from testbed.logs.live import LiveAddress, parse_live_address
 from testbed.logs.writer import check_writable
 from testbed.loop.perception import MapLatency, Perception, PerceptionSpec
 from testbed.loop.recorder import InlineRecorder, RecorderSummary, pack_contacts
@@ -53,7 +54,7 @@ _PIPE_BYTES = 1 << 20  # the default /proc/sys/fs/pipe-max-size
 #: Recorder calls forwarded to the worker's :class:`InlineRecorder` as they are.
 _FORWARDED = frozenset({
     "log_json", "log_transform", "log_point_cloud", "log_grid", "log_plan", "log_scene",
-    "add_metadata", "start_contacts", "vehicle_speed", "event", "flush",
+    "add_metadata", "start_contacts", "vehicle_speed", "event", "flush", "log_car",
 })
 
 
@@ -173,9 +174,13 @@ class LoopWorker:
     Args:
         path: the MCAP file; checked to be writable here (:class:`LogError` otherwise).
         batch_items: calls per batch.
+        live: also stream the log to the Foxglove app from the worker (it writes the log):
+            a :class:`~testbed.logs.live.LiveAddress`, or None. A server that cannot start
+            is a :class:`LogError` at the first call that waits for the worker.
     """
 
-    def __init__(self, path: str | Path, *, batch_items: int = 2048) -> None:
+    def __init__(self, path: str | Path, *, batch_items: int = 2048,
+                 live: LiveAddress | None = None) -> None:
         self.path = Path(path)
         check_writable(self.path)
         to_worker_r, to_worker_w = os.pipe()
@@ -188,7 +193,8 @@ class LoopWorker:
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-c", "from testbed.loop.worker import _worker_entry; "
-                 f"_worker_entry({to_worker_r}, {from_worker_w})", str(self.path)],
+                 f"_worker_entry({to_worker_r}, {from_worker_w})", str(self.path),
+                 *([str(live)] if live is not None else [])],
                 pass_fds=(to_worker_r, from_worker_w), stdin=subprocess.DEVNULL, env=env,
                 # its own session: a Ctrl-C in the terminal reaches the loop's process only,
                 # even while the worker is still starting (before it can ignore signals)
@@ -421,12 +427,21 @@ class LoopWorker:
 
 
 def _worker_entry(inbox_fd: int, outbox_fd: int) -> None:
-    """``python -c`` entry of the worker: the log path is ``sys.argv[1]``."""
+    """``python -c`` entry of the worker: the log path is ``sys.argv[1]``, the live address
+    (``host:port``) ``sys.argv[2]`` if there is one."""
+    live = parse_live_address(sys.argv[2]) if len(sys.argv) > 2 else None
     _worker_main(sys.argv[1], Connection(inbox_fd, writable=False),
-                 Connection(outbox_fd, readable=False))
+                 Connection(outbox_fd, readable=False), live)
+    # The log is finished and its map slots are gone: skip the interpreter's teardown (the
+    # loop's process waits for this one to exit, and unloading numba's and Embree's state
+    # took ~0.8 s).
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
-def _worker_main(path: str, inbox: Connection, outbox: Connection) -> None:
+def _worker_main(path: str, inbox: Connection, outbox: Connection,
+                 live: LiveAddress | None = None) -> None:
     """The worker process: an :class:`InlineRecorder` (and, once started, a
     :class:`Perception`) fed by the batches in ``inbox``."""
     # The loop's process decides when the run ends: a signal sent to the worker itself (its
@@ -434,7 +449,7 @@ def _worker_main(path: str, inbox: Connection, outbox: Connection) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
-        recorder = InlineRecorder(path)
+        recorder = InlineRecorder(path, live=live)
     except LogError as exc:
         outbox.send(("error", str(exc)))
         return
