@@ -24,6 +24,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from testbed.errors import ConfigError
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
 README = ROOT / "README.md"
@@ -260,12 +262,12 @@ def rendered(text: str) -> str:
     def replace(m: re.Match) -> str:
         name = m.group("name")
         if name not in RENDERERS:
-            raise ValueError(f"README: unknown generated block {name!r}")
+            raise ConfigError("README.md", name, "unknown generated block")
         file, render = RENDERERS[name]
         data = _load(file)
         if data is None:
-            raise FileNotFoundError(f"docs/results/{file} is missing: run `testbed report "
-                                    "measure` first")
+            raise ConfigError(f"docs/results/{file}", "", "missing: run `testbed report "
+                              "measure` first")
         return m.group(1) + render(data) + m.group(4)
 
     return _BLOCK.sub(replace, text)
@@ -289,7 +291,7 @@ def check() -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m testbed.docs measure|render|check``."""
+    """``testbed report`` / ``python -m testbed.docs``: ``measure|render|check``."""
     import argparse
 
     parser = argparse.ArgumentParser(prog="python -m testbed.docs", description=__doc__,
@@ -312,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     stale = check()
     if stale:
-        print("stale generated blocks: " + ", ".join(stale) + " (python -m testbed.docs render)")
+        print("stale generated blocks: " + ", ".join(stale) + " (testbed report render)")
         return 1
     return 0
 

@@ -1,4 +1,4 @@
-"""The README's tables are the ones generated from docs/results/ (``python -m testbed.docs``)."""
+"""The README's tables are the ones generated from docs/results/ (``testbed report``)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ def test_the_readme_holds_the_generated_tables() -> None:
     text = docs.README.read_text(encoding="utf-8")
     names = {m.group("name") for m in docs._BLOCK.finditer(text)}
     assert names == set(docs.RENDERERS)  # every table is there, generated
-    assert docs.check() == [], "run: python -m testbed.docs render"
+    assert docs.check() == [], "run: testbed report render"
 
 
 def _run(outcome: str, speeds: list[float], measured: list[float], risk: float) -> dict:
