@@ -43,7 +43,9 @@ CONTROLLER_RUNS = (
     ("speed-cap", "speed-cap", {}, False),
 )
 CONTROLLER_RUNS_OPTIONS = {label: options for label, _, options, _ in CONTROLLER_RUNS}
-BENCHMARKS = ("physics", "lidar", "mapping", "nmpc", "loop")
+BENCHMARKS = ("physics", "lidar", "mapping", "nmpc", "loop", "evaluate")
+#: the suites whose results the README shows (``testbed evaluate``)
+SUITES = ("paper", "generalization")
 _BLOCK = re.compile(
     r"(<!-- generated: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- end: (?P=name) -->)", re.DOTALL)
 
@@ -83,7 +85,8 @@ def _closed_loop(scenario: str, risk: float, controller: str = "nmpc",
     return result.to_json()
 
 
-def measure(runs: int = 5, parts: tuple[str, ...] = ("paper", "controllers", "bench"),
+def measure(runs: int = 5,
+            parts: tuple[str, ...] = ("paper", "controllers", "evaluate", "bench"),
             note: Callable[[str], None] = print) -> None:
     """Run what the tables show and write ``docs/results/*.json``."""
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -100,6 +103,19 @@ def measure(runs: int = 5, parts: tuple[str, ...] = ("paper", "controllers", "be
             out["runs"].append({"label": label, "shielded": shield,
                                 **_closed_loop("speed_bump", 3.0, name, options, shield)})
         _write("controllers.json", out)
+    if "evaluate" in parts:
+        import tempfile
+
+        for suite in SUITES:
+            note(f"testbed evaluate suites/{suite}.toml")
+            with tempfile.TemporaryDirectory() as tmp:
+                subprocess.run(
+                    [sys.executable, "-m", "testbed.cli.main", "evaluate",
+                     str(ROOT / "suites" / f"{suite}.toml"), "--jobs", "2", "--out", tmp],
+                    capture_output=True, text=True, check=False, cwd=ROOT)
+                summary = json.loads((Path(tmp) / "summary.json").read_text())
+            summary.pop("runs", None)  # per-run rows: in the evaluation's own runs.csv
+            _write(f"evaluate-{suite}.json", {**_stamp(), "summary": summary})
     if "bench" in parts:
         out = {**_stamp(), "runs_each": runs, "bench": {}}
         for name in BENCHMARKS:
@@ -175,6 +191,28 @@ def controllers_table(data: dict[str, Any]) -> str:
     return "\n".join(rows) + f"\n\nAt {data['threshold_j']:g} J, measured {_where(data)}.\n"
 
 
+def evaluation_table(data: dict[str, Any]) -> str:
+    s = data["summary"]
+    rows = [f"`testbed evaluate suites/{s['suite']}.toml`: {s['overall']['runs']} runs, "
+            f"suite criteria {'passed' if s['passed'] else 'FAILED'}"
+            + ("" if s["passed"] else ": " + "; ".join(
+                f"{c['criterion']}: " + ", ".join(k['check'] for k in c['checks']
+                                                  if not k['passed'])
+                for c in s["criteria"] if not c["passed"])) + ".", "",
+            "| controller | threshold | runs | success (95 % CI) | runs with a measured impact "
+            "over the threshold | plans over the threshold | shield fallbacks | mean time to "
+            "goal | score |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for a in s["by_controller_threshold"]:
+        lo, hi = a["success_ci95"]
+        t = a["mean_time_to_goal_s"]
+        rows.append(
+            f"| `{a['controller_id']}` | {a['threshold_j']:g} J | {a['runs']} | "
+            f"{a['success_rate']:.0%} ({lo:.0%}-{hi:.0%}) | {a['violating_runs']} | "
+            f"{a['plans_over_threshold']} | {a['shield_fallbacks']} | "
+            f"{'-' if t is None else f'{t:.1f} s'} | {a['mean_score']:.2f} |")
+    return "\n".join(rows) + f"\n\nMeasured {_where(data)}.\n"
+
+
 def _series(values: list[float], fmt: str = "{:.2f}") -> str:
     med = statistics.median(values)
     lo, hi = min(values), max(values)
@@ -183,7 +221,6 @@ def _series(values: list[float], fmt: str = "{:.2f}") -> str:
 
 def bench_table(data: dict[str, Any]) -> str:
     b = data["bench"]
-    n = data["runs_each"]
     rows = ["| benchmark | figure | median (range) | target |", "| --- | --- | --- | --- |"]
 
     def row(bench: str, figure: str, values: list[float], target: str, fmt: str = "{:.2f}"):
@@ -239,7 +276,16 @@ def bench_table(data: dict[str, Any]) -> str:
         row("loop", "`nmpc`: real-time factor with the PyBullet lidar",
             [r["backends"]["pybullet"]["real_time_factor"] for r in lp
              if "pybullet" in r["backends"]], "", "{:.2f}")
-    return "\n".join(rows) + f"\n\n{n} runs of each, measured {_where(data)}.\n"
+    if "evaluate" in b:
+        ev = b["evaluate"]
+        row("evaluate", "runs per hour, `suites/paper.toml`, `--jobs 2`",
+            [r["runs_per_hour"] for r in ev], "", "{:.0f}")
+        row("evaluate", "`--jobs 2` over `--jobs 1`, runs per hour [x]",
+            [r["speedup"] for r in ev], ">= 1.7")
+        row("evaluate", "overhead a run beyond the loop itself [s]",
+            [r["overhead_s_per_run"] for r in ev], "<= 0.5")
+    runs = ", ".join(f"{name.replace('_', ' ')} {len(series)}" for name, series in b.items())
+    return "\n".join(rows) + f"\n\nRuns of each: {runs}; measured {_where(data)}.\n"
 
 
 def _where(data: dict[str, Any]) -> str:
@@ -253,6 +299,7 @@ RENDERERS: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "paper-runs": ("paper.json", paper_table),
     "controllers": ("controllers.json", controllers_table),
     "benchmarks": ("bench.json", bench_table),
+    **{f"evaluate-{suite}": (f"evaluate-{suite}.json", evaluation_table) for suite in SUITES},
 }
 
 
@@ -300,13 +347,14 @@ def main(argv: list[str] | None = None) -> int:
     m = sub.add_parser("measure", help="run the paper's runs, the controllers and the "
                        "benchmarks; write docs/results/*.json")
     m.add_argument("--runs", type=int, default=5, help="runs of each benchmark (default 5)")
-    m.add_argument("--only", choices=("paper", "controllers", "bench"), action="append",
+    m.add_argument("--only", choices=("paper", "controllers", "evaluate", "bench"),
+                   action="append",
                    help="measure only this part (repeatable)")
     sub.add_parser("render", help="rewrite the README's generated blocks")
     sub.add_parser("check", help="exit 1 when the README's generated blocks are stale")
     args = parser.parse_args(argv)
     if args.action == "measure":
-        measure(args.runs, tuple(args.only or ("paper", "controllers", "bench")))
+        measure(args.runs, tuple(args.only or ("paper", "controllers", "evaluate", "bench")))
         render()
         return 0
     if args.action == "render":

@@ -30,7 +30,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from testbed.errors import TestbedError
+from testbed.ray_session import ExecutorError, ray_session
 
 #: (controller name, options JSON) -> (controller object, its ControllerSpec as a mapping);
 #: per job process
@@ -41,10 +41,6 @@ _CONTROLLERS: dict[tuple[str, str], tuple[Any, dict[str, Any]]] = {}
 PRELOAD = ("testbed.evaluate.executors", "testbed.evaluate.metrics", "testbed.loop.runner",
            "testbed.controllers.nmpc", "testbed.controllers.pure_pursuit",
            "testbed.controllers.speed_cap", "testbed.control.corridor", "testbed.logs.reader")
-
-
-class ExecutorError(TestbedError):
-    """The requested executor cannot run (Ray missing, cluster unreachable, bad --jobs)."""
 
 
 def ray_available() -> bool:
@@ -205,24 +201,7 @@ class _RayJob:
 
 
 def _ray(items, jobs, address, on_start, on_result) -> None:
-    try:
-        import ray
-    except ImportError:
-        raise ExecutorError(
-            "--executor ray needs Ray: pip install -e '.[ray]' (or 'ray>=2.9,<3')") from None
-    started = False
-    if not ray.is_initialized():
-        try:
-            if address is None:
-                ray.init(num_cpus=jobs, include_dashboard=False, log_to_driver=False,
-                         configure_logging=False)
-            else:
-                ray.init(address=address, log_to_driver=False, configure_logging=False)
-        except Exception as exc:  # ConnectionError, RuntimeError, ... depending on the version
-            raise ExecutorError(f"cannot start or join Ray ({address or 'local'}): {exc}"
-                                ) from None
-        started = True
-    try:
+    with ray_session(jobs, address) as ray:
         actor_cls = ray.remote(num_cpus=1)(_RayJob)
         actors = [actor_cls.remote() for _ in range(min(jobs, len(items)) or 1)]
         queue = list(items)
@@ -240,6 +219,3 @@ def _ray(items, jobs, address, on_start, on_result) -> None:
                     on_result(ray.get(ref))
                 if queue:
                     in_flight[actor.run.remote(queue.pop(0))] = actor
-    finally:
-        if started:
-            ray.shutdown()

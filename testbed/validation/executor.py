@@ -18,16 +18,12 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, Literal, TypeVar
 
-from testbed.errors import TestbedError
+from testbed.ray_session import ExecutorError, ray_session
 
 T = TypeVar("T")
 R = TypeVar("R")
 
 ExecutorName = Literal["local", "ray"]
-
-
-class ExecutorError(TestbedError):
-    """The requested executor cannot run (Ray missing, cluster unreachable)."""
 
 
 def ray_available() -> bool:
@@ -99,24 +95,7 @@ def _local(fn, items, jobs, on_result):
 
 
 def _ray(fn, items, jobs, address, on_result):
-    try:
-        import ray
-    except ImportError:
-        raise ExecutorError(
-            "--executor ray needs Ray: pip install -e '.[ray]' (or 'ray>=2.9,<3')") from None
-    started = False
-    if not ray.is_initialized():
-        try:
-            if address is None:
-                ray.init(num_cpus=jobs, include_dashboard=False, log_to_driver=False,
-                         configure_logging=False)
-            else:
-                ray.init(address=address, log_to_driver=False, configure_logging=False)
-        except Exception as exc:  # ConnectionError, RuntimeError, ... depending on the version
-            raise ExecutorError(f"cannot start or join Ray ({address or 'local'}): {exc}"
-                                ) from None
-        started = True
-    try:
+    with ray_session(jobs, address) as ray:
         remote = ray.remote(num_cpus=1)(fn)
         refs = {remote.remote(task): i for i, task in enumerate(items)}
         results: list[Any] = [None] * len(items)
@@ -129,6 +108,3 @@ def _ray(fn, items, jobs, address, on_result):
                 if on_result is not None:
                     on_result(items[i], results[i])
         return results
-    finally:
-        if started:
-            ray.shutdown()

@@ -1,0 +1,46 @@
+"""A Ray session for the commands that can run on a cluster (``testbed validate`` and
+``testbed evaluate`` with ``--executor ray``): Ray is optional (``pip install -e '.[ray]'``)."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from typing import Any
+
+from testbed.errors import TestbedError
+
+
+class ExecutorError(TestbedError):
+    """An executor cannot run: unknown, Ray not installed or not reachable, bad job count."""
+
+
+@contextlib.contextmanager
+def ray_session(jobs: int, address: str | None) -> Iterator[Any]:
+    """The ``ray`` module, initialised: a local cluster of ``jobs`` CPUs (``address`` None) or
+    the cluster at ``address``; shut down after the block when this call started it.
+
+    Raises:
+        ExecutorError: Ray is not installed, or the cluster cannot be started or joined.
+    """
+    try:
+        import ray
+    except ImportError:
+        raise ExecutorError(
+            "--executor ray needs Ray: pip install -e '.[ray]' (or 'ray>=2.9,<3')") from None
+    started = False
+    if not ray.is_initialized():
+        try:
+            if address is None:
+                ray.init(num_cpus=jobs, include_dashboard=False, log_to_driver=False,
+                         configure_logging=False)
+            else:
+                ray.init(address=address, log_to_driver=False, configure_logging=False)
+        except Exception as exc:  # ConnectionError, RuntimeError, ... depending on the version
+            raise ExecutorError(f"cannot start or join Ray ({address or 'local'}): {exc}"
+                                ) from None
+        started = True
+    try:
+        yield ray
+    finally:
+        if started:
+            ray.shutdown()
