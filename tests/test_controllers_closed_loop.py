@@ -176,3 +176,18 @@ def test_a_controller_that_fails_is_a_logged_fault_and_the_shield_stops_the_car(
     assert faulty[0]["fallback"].startswith("last plan shifted")
     assert log.topic("/vehicle/state")[-1].data["speed_mps"] < 0.05
     assert log.metadata_json("result")["outcome"] == "stopped"
+
+
+@pytest.mark.parametrize("how, fault", [("raise", "planner exploded"), ("nan", "not finite")])
+def test_without_the_shield_a_failing_controller_is_stopped_at_once(tmp_path, how, fault
+                                                                    ) -> None:
+    # bare, a fault can only be a stop (nothing else can be sent to the car): no walk along
+    # the last plan, the car commanded to rest from the first faulty step
+    result, log = _run(tmp_path, 3.0, _Faulty(how), name=how, stop_patience_s=1.0,
+                       duration_s=12.0, shield=False)
+    assert result.error is None and result.outcome == "stopped", result
+    assert result.shield["faults"] > 0 and result.shield["fallbacks"] == 0
+    faulty = [m.data for m in log.topic("/control") if m.data["fault"]]
+    assert faulty and all(fault in c["fault"] and c["shield"] == "bare" for c in faulty)
+    assert all(c["speed_cmd_mps"] == 0.0 and c["fallback"].startswith("stop here")
+               for c in faulty)
