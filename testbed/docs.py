@@ -128,13 +128,22 @@ def measure(runs: int = 5,
                     capture_output=True, text=True, check=True, cwd=ROOT)
                 series.append(json.loads(proc.stdout.strip().splitlines()[-1]))
             out["bench"][name] = series
-        note("testbed run end to end, warm and with cold caches")
+        out["bench"]["end_to_end"] = end_to_end_series(runs, note)
+        _write("bench.json", out)
+
+
+def end_to_end_series(runs: int, note: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """``bench loop --end-to-end`` ``runs`` times: ``testbed run`` timed from the shell, warm
+    and with cold caches."""
+    series = []
+    for k in range(runs):
+        note(f"testbed run end to end, warm and with cold caches {k + 1}/{runs}")
         proc = subprocess.run(
             [sys.executable, "-m", "testbed.cli.main", "bench", "loop", "--json",
              "--backends", "embree", "--end-to-end"],
             capture_output=True, text=True, check=True, cwd=ROOT)
-        out["bench"]["end_to_end"] = [json.loads(proc.stdout.strip().splitlines()[-1])]
-        _write("bench.json", out)
+        series.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    return series
 
 
 def _write(name: str, data: dict[str, Any]) -> None:
