@@ -1,5 +1,6 @@
-"""A Ray session for the commands that can run on a cluster (``testbed validate`` and
-``testbed evaluate`` with ``--executor ray``): Ray is optional (``pip install -e '.[ray]'``)."""
+"""What the commands that run many simulations share (``testbed validate``, ``testbed
+evaluate``): their executor arguments and a Ray session (Ray is optional: ``pip install -e
+'.[ray]'``)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,18 @@ from testbed.errors import TestbedError
 
 class ExecutorError(TestbedError):
     """An executor cannot run: unknown, Ray not installed or not reachable, bad job count."""
+
+
+def check_executor_args(executor: str, jobs: int, address: str | None) -> None:
+    """Refuse ``--jobs`` < 1 and ``--address`` without ``--executor ray``.
+
+    Raises:
+        ExecutorError: naming the flag.
+    """
+    if jobs < 1:
+        raise ExecutorError(f"--jobs must be >= 1, got {jobs}")
+    if executor == "local" and address is not None:
+        raise ExecutorError("--address needs --executor ray")
 
 
 @contextlib.contextmanager

@@ -30,7 +30,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from testbed.ray_session import ExecutorError, ray_session
+from testbed.parallel import ExecutorError, check_executor_args, ray_session
 
 #: (controller name, options JSON) -> (controller object, its ControllerSpec as a mapping);
 #: per job process
@@ -139,11 +139,8 @@ def execute(tasks: Iterable[dict[str, Any]], *, jobs: int = 1, executor: str = "
     this process). Otherwise ``jobs`` job processes (or Ray actors) run them.
     """
     items = list(tasks)
-    if jobs < 1:
-        raise ExecutorError(f"--jobs must be >= 1, got {jobs}")
+    check_executor_args(executor, jobs, address)
     if executor == "local":
-        if address is not None:
-            raise ExecutorError("--address needs --executor ray")
         if jobs == 1 or len(items) <= 1:
             for task in items:
                 if on_start is not None:

@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, Literal, TypeVar
 
-from testbed.ray_session import ExecutorError, ray_session
+from testbed.parallel import ExecutorError, check_executor_args, ray_session
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -56,11 +56,8 @@ def execute(fn: Callable[[T], R], tasks: Iterable[T], *, jobs: int = 1,
         Whatever ``fn`` raises (the remaining tasks are cancelled).
     """
     items = list(tasks)
-    if jobs < 1:
-        raise ExecutorError(f"--jobs must be >= 1, got {jobs}")
+    check_executor_args(executor, jobs, address)
     if executor == "local":
-        if address is not None:
-            raise ExecutorError("--address needs --executor ray")
         return _local(fn, items, jobs, on_result)
     if executor == "ray":
         return _ray(fn, items, jobs, address, on_result)
