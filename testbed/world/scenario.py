@@ -20,10 +20,17 @@ file are merged into it key by key (a table merges into a table, any other value
 included, replaces the base's). Relative paths (``robot``, ``mesh_file``, ``lidar_pattern`` files)
 are resolved against the file that wrote them. ``name`` and ``description`` are never inherited.
 Errors in the base file name the base file; errors in the merged result name this file.
+
+Scenario families (:mod:`testbed.world.families`): a file giving at least one value as a
+distribution (``{uniform = [a, b]}``, ``{normal = [mu, sigma]}``, ``{choice = [...]}``) is a
+family, not a scenario: :func:`load_scenario` refuses it with a :class:`~testbed.world.families.
+FamilyError` (a ConfigError) saying how to sample it (``testbed generate`` or ``testbed run
+--sample K``); it never picks a value silently. A family may extend a scenario or a family.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -115,23 +122,34 @@ class Scenario:
 _PATH_KEYS = ("robot",)
 
 
+def _resolve_path(value: Any, base_dir: Path, only_toml: bool = False) -> Any:
+    """A file-relative path made absolute; in a family, each string of a ``{choice = [...]}``
+    of paths too (preset names, which do not end in .toml, are kept when ``only_toml``)."""
+    if isinstance(value, str):
+        if only_toml and not value.endswith(".toml"):
+            return value
+        return str((base_dir / value).resolve())
+    if isinstance(value, dict) and list(value) == ["choice"] and isinstance(value["choice"], list):
+        return {"choice": [_resolve_path(v, base_dir, only_toml) for v in value["choice"]]}
+    return value
+
+
 def _resolve_relative(data: dict[str, Any], base_dir: Path) -> dict[str, Any]:
     """Make the file-relative paths of a raw scenario mapping absolute (copying what changes)."""
     data = dict(data)
     for key in _PATH_KEYS:
-        if isinstance(data.get(key), str):
-            data[key] = str((base_dir / data[key]).resolve())
+        if key in data:
+            data[key] = _resolve_path(data[key], base_dir)
     run = data.get("run")
-    if isinstance(run, dict) and isinstance(run.get("lidar_pattern"), str):
-        spec = run["lidar_pattern"]
-        if spec.endswith(".toml"):
-            data["run"] = {**run, "lidar_pattern": str((base_dir / spec).resolve())}
+    if isinstance(run, dict) and "lidar_pattern" in run:
+        data["run"] = {**run, "lidar_pattern": _resolve_path(run["lidar_pattern"], base_dir,
+                                                             only_toml=True)}
     world = data.get("world")
     if isinstance(world, dict) and isinstance(world.get("custom_obstacles"), list):
         items = []
         for item in world["custom_obstacles"]:
-            if isinstance(item, dict) and isinstance(item.get("mesh_file"), str):
-                item = {**item, "mesh_file": str((base_dir / item["mesh_file"]).resolve())}
+            if isinstance(item, dict) and "mesh_file" in item:
+                item = {**item, "mesh_file": _resolve_path(item["mesh_file"], base_dir)}
             items.append(item)
         data["world"] = {**world, "custom_obstacles": items}
     return data
@@ -161,7 +179,12 @@ def _load_raw(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
     if not base_path.is_file():
         raise ConfigError(str(path), "extends", "base scenario file not found", ext)
     chain = (*chain, path.resolve())
-    _load_scenario(base_path, chain)  # errors in the base name the base file
+    from testbed.world.families import FamilyError
+
+    # errors in the base name the base file; a family base: its distributions are checked here,
+    # its samples are validated whole
+    with contextlib.suppress(FamilyError):
+        _load_scenario(base_path, chain)
     base = _load_raw(base_path, chain)
     base.pop("name", None)
     base.pop("description", None)
@@ -181,8 +204,17 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def _load_scenario(path: Path, chain: tuple[Path, ...]) -> Scenario:
-    source = str(path)
     data = _load_raw(path, chain)
+    from testbed.world.families import refuse_family
+
+    refuse_family(data, str(path))  # a family is sampled, never loaded as one scenario
+    return _build_scenario(data, path)
+
+
+def _build_scenario(data: dict[str, Any], path: Path) -> Scenario:
+    """Validate a raw scenario mapping (paths already absolute) read from, or sampled from,
+    ``path``; errors name ``path``."""
+    source = str(path)
     sf = from_mapping(_ScenarioFile, data, source=source)
     robot_path = Path(sf.robot)
     if not robot_path.is_file():

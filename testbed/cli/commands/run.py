@@ -2,6 +2,12 @@
 
 The main job: a headless closed-loop run (lidar -> Lambda-Field -> NMPC -> PyBullet car) that
 writes an MCAP log and prints a summary (``--json``: one JSON object on the last line).
+
+``testbed run FAMILY --sample K [--seed S]`` runs sample K of seed S (default 0) of a scenario
+family (the file ``testbed generate FAMILY --seed S`` writes as ``<name>-K.toml``); with
+``--sample``, ``--seed`` is the family's seed and the run's generator seed is the sample's
+``run.seed``. The sample is written next to the log as ``<log stem>.scenario.toml`` (the log
+names it as its scenario file).
 """
 
 from __future__ import annotations
@@ -149,6 +155,16 @@ def _handle(args: argparse.Namespace) -> int:
     scenario = Path(args.scenario) if args.scenario else DEFAULT_SCENARIO
     risk = _number("--risk", args.risk, minimum=0.0)
     seed = _number("--seed", args.seed, minimum=0, integer=True)
+    sample_index = _number("--sample", args.sample, minimum=0, integer=True)
+    sample = None  # (scenario, TOML text) of the family's sample
+    if sample_index is not None:
+        from testbed.world.families import load_family
+
+        family = load_family(scenario)  # a plain scenario: refused (one line)
+        family_seed = seed or 0
+        sample = (family.sample(sample_index, family_seed),
+                  family.sample_toml(sample_index, family_seed))
+        seed = None  # the run's seed: the sample's run.seed
     duration = _number("--duration", args.duration, minimum=1e-9)
     budget = _number("--nmpc-budget-ms", args.nmpc_budget_ms, minimum=1e-9)
     latency = _number("--map-latency", args.map_latency, minimum=0, integer=True)
@@ -166,9 +182,22 @@ def _handle(args: argparse.Namespace) -> int:
         # the file name carries the threshold the run will use: the scenario's when not given
         from testbed.world import load_scenario
 
-        named = risk if risk is not None else load_scenario(scenario).run.risk_threshold_j
-        out = default_log_path(scenario, named)
+        if sample is not None:
+            named = risk if risk is not None else sample[0].run.risk_threshold_j
+            out = default_log_path(Path(f"{sample[0].name}.toml"), named)
+        else:
+            named = risk if risk is not None else load_scenario(scenario).run.risk_threshold_j
+            out = default_log_path(scenario, named)
         out.parent.mkdir(parents=True, exist_ok=True)
+    if sample is not None:
+        scenario = out.parent / f"{out.stem}.scenario.toml"
+        try:
+            scenario.parent.mkdir(parents=True, exist_ok=True)
+            scenario.write_text(sample[1], encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(str(scenario), "", f"cannot write: {exc.strerror}") from None
+        note(f"sample {sample_index} of {args.scenario or DEFAULT_SCENARIO} (seed {family_seed}): "
+             f"{scenario}")
     # Imported after the flags are checked: the simulator stack takes a second to import.
     from testbed.loop.config import RunOptions
     from testbed.loop.runner import ClosedLoop
@@ -244,7 +273,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--out", metavar="FILE", help="MCAP log (default logs/<scenario>-<risk>J-<time>.mcap)"
     )
-    p.add_argument("--seed", metavar="N", help="seed of the run's random generator")
+    p.add_argument("--seed", metavar="N", help="seed of the run's random generator (with "
+                   "--sample: the family's seed, default 0)")
+    p.add_argument("--sample", metavar="K", help="SCENARIO is a family: run its sample K (as "
+                   "`testbed generate` writes it)")
     p.add_argument("--duration", metavar="S", help="simulated-time limit in seconds")
     p.add_argument("--lidar-backend", choices=("embree", "pybullet"), default="embree")
     p.add_argument(

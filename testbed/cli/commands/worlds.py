@@ -1,4 +1,5 @@
-"""``testbed worlds [DIR]``: list the scenario files (name, description, objects, path)."""
+"""``testbed worlds [DIR]``: list the scenario files (name, description, objects, path), and
+the scenario families (``worlds/families/`` by default)."""
 
 from __future__ import annotations
 
@@ -13,12 +14,15 @@ WORLDS_DIR = Path(__file__).resolve().parents[3] / "worlds"
 
 
 def _run(args: argparse.Namespace) -> int:
+    from testbed.world.families import FamilyError, load_family
     from testbed.world.scenario import list_scenarios, load_scenario
 
     directory = Path(args.directory)
     if not directory.is_dir():
         raise ConfigError(str(directory), "", "not a directory")
     paths = list_scenarios(directory)
+    if directory.resolve() == WORLDS_DIR.resolve() and (directory / "families").is_dir():
+        paths += list_scenarios(directory / "families")
     if not paths:
         print(f"no scenario files (*.toml) in {directory}")
         return 0
@@ -27,6 +31,16 @@ def _run(args: argparse.Namespace) -> int:
     for path in paths:
         try:
             sc = load_scenario(path)
+        except FamilyError:
+            try:
+                family = load_family(path)
+            except ConfigError as exc:
+                failed += 1
+                rows.append((path.stem, f"INVALID: {exc}", "-", str(path)))
+                continue
+            rows.append((family.name, f"family of {len(family.distributions)} distributions "
+                         "(testbed generate, or testbed run --sample K)", "-", str(path)))
+            continue
         except ConfigError as exc:
             failed += 1
             rows.append((path.stem, f"INVALID: {exc}", "-", str(path)))
