@@ -15,6 +15,12 @@ Shape choice per :class:`~testbed.world.StaticObject` (measured with the spheric
   rolling across a triangle edge of a concave mesh gets a spurious kick (measured: +-200 N on a
   490 N load), because Bullet's concave pipeline reports the contact from both triangles.
   That is why convex shapes are preferred whenever the mesh allows it.
+
+A ground with terrain (``[world.terrain]``, :mod:`testbed.world.terrain`) is refused with a
+one-line error: its mesh (hundreds of thousands of triangles) is above the vertex limit, and as
+a concave mesh the kicks above would hit every tyre at every 5 cm grid edge, which the impact
+detector would count as impacts. The world layer (meshes, height function, the Embree lidar's
+scene) supports terrain; the physics of it does not yet.
 """
 
 from __future__ import annotations
@@ -92,6 +98,11 @@ def load_static_objects(
         if obj.name in names:
             raise ConfigError("", f"objects.{obj.name}", "duplicate object name", obj.name)
         names.add(obj.name)
+        if getattr(obj, "terrain", None) is not None:
+            raise ConfigError(
+                "", "world.terrain", "the physics does not simulate terrain yet (a concave "
+                "ground mesh kicks the tyres at every triangle edge); the world layer, the "
+                "height function and the lidar's scene support it", obj.name)
         mesh = obj.mesh
         if len(mesh.vertices) > MAX_MESH_VERTICES:
             raise ConfigError(

@@ -52,12 +52,19 @@ def terrain_height_m(world: WorldConfig, x: np.ndarray, y: np.ndarray) -> np.nda
 
     Returns:
         Array of the broadcast shape: the highest speed-bump / curb / sidewalk surface covering
-        the point, 0 on the bare road, NaN outside the world bounds (there is no ground there).
+        the point, else the ground: 0 on flat ground, the terrain's height
+        (:meth:`testbed.world.terrain.Terrain.height_m`) with ``[world.terrain]``; NaN outside
+        the world bounds (there is no ground there).
         Non-traversable obstacles (cones, poles, walls, buildings) are not terrain and are ignored.
         On a vertical face the higher side is returned.
     """
     x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
-    z = np.zeros(x.shape)
+    if world.terrain is None:
+        z = np.zeros(x.shape)
+    else:
+        from testbed.world.terrain import terrain_of
+
+        z = terrain_of(world).height_m(x, y)  # type: ignore[union-attr]
     for obj in world.object_specs():
         if isinstance(obj.spec, ProfiledObject):
             zo = profile_height_m(obj.spec, x, y)

@@ -3,7 +3,10 @@
 The simulation loads these as static concave triangle meshes; the Embree lidar backend ray-casts
 them directly. Shapes:
 
-- ground: a box covering the world bounds whose top face is z = 0;
+- ground: a box covering the world bounds whose top face is z = 0; with ``[world.terrain]``, the
+  terrain's watertight heightfield solid instead (:mod:`testbed.world.terrain`, cached on disk;
+  its :class:`StaticObject` carries the :class:`~testbed.world.terrain.Terrain` grid, e.g. for a
+  Bullet heightfield);
 - speed bumps, curbs, sidewalks: prisms of their profile (see :mod:`testbed.world.schema`),
   reaching :data:`~testbed.world.schema.EMBED_DEPTH_M` below the road into the ground box;
   every profile is convex, so the prism is the convex hull of its corner points;
@@ -31,6 +34,7 @@ from testbed.world.schema import (
     Wall,
     WorldConfig,
 )
+from testbed.world.terrain import Terrain, terrain_of
 
 Kind = Literal["ground", "speed_bump", "curb", "sidewalk", "cone", "pole", "wall", "building"]
 
@@ -49,6 +53,8 @@ class StaticObject:
             them); False for cones, poles, walls, buildings and custom obstacles.
         height_m: nominal height above the road surface (m).
         mesh: watertight triangle mesh in the world frame (m).
+        terrain: for the ground of a world with terrain, its grid and height function (the
+            mesh is then not a box); None otherwise.
     """
 
     name: str
@@ -56,6 +62,7 @@ class StaticObject:
     traversable: bool
     height_m: float
     mesh: trimesh.Trimesh
+    terrain: Terrain | None = None
 
 
 def _placed(mesh: trimesh.Trimesh, x: float, y: float, z: float, yaw: float) -> trimesh.Trimesh:
@@ -125,7 +132,12 @@ def build_static_objects(world: WorldConfig) -> tuple[StaticObject, ...]:
 
     The result is cached per world (worlds are frozen); treat the meshes as read-only.
     """
-    out = [StaticObject("ground", "ground", True, 0.0, ground_mesh(world))]
+    terrain = terrain_of(world)
+    if terrain is None:
+        out = [StaticObject("ground", "ground", True, 0.0, ground_mesh(world))]
+    else:
+        top = float(terrain.heights.max())
+        out = [StaticObject("ground", "ground", True, top, terrain.mesh, terrain)]
     for obj in world.object_specs():
         mesh, height = _mesh_of(obj.spec)
         traversable = isinstance(obj.spec, ProfiledObject)

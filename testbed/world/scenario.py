@@ -151,7 +151,11 @@ def _resolve_relative(data: dict[str, Any], base_dir: Path) -> dict[str, Any]:
             if isinstance(item, dict) and "mesh_file" in item:
                 item = {**item, "mesh_file": _resolve_path(item["mesh_file"], base_dir)}
             items.append(item)
-        data["world"] = {**world, "custom_obstacles": items}
+        data["world"] = world = {**world, "custom_obstacles": items}
+    terrain = world.get("terrain") if isinstance(world, dict) else None
+    if isinstance(terrain, dict) and "heightmap" in terrain:
+        data["world"] = {**world, "terrain": {
+            **terrain, "heightmap": _resolve_path(terrain["heightmap"], base_dir)}}
     return data
 
 

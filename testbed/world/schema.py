@@ -365,6 +365,183 @@ def points_in_polygon(x: np.ndarray, y: np.ndarray, polygon_xy: np.ndarray) -> n
     return inside
 
 
+#: Generator names of :class:`TerrainLayer` and the parameters each one takes (the others must
+#: be left out of its table).
+TERRAIN_GENERATORS: dict[str, tuple[str, ...]] = {
+    "rough": ("amplitude_m", "wavelength_m", "octaves"),
+    "slope": ("grade_deg", "direction_rad", "pivot_xy_m"),
+    "ramp": ("ramp_start_x_m", "ramp_end_x_m", "rise_m"),
+    "potholes": ("depth_m", "diameter_m", "count"),
+    "rocks": ("rock_height_mean_m", "rock_height_max_m", "density_per_m2"),
+    "washboard": ("height_m", "period_m", "direction_rad"),
+}
+
+#: Defaults of the generator parameters (None: required for that generator).
+TERRAIN_DEFAULTS: dict[str, object] = {
+    "amplitude_m": 0.01, "wavelength_m": 1.0, "octaves": 3,
+    "grade_deg": 5.0, "direction_rad": 0.0, "pivot_xy_m": (0.0, 0.0),
+    "ramp_start_x_m": None, "ramp_end_x_m": None, "rise_m": None,
+    "depth_m": 0.05, "diameter_m": 0.4, "count": 3,
+    "rock_height_mean_m": 0.03, "rock_height_max_m": 0.08, "density_per_m2": 0.2,
+    "height_m": 0.02, "period_m": 0.5,
+}
+
+TerrainGenerator = Literal["rough", "slope", "ramp", "potholes", "rocks", "washboard"]
+
+
+@dataclass(frozen=True)
+class TerrainLayer:
+    """One seeded terrain generator, added to the ground height (see :mod:`testbed.world.terrain`).
+
+    ``generator`` picks the closed form; only its own parameters may be given (the others are
+    errors), missing ones take :data:`TERRAIN_DEFAULTS`. Heights are evaluated on the terrain grid
+    nodes inside ``area_xy_m`` (default: the whole grid) and are 0 at nodes outside it.
+
+    - ``rough``: fractal value noise, ``octaves`` octaves of smooth random lattice noise, the first
+      of lattice spacing ``wavelength_m``, each next one half the spacing and half the weight;
+      normalised to lie in [-amplitude_m, +amplitude_m].
+    - ``slope``: a plane rising ``grade_deg`` towards ``direction_rad``, 0 at ``pivot_xy_m``.
+    - ``ramp``: 0 for x <= ramp_start_x_m, ``rise_m`` for x >= ramp_end_x_m, linear between.
+    - ``potholes``: ``count`` flat-bottomed round holes ``depth_m`` deep (nodes within
+      ``diameter_m`` / 2 of a centre), centres uniform in the area, not overlapping (at least one
+      grid cell between rims), wholly inside the area.
+    - ``rocks``: round(``density_per_m2`` * area) half-spheres (radius = the rock's height) with
+      heights drawn from an exponential distribution of mean ``rock_height_mean_m`` clipped to
+      ``rock_height_max_m``, centres uniform in the area; overlapping rocks take the maximum.
+    - ``washboard``: corrugations h = height_m * (1 - cos(2 pi s / period_m)) / 2 in [0, height_m],
+      s the distance along ``direction_rad`` (ridges across it).
+    """
+
+    generator: TerrainGenerator | None = None
+    area_xy_m: tuple[float, float, float, float] | None = param(
+        None, doc="x_min, y_min, x_max, y_max of the generated area (m); default the whole grid")
+    amplitude_m: float | None = param(None, gt=0.0, le=1.0, doc="rough: peak height (m)")
+    wavelength_m: float | None = param(None, gt=0.0, doc="rough: largest noise wavelength (m)")
+    octaves: int | None = param(None, ge=1, le=8, doc="rough: number of octaves")
+    grade_deg: float | None = param(None, ge=0.0, lt=45.0, doc="slope: grade (deg)")
+    direction_rad: float | None = param(None, doc="slope: uphill / washboard: across ridges (rad)")
+    pivot_xy_m: tuple[float, float] | None = param(None, doc="slope: where the height is 0 (m)")
+    ramp_start_x_m: float | None = param(None, doc="ramp: x where the rise starts (m)")
+    ramp_end_x_m: float | None = param(None, doc="ramp: x where the rise ends (m)")
+    rise_m: float | None = param(None, ge=-10.0, le=10.0, doc="ramp: total rise (m)")
+    depth_m: float | None = param(None, gt=0.0, le=1.0, doc="potholes: depth (m)")
+    diameter_m: float | None = param(None, gt=0.0, doc="potholes: diameter (m)")
+    count: int | None = param(None, ge=0, le=10_000, doc="potholes: number of holes")
+    rock_height_mean_m: float | None = param(None, gt=0.0, doc="rocks: mean height (m)")
+    rock_height_max_m: float | None = param(None, gt=0.0, le=1.0, doc="rocks: max height (m)")
+    density_per_m2: float | None = param(None, ge=0.0, le=100.0, doc="rocks: rocks per m^2")
+    height_m: float | None = param(None, gt=0.0, le=1.0, doc="washboard: crest height (m)")
+    period_m: float | None = param(None, gt=0.0, doc="washboard: ridge spacing (m)")
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+        if self.generator is None:
+            given = [k for ks in TERRAIN_GENERATORS.values() for k in ks
+                     if getattr(self, k) is not None]
+            if given:
+                raise ConfigError("", given[0], "needs a generator", getattr(self, given[0]))
+            return
+        if self.generator not in TERRAIN_GENERATORS:
+            raise ConfigError("", "generator", "must be one of " + ", ".join(
+                repr(g) for g in TERRAIN_GENERATORS), self.generator)
+        own = TERRAIN_GENERATORS[self.generator]
+        for names in TERRAIN_GENERATORS.values():
+            for k in names:
+                if k not in own and getattr(self, k) is not None:
+                    raise ConfigError("", k, f"not a parameter of generator {self.generator!r}",
+                                      getattr(self, k))
+        for k in own:
+            if getattr(self, k) is None:
+                if TERRAIN_DEFAULTS[k] is None:
+                    raise ConfigError("", k, f"required by generator {self.generator!r}")
+                object.__setattr__(self, k, TERRAIN_DEFAULTS[k])
+        if self.area_xy_m is not None:
+            x0, y0, x1, y1 = self.area_xy_m
+            if not (x1 > x0 and y1 > y0):
+                raise ConfigError("", "area_xy_m", "must be [x_min, y_min, x_max, y_max] with "
+                                  "x_max > x_min and y_max > y_min", self.area_xy_m)
+        if self.generator == "ramp" and not self.ramp_end_x_m > self.ramp_start_x_m:  # type: ignore[operator]
+            raise ConfigError("", "ramp_end_x_m", "must be > ramp_start_x_m", self.ramp_end_x_m)
+        if (self.generator == "rocks"
+                and self.rock_height_mean_m > self.rock_height_max_m):  # type: ignore[operator]
+            raise ConfigError("", "rock_height_mean_m", "must be <= rock_height_max_m",
+                              self.rock_height_mean_m)
+
+
+@dataclass(frozen=True)
+class TerrainConfig(TerrainLayer):
+    """``[world.terrain]``: the ground's height field (see :mod:`testbed.world.terrain`).
+
+    The ground is a heightmap file, a generator (this table's own ``generator`` and its
+    parameters, see :class:`TerrainLayer`), further generators in ``[[world.terrain.layers]]``,
+    or a sum of these. Heights are in metres above z = 0.
+
+    - ``heightmap``: a ``.npy`` file of a 2-D float array ``h[iy, ix]`` (m), node ``[0, 0]`` at
+      ``origin_xy_m`` (default the world's (x_min_m, y_min_m)), nodes ``resolution_m`` apart; or a
+      16-bit grey ``.png`` mapped linearly from [0, 65535] to ``height_range_m`` = [lo, hi] (m),
+      its top image row at the largest y (the image looks like a map, north up). The heightmap's
+      grid must cover the world bounds; the ground mesh is that grid.
+    - Without a heightmap the grid covers exactly the world bounds with the largest spacing
+      <= ``resolution_m`` that divides each extent.
+    - ``area_xy_m`` of this table masks the heightmap and this table's generator (0 outside).
+
+    Objects (bumps, curbs, road, cones, walls...) stand on z = 0: no object may lie within one
+    grid cell of an area where the terrain is not 0 (give ``area_xy_m`` to keep it off them).
+    """
+
+    heightmap: str = ""
+    resolution_m: float = param(0.05, gt=0.0, le=10.0, doc="grid spacing (m)")
+    origin_xy_m: tuple[float, float] | None = param(None, doc="heightmap node [0, 0] (m)")
+    height_range_m: tuple[float, float] | None = param(
+        None, doc="PNG heightmap: heights of grey 0 and 65535 (m)")
+    seed: int = param(0, ge=0, doc="seed of the generators")
+    layers: tuple[TerrainLayer, ...] = ()
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        hm = self.heightmap
+        if hm:
+            suffix = hm.lower().rsplit(".", 1)[-1] if "." in hm else ""
+            if suffix not in ("npy", "png"):
+                raise ConfigError("", "heightmap", "must be a .npy or a 16-bit .png file", hm)
+            if suffix == "png" and self.height_range_m is None:
+                raise ConfigError("", "height_range_m", "required for a PNG heightmap")
+            if suffix == "npy" and self.height_range_m is not None:
+                raise ConfigError("", "height_range_m", "only for PNG heightmaps (a .npy holds "
+                                  "heights in metres)", self.height_range_m)
+            from testbed.world.terrain import load_heightmap  # reads and checks the file
+
+            load_heightmap(self)
+        else:
+            for k in ("origin_xy_m", "height_range_m"):
+                if getattr(self, k) is not None:
+                    raise ConfigError("", k, "only with a heightmap", getattr(self, k))
+            if self.generator is None and not self.layers:
+                raise ConfigError("", "generator", "give a heightmap, a generator or layers")
+        if self.height_range_m is not None and not self.height_range_m[1] > self.height_range_m[0]:
+            raise ConfigError("", "height_range_m", "must be [lo, hi] with hi > lo",
+                              self.height_range_m)
+        for i, layer in enumerate(self.layers):
+            if layer.generator is None:
+                raise ConfigError("", f"layers[{i}].generator", "missing required key")
+        for field, layer in [("", self), *((f"layers[{i}].", ly) for i, ly in
+                                           enumerate(self.layers))]:
+            if layer.generator == "washboard" and layer.period_m < 2 * self.resolution_m:  # type: ignore[operator]
+                raise ConfigError("", f"{field}period_m", "must be >= 2 * resolution_m (the "
+                                  "grid cannot represent it)", layer.period_m)
+            if layer.generator == "rough" and layer.wavelength_m < 2 * self.resolution_m:  # type: ignore[operator]
+                raise ConfigError("", f"{field}wavelength_m", "must be >= 2 * resolution_m",
+                                  layer.wavelength_m)
+
+    def parts(self) -> list[tuple[str, TerrainLayer]]:
+        """(field prefix, layer) of every generator: this table's own first, then the layers."""
+        out: list[tuple[str, TerrainLayer]] = []
+        if self.generator is not None:
+            out.append(("", self))
+        out += [(f"layers[{i}].", ly) for i, ly in enumerate(self.layers)]
+        return out
+
+
 @dataclass(frozen=True)
 class ObjectSpec:
     """One world object as declared (or generated by the road), with its unique name."""
@@ -394,6 +571,7 @@ class WorldConfig:
     buildings: tuple[Building, ...] = ()
     custom_obstacles: tuple[CustomObstacle, ...] = ()
     forbidden_areas: tuple[ForbiddenArea, ...] = ()
+    terrain: TerrainConfig | None = None
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -424,6 +602,10 @@ class WorldConfig:
                     raise ConfigError("", f"forbidden_areas[{i}].lane",
                                       f"must be < road.lane_count ({self.road.lane_count})",
                                       area.lane)
+        if self.terrain is not None:
+            from testbed.world.terrain import check_terrain  # coverage, placement, overlaps
+
+            check_terrain(self)
 
     def contains_box(self, xmin: float, ymin: float, xmax: float, ymax: float) -> bool:
         """True when the axis-aligned box lies inside the world bounds (1 um tolerance)."""
