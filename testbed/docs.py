@@ -109,10 +109,14 @@ def measure(runs: int = 5,
         for suite in SUITES:
             note(f"testbed evaluate suites/{suite}.toml")
             with tempfile.TemporaryDirectory() as tmp:
-                subprocess.run(
+                # exit 1 is a suite whose criteria failed: its summary is still the result
+                proc = subprocess.run(
                     [sys.executable, "-m", "testbed.cli.main", "evaluate",
                      str(ROOT / "suites" / f"{suite}.toml"), "--jobs", "2", "--out", tmp],
                     capture_output=True, text=True, check=False, cwd=ROOT)
+                if not (Path(tmp) / "summary.json").exists():
+                    raise RuntimeError(f"testbed evaluate suites/{suite}.toml wrote no summary "
+                                       f"(exit {proc.returncode}): {proc.stderr[-2000:]}")
                 summary = json.loads((Path(tmp) / "summary.json").read_text())
             summary.pop("runs", None)  # per-run rows: in the evaluation's own runs.csv
             _write(f"evaluate-{suite}.json", {**_stamp(), "summary": summary})

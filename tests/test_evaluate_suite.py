@@ -160,3 +160,11 @@ def test_parquet_is_written_only_when_pyarrow_is_importable(tmp_path) -> None:
     assert write_parquet(path, rows) is True
     table = pq.read_table(path).to_pylist()
     assert [r["max_measured_j"] for r in table] == [1.5, 0.0] and table[1]["collision"] == "wall"
+
+
+def test_the_wilson_interval_always_contains_the_rate() -> None:
+    # at p = 0 or 1 rounding could leave the bound a hair past p (a negative error bar)
+    for n in range(1, 120):
+        for k in range(n + 1):
+            lo, hi = wilson(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)

@@ -154,7 +154,8 @@ def plots(out_dir: Path, rows: list[dict[str, Any]], by_ct: list[dict[str, Any]]
         for ax, key, ci in ((axes[0], "success_rate", "success_ci95"),
                             (axes[1], "violation_rate", "violation_ci95")):
             y = [a[key] for a in aggs]
-            err = [[a[key] - a[ci][0] for a in aggs], [a[ci][1] - a[key] for a in aggs]]
+            err = [[max(a[key] - a[ci][0], 0.0) for a in aggs],
+                   [max(a[ci][1] - a[key], 0.0) for a in aggs]]
             ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=cid)
     for ax, title in ((axes[0], "success rate"), (axes[1], "violation rate")):
         ax.set_xscale("symlog", linthresh=1.0)
