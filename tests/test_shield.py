@@ -14,8 +14,8 @@ from nmpc_scene import CAR, REF, road_map
 
 from testbed.control import kinematics
 from testbed.control.api import Command, Controller, Observation, Plan
-from testbed.control.shield import STOP, Shield, ShieldConfig, plan_footprint
-from testbed.control.verify import start_risk, verify_plan
+from testbed.control.shield import STOP, Shield, ShieldConfig
+from testbed.control.verify import plan_footprint, start_risk, verify_plan
 from testbed.risk.energy import WheelModel
 
 DT = 0.1

@@ -27,6 +27,7 @@ With numba importable, both run as compiled cell loops
 
 from __future__ import annotations
 
+import math
 from types import ModuleType
 
 import numpy as np
@@ -55,6 +56,23 @@ def warm_up() -> None:
     # the first control step would compile it (7 ms)
     fill_small_holes(snap, **rule)
     fill_window(snap, (slice(1, 5), slice(0, 6)), max_gap_m=0.2, **rule)
+
+
+def covering_window(snapshot: MapSnapshot, x: np.ndarray, y: np.ndarray, max_gap_m: float
+                    ) -> tuple[slice, slice] | None:
+    """The window of cells to fill so that every cell in the bounding box of the points
+    ``(x, y)`` is filled as on the whole map: that box widened by the farthest a fill can reach
+    (an occlusion gap of ``max_gap_m`` and its two ends, two hole passes), clipped to the map;
+    None when nothing of it is on the map."""
+    res = snapshot.resolution_m
+    reach = math.ceil(max_gap_m / res) + 4  # cells
+    iy, ix = snapshot.world_to_cell(np.ravel(x), np.ravel(y))
+    ny, nx = snapshot.shape
+    y0, y1 = max(int(iy.min()) - reach, 0), min(int(iy.max()) + reach + 1, ny)
+    x0, x1 = max(int(ix.min()) - reach, 0), min(int(ix.max()) + reach + 1, nx)
+    if y0 >= y1 or x0 >= x1:
+        return None
+    return slice(y0, y1), slice(x0, x1)
 
 
 def fill_window(

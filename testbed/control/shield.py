@@ -51,11 +51,10 @@ import numpy as np
 from testbed.config import param, validate_fields
 from testbed.control import kinematics, map_view
 from testbed.control.api import Command, Observation, Plan
-from testbed.control.verify import Verdict, sanitize, start_risk, verify_plan
+from testbed.control.verify import Verdict, plan_footprint, sanitize, start_risk, verify_plan
 from testbed.mapping.config import MapperConfig
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk.energy import WheelModel
-from testbed.risk.path import Footprint
 
 STOP = "stop here"
 
@@ -88,16 +87,6 @@ class ShieldConfig:
 
     def __post_init__(self) -> None:
         validate_fields(self)
-
-
-def plan_footprint(robot: Any, contact_lead_m: float, wheel_width_m: float | None = None
-                   ) -> Footprint:
-    """The footprint plans are verified with: the robot's width across, one row at each axle's
-    tyre contact (``contact_lead_m`` ahead of the front, then of the rear axle)."""
-    base = Footprint.for_robot(robot, wheel_width_m)
-    wheelbase = float(robot.wheelbase_m)
-    return Footprint(width_m=base.width_m,
-                     row_offsets_m=(wheelbase + contact_lead_m, contact_lead_m))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -204,16 +193,15 @@ class Shield:
                     command.speed_mps, command.steer_rad, proposal, verdict.exact_risk_j,
                     "passed" if verdict.ok else "bare", None if verdict.ok else verdict.reason,
                     None, None, deviation, checks, (time.perf_counter() - t0) * 1e3)
-            reason = verdict.reason
-            if self.config.enabled:
-                prefix = self._verified_prefix(st, proposal, check)
-                if prefix is not None:
-                    keep, plan, verdict = prefix
-                    self._last = plan
-                    return ShieldDecision(
-                        command.speed_mps, command.steer_rad, plan, verdict.exact_risk_j,
-                        "fallback", reason, f"command, stopping after {keep} steps", None,
-                        deviation, checks, (time.perf_counter() - t0) * 1e3)
+            reason = verdict.reason  # rejected, and the shield is on (bare returned above)
+            prefix = self._verified_prefix(st, proposal, check)
+            if prefix is not None:
+                keep, plan, verdict = prefix
+                self._last = plan
+                return ShieldDecision(
+                    command.speed_mps, command.steer_rad, plan, verdict.exact_risk_j,
+                    "fallback", reason, f"command, stopping after {keep} steps", None,
+                    deviation, checks, (time.perf_counter() - t0) * 1e3)
         if not self.config.enabled:  # bare: a fault or no command can only be a stop
             name, stop = STOP, self._rolled(st, self._braking(
                 np.zeros((1, 2)), 0, self.config.dt_s, max(observation.speed_mps, 0.0)),
@@ -311,23 +299,18 @@ class Shield:
         reach, so that every cell a check reads is filled as on the whole map; and the keys
         of the cells under the footprint now (exempt)."""
         xy = np.vstack([st[None, :2]] + [p.poses_xy_yaw[:, :2] for p in plans])
-        res = snapshot.resolution_m
-        pad = self._reach_m + res
-        iy, ix = snapshot.world_to_cell(np.array([xy[:, 0].min() - pad, xy[:, 0].max() + pad]),
-                                        np.array([xy[:, 1].min() - pad, xy[:, 1].max() + pad]))
-        reach = math.ceil(self.config.occlusion_gap_m / res) + 4  # cells
-        ny, nx = snapshot.shape
-        y0, y1 = max(int(iy.min()) - reach, 0), min(int(iy.max()) + reach + 1, ny)
-        x0, x1 = max(int(ix.min()) - reach, 0), min(int(ix.max()) + reach + 1, nx)
-        if y0 < y1 and x0 < x1:
-            window = (slice(y0, y1), slice(x0, x1))
+        pad = self._reach_m + snapshot.resolution_m
+        window = map_view.covering_window(
+            snapshot, np.array([xy[:, 0].min() - pad, xy[:, 0].max() + pad]),
+            np.array([xy[:, 1].min() - pad, xy[:, 1].max() + pad]),
+            self.config.occlusion_gap_m)
+        if window is not None:
             # non-finite cells (a broken mapper) are unknown; only the window is ever read
             with np.errstate(over="ignore", invalid="ignore"):
                 finite = (math.isfinite(float(snapshot.lambda_[window].sum()))
                           and math.isfinite(float(snapshot.height_diff_m[window].sum())))
             if not finite:
                 snapshot, _ = sanitize(snapshot)
-            snapshot = map_view.fill_window(snapshot, (slice(y0, y1), slice(x0, x1)),
-                                            **self._fill_rule)
+            snapshot = map_view.fill_window(snapshot, window, **self._fill_rule)
         exempt, _ = start_risk(snapshot, st, self.footprint)
         return snapshot, exempt

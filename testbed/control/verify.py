@@ -109,6 +109,16 @@ def start_risk(
     return _cell_keys(standing.cells, snapshot.shape[1]), standing
 
 
+def plan_footprint(robot: Any, contact_lead_m: float, wheel_width_m: float | None = None
+                   ) -> Footprint:
+    """The footprint plans are verified with: the robot's width across, one row at each axle's
+    tyre contact (``contact_lead_m`` ahead of the front, then of the rear axle)."""
+    base = Footprint.for_robot(robot, wheel_width_m)
+    wheelbase = float(robot.wheelbase_m)
+    return Footprint(width_m=base.width_m,
+                     row_offsets_m=(wheelbase + contact_lead_m, contact_lead_m))
+
+
 def verify_plan(
     snapshot: MapSnapshot,
     poses: np.ndarray,

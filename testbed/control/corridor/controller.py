@@ -33,11 +33,16 @@ from testbed.control.reference import (
     path_geometry,
     reference_states,
 )
-from testbed.control.verify import check_step_inputs, sanitize, start_risk, verify_plan
+from testbed.control.verify import (
+    check_step_inputs,
+    plan_footprint,
+    sanitize,
+    start_risk,
+    verify_plan,
+)
 from testbed.mapping.config import MapperConfig
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.risk.energy import WheelModel
-from testbed.risk.path import Footprint
 
 
 class _Attempt(NamedTuple):
@@ -103,9 +108,9 @@ class CorridorNMPC(ProfilesPart, RoutePart, NLPPart, SolvePart):
         self.v_max = float(config.v_max_mps or robot.max_speed_mps)
         self.steer_max = float(config.steer_max_rad or robot.max_steer_rad)
         self.wheelbase = float(robot.wheelbase_m)
-        width = float(robot.track_m) + float(
-            config.wheel_width_m or getattr(robot, "wheel_width_m", 0.8 * robot.wheel_radius_m)
-        )
+        # the exact check's footprint, also the shield's: rows at the tyres' contact points
+        self.footprint = plan_footprint(robot, contact_lead_m, config.wheel_width_m)
+        width = self.footprint.width_m
         self.profile_config = ProfileConfig(contact_lead_m=contact_lead_m,
                                             occlusion_gap_m=occlusion_gap_m)
         self.route_config = RouteConfig(lateral_margin_m=lateral_margin_m,
@@ -120,9 +125,6 @@ class CorridorNMPC(ProfilesPart, RoutePart, NLPPart, SolvePart):
         mapping = MapperConfig.for_robot(robot)  # what the mapper calls a measured hazard
         self._h_safe_m = mapping.h_safe_m
         self._lambda_max_per_m2 = mapping.lambda_max_per_m2
-        self.footprint = Footprint(
-            width_m=width, row_offsets_m=(self.wheelbase + contact_lead_m, contact_lead_m)
-        )
         n = config.horizon_steps
         reach = self.v_max * n * config.dt_s
         self._init_profiles(reach + self.wheelbase + contact_lead_m + 1.0)

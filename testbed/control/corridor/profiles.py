@@ -158,20 +158,15 @@ class ProfilesPart:
         the corridor can sample it: the bounding box of the station x lateral grid, widened by
         the farthest a fill can reach (an occlusion gap and its two ends, two hole passes), so
         every cell the step reads is filled exactly as on the whole map."""
-        res = snapshot.resolution_m
-        reach = math.ceil(self.profile_config.occlusion_gap_m / res) + 4  # cells
         nrm = np.array([-tangent[1], tangent[0]])
         ss, dd = self._view_corners
         x = origin[0] + ss * tangent[0] + dd * nrm[0]
         y = origin[1] + ss * tangent[1] + dd * nrm[1]
-        iy, ix = snapshot.world_to_cell(x.ravel(), y.ravel())
-        ny, nx = snapshot.shape
-        y0, y1 = max(int(iy.min()) - reach, 0), min(int(iy.max()) + reach + 1, ny)
-        x0, x1 = max(int(ix.min()) - reach, 0), min(int(ix.max()) + reach + 1, nx)
-        if y0 >= y1 or x0 >= x1:
+        window = map_view.covering_window(snapshot, x, y, self.profile_config.occlusion_gap_m)
+        if window is None:
             return snapshot
         return map_view.fill_window(
-            snapshot, (slice(y0, y1), slice(x0, x1)), max_gap_m=self.profile_config.occlusion_gap_m,
+            snapshot, window, max_gap_m=self.profile_config.occlusion_gap_m,
             h_safe_m=self._h_safe_m, wheel_radius_m=self.wheel.wheel_radius_m,
             lambda_max_per_m2=self._lambda_max_per_m2, use_numba=self._kernels_on)
 
