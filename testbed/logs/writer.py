@@ -126,6 +126,24 @@ def _json_default(value: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
+def jsonable(value: Any) -> Any:
+    """``value`` as plain JSON values, for what other code hands over untyped (a controller's
+    diagnostics, a summary's findings): numpy scalars and arrays as Python numbers and lists,
+    NaN and inf as None, mappings with string keys, anything else as its ``str``."""
+    if isinstance(value, bool | int | str) or value is None:
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, np.generic):
+        return jsonable(value.item())
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | np.ndarray):
+        return [jsonable(v) for v in (value.tolist() if isinstance(value, np.ndarray)
+                                       else value)]
+    return str(value)
+
+
 def _clean(value: Any) -> Any:
     """JSON has no NaN/inf: map them to None so every payload is strict JSON."""
     if isinstance(value, float | np.floating):

@@ -55,7 +55,7 @@ from testbed.control.api import Command, Observation, Plan, RunContext
 from testbed.control.shield import Shield, ShieldConfig, ShieldDecision
 from testbed.errors import TestbedError
 from testbed.logs.live import parse_live_address
-from testbed.logs.writer import BASE_FRAME, LIDAR_FRAME, WORLD_FRAME, SceneMesh
+from testbed.logs.writer import BASE_FRAME, LIDAR_FRAME, WORLD_FRAME, SceneMesh, jsonable
 from testbed.loop.config import RunOptions
 from testbed.loop.perception import InlinePerception, MapLatency, PerceptionSpec, make_sensor
 from testbed.loop.recorder import ContactSpec, InlineRecorder, ObjectInfo
@@ -329,30 +329,25 @@ class Episode:
     def _log_control(self, t: float, command: Any, decision: ShieldDecision,
                      controller_ms: float) -> None:
         proposed = command if isinstance(command, Command) else None
-
-        def finite(v: Any) -> float | None:
-            return float(v) if v is not None and math.isfinite(v) else None
-
-        diagnostics: dict[str, Any] = {}
-        if proposed is not None:
-            diagnostics = {str(k): _jsonable(v) for k, v in proposed.diagnostics.items()}
+        # diagnostics are untyped: as JSON values (the log refuses what it cannot encode); the
+        # log itself writes NaN and inf as null
+        diagnostics = {} if proposed is None else jsonable(proposed.diagnostics)
         fallback = (f"{decision.fallback}: {decision.reason}" if decision.fallback is not None
                     else None)
         self._recorder.log_json("/control", t, {
             "time_s": t,
             "speed_cmd_mps": decision.speed_mps,
             "steer_cmd_rad": decision.steer_rad,
-            "controller_speed_mps": finite(proposed.speed_mps) if proposed else None,
-            "controller_steer_rad": finite(proposed.steer_rad) if proposed else None,
+            "controller_speed_mps": proposed.speed_mps if proposed else None,
+            "controller_steer_rad": proposed.steer_rad if proposed else None,
             "solve_ms": controller_ms,
             "shield_ms": decision.shield_ms,
             "shield": decision.verdict,
             "rejected": decision.reason,
             "fallback": fallback,
             "fault": decision.fault,
-            "predicted_risk_j": finite(decision.exact_risk_j),
-            "controller_risk_j": finite(proposed.predicted_risk_j) if proposed and
-            proposed.predicted_risk_j is not None else None,
+            "predicted_risk_j": decision.exact_risk_j,
+            "controller_risk_j": proposed.predicted_risk_j if proposed else None,
             "plan_deviation_m": decision.plan_deviation_m,
             "risk_threshold_j": self.threshold_j,
             "diagnostics": diagnostics,
@@ -578,8 +573,7 @@ class ClosedLoop:
             describe = getattr(controller, "describe", None)
             if callable(describe):
                 with contextlib.suppress(Exception):
-                    episode.controller_info = {str(k): _jsonable(v)
-                                               for k, v in dict(describe()).items()}
+                    episode.controller_info = jsonable(dict(describe()))
             obs: Observation | None = episode.first_observation()
             step_controller = controller.step
             while obs is not None:
@@ -620,21 +614,6 @@ def _where(exc: BaseException) -> str:
         return "?"
     last = frames[-1]
     return f"{last.filename.rsplit('/', 1)[-1]}:{last.lineno}"
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, bool | int | str) or value is None:
-        return value
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, np.generic):
-        return _jsonable(value.item())
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple | np.ndarray):
-        return [_jsonable(v) for v in (value.tolist() if isinstance(value, np.ndarray)
-                                       else value)]
-    return str(value)
 
 
 def _safe_event(recorder: Any, t: float, kind: str, message: str) -> None:

@@ -8,11 +8,11 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import math
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from testbed.logs.writer import jsonable
 from testbed.robot.config import DEFAULT_ROBOT_PATH, load_robot
 from testbed.validation import report
 from testbed.validation.cases import ValidationCase, full_sweep, quick_sweep
@@ -142,16 +142,6 @@ def validate(opts: ValidateOptions) -> dict[str, Any]:
     report.write_summary(findings, out / "summary.md",
                          title="Physics validation of the Joule risk"
                          + (" (quick sweep)" if opts.quick else ""))
-    (out / "findings.json").write_text(json.dumps(_jsonable(findings), indent=1),
+    (out / "findings.json").write_text(json.dumps(jsonable(findings), indent=1),
                                        encoding="utf-8")
     return findings
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return None if math.isnan(obj) or math.isinf(obj) else obj
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    return obj

@@ -20,7 +20,8 @@ DEFAULT_OUT = Path("logs") / "validation"
 
 
 def _handle(args: argparse.Namespace) -> int:
-    from testbed.validation.sweep import ValidateOptions, _jsonable, validate
+    from testbed.logs.writer import jsonable
+    from testbed.validation.sweep import ValidateOptions, validate
 
     if args.jobs < 1:
         raise ConfigError("", "--jobs", "must be >= 1", args.jobs)
@@ -44,7 +45,7 @@ def _handle(args: argparse.Namespace) -> int:
             raise ConfigError(str(robot), "risk_fitted_mass_kg", "no impacts to fit")
         write_fit(robot, ff["mass_kg"], ff["error"])
     if args.json:
-        print(json.dumps(_jsonable(f)))
+        print(json.dumps(jsonable(f)))
         return 0
     p = f["paper"]
     print(f"{f['impacts']} impacts from {f['cases']} cases ({f['computed_cases']} computed, "
