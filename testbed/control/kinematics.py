@@ -109,12 +109,6 @@ def rollout(state: Any, controls: Any, dt_s: float, wheelbase_m: float,
     return out
 
 
-def turning_radius_m(wheelbase_m: float, steer_rad: float) -> float:
-    """Radius of the rear axle's circle at a constant steering angle (inf when straight)."""
-    t = math.tan(abs(steer_rad))
-    return math.inf if t == 0.0 else wheelbase_m / t
-
-
 def steer_for_curvature(curvature_per_m: float, wheelbase_m: float) -> float:
     """The steering angle whose rear-axle path has this curvature (1/m, left positive)."""
     return math.atan(wheelbase_m * curvature_per_m)

@@ -55,8 +55,6 @@ class PurePursuit(PursuitController):
     config_class: ClassVar[type[PurePursuitConfig]] = PurePursuitConfig
     version: ClassVar[str] = "1"
 
-    def __init__(self, config: PurePursuitConfig | None = None) -> None:
-        super().__init__(config)
 
     def _speed_law(self, observation: Observation, tracker: Tracker,
                    v_nom: float) -> tuple[SpeedLaw, dict[str, Any]]:

@@ -128,8 +128,6 @@ class SpeedCap(PursuitController):
     config_class: ClassVar[type[SpeedCapConfig]] = SpeedCapConfig
     version: ClassVar[str] = "1"
 
-    def __init__(self, config: SpeedCapConfig | None = None) -> None:
-        super().__init__(config)
 
     def _speed_law(self, observation: Observation, tracker: Tracker,
                    v_nom: float) -> tuple[SpeedLaw, dict[str, Any]]:
