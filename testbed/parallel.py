@@ -1,6 +1,6 @@
 """What the commands that run many simulations share (``testbed validate``, ``testbed
-evaluate``): their executor arguments and a Ray session (Ray is optional: ``pip install -e
-'.[ray]'``)."""
+evaluate``): their executor arguments and a connection to a Ray cluster (Ray is optional:
+``pip install -e '.[ray]'``)."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ def check_executor_args(executor: str, jobs: int, address: str | None) -> None:
 
 
 @contextlib.contextmanager
-def ray_session(jobs: int, address: str | None) -> Iterator[Any]:
+def ray_cluster(jobs: int, address: str | None) -> Iterator[Any]:
     """The ``ray`` module, initialised: a local cluster of ``jobs`` CPUs (``address`` None) or
     the cluster at ``address``; shut down after the block when this call started it.
 

@@ -130,7 +130,7 @@ def test_resume_runs_only_what_is_not_recorded_and_repeats_its_metrics(evaluatio
     after = _records(out)
     assert after[kept] == before[kept]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["session"]["executed"] == 1 and summary["session"]["skipped"] == 1
+    assert summary["execution"]["executed"] == 1 and summary["execution"]["skipped"] == 1
     # same suite and seed: the same metrics (timings aside), here in another worker mode
     again, then = after[gone]["metrics"], before[gone]["metrics"]
     for key in TIMINGS:

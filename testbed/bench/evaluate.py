@@ -66,8 +66,8 @@ def _mean(values: list[float]) -> float | None:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from testbed.bench.loop import _prebuild_native
+    from testbed.evaluate.evaluation import evaluate, resolve_worker
     from testbed.evaluate.matrix import build_matrix
-    from testbed.evaluate.session import evaluate, resolve_worker
     from testbed.evaluate.suite import load_suite
 
     suite_path = Path(args.suite) if args.suite else SUITES_DIR / "paper.toml"

@@ -11,7 +11,8 @@ aggregates and the reports.
   with an exact sign test, the suite's criteria.
 - :mod:`~testbed.evaluate.report`: ``runs.csv`` (``runs.parquet``), ``summary.json``,
   ``summary.md``, plots, ``junit.xml``, ``--compare``.
-- :mod:`~testbed.evaluate.session`: ties it together (:func:`~testbed.evaluate.session.evaluate`).
+- :mod:`~testbed.evaluate.evaluation`: ties it together
+  (:func:`~testbed.evaluate.evaluation.evaluate`).
 
 Importing this package imports nothing heavy: the modules import numpy, the simulator or
 matplotlib only where they need them.

@@ -128,7 +128,7 @@ def evaluate(suite_path: str | Path, out_dir: str | Path | None = None, *, jobs:
     records = [done.get(s.run_id) or new[s.run_id] for s in specs
                if s.run_id in done or s.run_id in new]
     summary = summarize_records(suite, records, out)
-    summary["session"] = {"executed": len(new), "skipped": len(done), "jobs": jobs,
+    summary["execution"] = {"executed": len(new), "skipped": len(done), "jobs": jobs,
                           "executor": executor, "worker": mode, "elapsed_s": elapsed}
     report.write_json(out / "summary.json", summary)
     say(f"suite criteria {'passed' if summary['passed'] else 'FAILED'}; "

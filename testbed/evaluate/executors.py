@@ -30,7 +30,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from testbed.parallel import ExecutorError, check_executor_args, ray_session
+from testbed.parallel import ExecutorError, check_executor_args, ray_cluster
 
 #: (controller name, options JSON) -> (controller object, its ControllerSpec as a mapping);
 #: per job process
@@ -198,7 +198,7 @@ class _RayJob:
 
 
 def _ray(items, jobs, address, on_start, on_result) -> None:
-    with ray_session(jobs, address) as ray:
+    with ray_cluster(jobs, address) as ray:
         actor_cls = ray.remote(num_cpus=1)(_RayJob)
         actors = [actor_cls.remote() for _ in range(min(jobs, len(items)) or 1)]
         queue = list(items)

@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, Literal, TypeVar
 
-from testbed.parallel import ExecutorError, check_executor_args, ray_session
+from testbed.parallel import ExecutorError, check_executor_args, ray_cluster
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -92,7 +92,7 @@ def _local(fn, items, jobs, on_result):
 
 
 def _ray(fn, items, jobs, address, on_result):
-    with ray_session(jobs, address) as ray:
+    with ray_cluster(jobs, address) as ray:
         remote = ray.remote(num_cpus=1)(fn)
         refs = {remote.remote(task): i for i, task in enumerate(items)}
         results: list[Any] = [None] * len(items)

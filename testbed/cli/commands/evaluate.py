@@ -40,13 +40,13 @@ def _handle(args: argparse.Namespace) -> int:
         raise ConfigError("command line", "--jobs", "must be an integer", args.jobs) from None
     if jobs < 1:
         raise ConfigError("command line", "--jobs", "must be >= 1", args.jobs)
-    from testbed.evaluate.session import evaluate
+    from testbed.evaluate.evaluation import evaluate
 
     summary = evaluate(args.suite, args.out, jobs=jobs, executor=args.executor,
                        address=args.address, resume=args.resume, worker=args.worker)
     if args.json:
         print(json.dumps({k: summary[k] for k in ("suite", "runs", "errors", "failed_runs",
-                                                  "passed", "session")}))
+                                                  "passed", "execution")}))
     return 0 if summary["passed"] and not summary["failed_runs"] else 1
 
 
