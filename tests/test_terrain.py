@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scenario_text import MINIMAL, write_scenario
 
 from testbed.errors import ConfigError
 from testbed.world import build_static_objects, load_scenario, terrain_height_m
@@ -208,28 +209,8 @@ def test_cache_key_includes_the_heightmap_bytes(tmp_path) -> None:
     assert tm.cache_key(world) != k1
 
 
-SCENARIO = """
-name = "t"
-robot = "robot.toml"
-[start]
-x_m = 0.0
-y_m = 0.0
-[route]
-reference_xy = [[0.0, 0.0], [10.0, 0.0]]
-goal_xy = [9.0, 0.0]
-[world]
-x_min_m = -5.0
-x_max_m = 20.0
-y_min_m = -5.0
-y_max_m = 5.0
-"""
-
-
 def _load(tmp_path: Path, extra: str):
-    (tmp_path / "robot.toml").write_text("# robot\n")
-    path = tmp_path / "s.toml"
-    path.write_text(SCENARIO + extra)
-    return load_scenario(path)
+    return load_scenario(write_scenario(tmp_path, MINIMAL + extra))
 
 
 @pytest.mark.parametrize(("extra", "field"), [
