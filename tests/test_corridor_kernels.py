@@ -55,7 +55,9 @@ def test_band_choice_and_band_around_route_match_the_python_loops(seed: int) -> 
         ok = ok_hard & (rng.random(shape) > 0.02)  # unobserved cells too
         i0 = int(rng.integers(0, 15))
         j0 = int(rng.integers(0, shape[1]))
-        j_ref = int(rng.integers(0, shape[1]))
+        # a reference that wanders across the frame (a curved one), per station
+        j_ref = np.clip(int(rng.integers(0, shape[1])) + np.cumsum(rng.integers(-1, 2, shape[0])),
+                        0, shape[1] - 1).astype(np.int64)
         for policy in ("reference", "left", "right"):
             ref = py._choose_band(ok_hard, i0, j0, j_ref, policy, {})
             out = nb._choose_band(ok_hard, i0, j0, j_ref, policy, {})
@@ -83,7 +85,8 @@ def test_the_compiled_route_matches_the_interpreted_one(seed: int) -> None:
         half = rng.uniform(0.3, 1.5)
         s_end = float(st[-1]) if rng.random() < 0.5 else float(rng.uniform(2.0, st[-1]))
         args = (st, centre - half, centre + half, s_end, float(rng.uniform(0.0, 0.2)),
-                float(rng.uniform(-0.5, 0.5)), float(rng.uniform(-0.15, 0.15)))
+                float(rng.uniform(-0.5, 0.5)), float(rng.uniform(-0.15, 0.15)),
+                np.cumsum(rng.normal(0.0, 0.03, st.size)))
         np.testing.assert_allclose(nb._route(*args), py._route(*args), rtol=0.0, atol=1e-12)
 
 
@@ -101,8 +104,9 @@ def test_the_compiled_route_target_and_rollout_give_numpys_floats(seed: int) -> 
         hi = np.maximum(centre + rng.uniform(-0.3, 1.5, st.size), lo)  # some zero-width
         s_end = float(st[-1]) if rng.random() < 0.3 else float(rng.uniform(0.0, st[-1]))
         r_ant, hold = float(rng.uniform(5.0, 20.0)), float(rng.uniform(0.5, 3.0))
-        ref = py._route_target(st, lo, hi, s_end, r_ant, hold)
-        np.testing.assert_array_equal(k.route_target(st, lo, hi, s_end, r_ant, hold), ref)
+        pref = np.cumsum(rng.normal(0.0, 0.05, st.size))  # a curved reference's offsets
+        ref = py._route_target(st, lo, hi, s_end, r_ant, hold, pref)
+        np.testing.assert_array_equal(k.route_target(st, lo, hi, s_end, r_ant, hold, pref), ref)
         controls = np.column_stack((rng.uniform(0.0, 1.5, 30), rng.uniform(-0.2, 0.2, 30)))
         state = np.array([rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(-4, 4)])
         np.testing.assert_array_equal(nb._simulate(state, controls),
@@ -298,5 +302,6 @@ def test_a_fork_equidistant_from_the_reference_keeps_the_first_run_on_both_paths
     ok_hard[10:, j_ref - 8 : j_ref - 2] = True  # ends 3 cells right of the reference
     ok_hard[10:, j_ref + 3 : j_ref + 9] = True  # starts 3 cells left of it
     for ctl in (py, nb):
-        lo_j, hi_j, i_end = ctl._choose_band(ok_hard, 5, j_ref, j_ref, "reference", {})
+        lo_j, hi_j, i_end = ctl._choose_band(ok_hard, 5, j_ref,
+                                             np.full(shape[0], j_ref, np.int64), "reference", {})
         assert (lo_j[10], hi_j[10], i_end) == (j_ref - 8, j_ref - 3, -1)

@@ -114,7 +114,9 @@ class Command:
         predicted_risk_j: the controller's own estimate of its plan's ``E[r]`` [J]; logged
             beside the shield's exact value, never trusted.
         diagnostics: free-form, JSON-serialisable values that go into ``/control`` under
-            ``diagnostics`` (solver status, iterations, ...).
+            ``diagnostics`` (solver status, iterations, ...). One key is read: ``"no_route"``,
+            a controller's sentence on why no way is open (the cells that close it); a run
+            that ends "stopped" gives it in its stop reason.
         none_reason: set by :meth:`none`: the controller has no acceptable command; the shield
             falls back and logs this reason.
     """

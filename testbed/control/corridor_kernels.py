@@ -70,7 +70,7 @@ def _nearest_run(row: np.ndarray, j: int, reach: int) -> tuple[int, int]:
 
 @numba.njit(**_JIT)
 def choose_band(
-    ok_hard: np.ndarray, i0: int, j0: int, j_ref: int, policy: int, reach: int
+    ok_hard: np.ndarray, i0: int, j0: int, j_ref: np.ndarray, policy: int, reach: int
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """The free run kept at each station (the first loop of ``CorridorNMPC._corridor``).
 
@@ -103,10 +103,10 @@ def choose_band(
                         key = -b
                     elif policy == 2:  # right: the smallest start
                         key = a
-                    elif a <= j_ref <= b:  # reference: the run nearest the reference column
+                    elif a <= j_ref[i] <= b:  # reference: the run nearest its column there
                         key = 0
                     else:
-                        key = min(abs(a - j_ref), abs(b - j_ref))
+                        key = min(abs(a - j_ref[i]), abs(b - j_ref[i]))
                     if best_a < 0 or key < best_key:  # strict: the first of equals, as min()
                         best_a, best_b, best_key = a, b, key
                 a, b = _next_run(row, b + 1)
@@ -253,9 +253,10 @@ pursuit = numba.njit(**_JIT)(route_pursuit.pursuit)
 @numba.njit(**_JIT)
 def route_target(
     stations: np.ndarray, lo: np.ndarray, hi: np.ndarray, s_end: float, r_ant: float,
-    hold: float,
+    hold: float, pref: np.ndarray,
 ) -> np.ndarray:
-    """``CorridorNMPC._route``'s target: at each station the offset nearest 0 within the band
+    """``CorridorNMPC._route``'s target: at each station the offset nearest ``pref`` (the
+    reference's own offset there) within the band
     [lo, hi], tightened by what the band requires ahead (within ``(s' - s)^2 / (4 r_ant)``)
     and by what it required up to ``hold`` behind; stations at or past ``s_end`` do not
     count. The numpy version's floats: the same subtractions, squares and divisions, and
@@ -281,7 +282,7 @@ def route_target(
                 hi_back = min(hi_back, hi[j])
         lo_t = max(max(lo[i], lo_need), lo_back)
         hi_t = max(min(min(hi[i], hi_need), hi_back), lo_t)
-        out[i] = min(max(0.0, lo_t), hi_t)
+        out[i] = min(max(pref[i], lo_t), hi_t)
     return out
 
 
@@ -437,7 +438,7 @@ def warm_up() -> None:
     """Compile (or load from the disk cache) every kernel now, with the argument types the
     controller passes, so that the first control step does not pay for it."""
     ok = np.ones((3, 4), bool)
-    choose_band(ok, 0, 1, 1, 0, 1)
+    choose_band(ok, 0, 1, np.ones(3, np.int64), 0, 1)
     band_around_route(ok, np.ones(3, np.int64), np.zeros(3, bool), 0, 1)
     xs = np.arange(3.0)
     pursuit(xs, np.zeros(3), 0.0, 0.0, 0.0, 1.5, 0.17, 0.9, 0.05, 1.0)
@@ -447,7 +448,7 @@ def warm_up() -> None:
     sample_grid(grid, grid, 0.0, 0.0, 1.0, 0.0, -1.0, -1.0, 0.1, fixed, fixed, fixed_mask,
                 fixed_mask, False, np.zeros(1, np.int64), 0.25, False, 0.01)
     footprint_free(ok, 1, 1)
-    route_target(xs, np.zeros(3), np.ones(3), 2.0, 10.0, 2.0)
+    route_target(xs, np.zeros(3), np.ones(3), 2.0, 10.0, 2.0, np.zeros(3))
     hazard_rows(grid, grid, np.arange(4.0), xs, xs, xs, 0.3, 0.5, 1)
     knot_windows(xs, xs, xs, 0.4, 0.4, True)
     rollout(np.zeros(3), np.zeros((2, 2)), 0.1, 0.9)

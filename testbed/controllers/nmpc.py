@@ -31,6 +31,9 @@ class NMPCOptions:
         contact_lead_m: how far ahead of an axle the tyres meet a border.
         route_tolerance_m: half-width of the band around the route the rear axle keeps to.
         occlusion_gap_m: unobserved runs up to this long are filled conservatively.
+        route_search: search the map for the way (:mod:`testbed.planning`: a hybrid A* over
+            the Lambda-Field, replanned as the map grows) and track that route; off, the NMPC
+            tracks the scenario's reference and chooses only between its lanes.
     """
 
     native: Literal["off", "cached", "build"] = "cached"
@@ -38,6 +41,7 @@ class NMPCOptions:
     contact_lead_m: float = param(0.2, ge=0.0)
     route_tolerance_m: float = param(0.3, gt=0.0)
     occlusion_gap_m: float = param(0.6, ge=0.0)
+    route_search: bool = True
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -53,6 +57,7 @@ class NMPCController:
         self.config = config or NMPCOptions()
         self._nmpc: Any = None
         self._last_controls: np.ndarray | None = None
+        self._routes: Any = None
 
     def reset(self, context: RunContext) -> None:
         from testbed.control import NMPCConfig
@@ -72,6 +77,15 @@ class NMPCController:
         self._nmpc.ensure_built()  # the solver, before the run's clock starts
         self._nmpc.reset()
         self._last_controls = None
+        if c.route_search:
+            from testbed.planning.route_layer import RouteLayer, RouteLayerConfig
+
+            if self._routes is None or self._routes.search.robot != context.robot:
+                self._routes = RouteLayer(
+                    context.robot, RouteLayerConfig(occlusion_gap_m=c.occlusion_gap_m))
+            self._routes.reset()
+        else:
+            self._routes = None
 
     def describe(self) -> dict[str, Any]:
         nmpc = self._nmpc
@@ -90,9 +104,21 @@ class NMPCController:
                                      or not np.array_equal(executed.controls,
                                                            self._last_controls)):
             nmpc.adopt_plan(executed.poses_xy_yaw, executed.controls)
-        r = nmpc.step(observation.pose_xy_yaw, observation.map, observation.reference_xy,
+        reference = observation.reference_xy
+        route_info: dict[str, Any] = {}
+        if self._routes is not None:
+            update = self._routes.update(
+                observation.time_s, observation.pose_xy_yaw, observation.map,
+                observation.forbidden, reference, observation.goal_xy,
+                observation.goal_tolerance_m, observation.risk_threshold_j)
+            reference = update.reference_xy
+            route_info = {f"route_{k}": v for k, v in update.info.items()}
+            if update.no_route is not None:
+                route_info["no_route"] = update.no_route
+        r = nmpc.step(observation.pose_xy_yaw, observation.map, reference,
                       observation.risk_threshold_j, forbidden=observation.forbidden)
         command = command_from_result(r, nmpc.config.dt_s)
+        command.diagnostics.update(route_info)
         self._last_controls = None if command.plan is None else command.plan.controls
         return command
 

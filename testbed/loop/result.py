@@ -69,6 +69,7 @@ class RunTally:
     stall_anchor: tuple[float, float, float] | None = None  # (x, y, t) where progress last was
     stop_reason: str | None = None
     last_fault: str | None = None
+    no_route: str | None = None  # the controller's last "no_route" note (why the way is closed)
     setup_s: float = 0.0
     step_ms: list[float] = field(default_factory=list)
     shield_ms: list[float] = field(default_factory=list)

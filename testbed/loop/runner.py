@@ -305,6 +305,8 @@ class Episode:
         self._last_speed_cmd = decision.speed_mps
         self._executed = decision.executed
         self.tally.record(decision, controller_ms, self.threshold_j)
+        note = command.diagnostics.get("no_route") if isinstance(command, Command) else None
+        self.tally.no_route = None if note is None else str(note)
         t = self._step * self._sim.dt_s
         self._log_control(t, command, decision, controller_ms)
         if decision.fault is not None:
@@ -414,6 +416,8 @@ class Episode:
                 tally.rest_since = t
             elif t - tally.rest_since >= self.options.stop_patience_s:
                 tally.stop_reason = "at rest with a zero speed command (the planner stopped)"
+                if tally.no_route is not None:
+                    tally.stop_reason += f"; {tally.no_route}"
                 if tally.last_fault is not None:
                     tally.stop_reason += f"; last controller fault: {tally.last_fault}"
                 return "stopped"

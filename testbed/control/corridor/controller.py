@@ -23,7 +23,13 @@ import numpy as np
 
 from testbed.compiled import NativeMode, readonly, use_kernels
 from testbed.control.corridor.nlp import NLPConfig, NLPPart
-from testbed.control.corridor.profiles import ProfileConfig, ProfilesPart, _ck, _frame
+from testbed.control.corridor.profiles import (
+    ProfileConfig,
+    ProfilesPart,
+    _ck,
+    _frame,
+    reference_offsets,
+)
 from testbed.control.corridor.route import RouteConfig, RoutePart, _Corridor, _onto_route
 from testbed.control.corridor.solve import SolvePart
 from testbed.control.nmpc import ControlResult, NMPCConfig
@@ -197,8 +203,10 @@ class CorridorNMPC(ProfilesPart, RoutePart, NLPPart, SolvePart):
         seen = set()
         ok, ok_hard = self._footprint_free(~blocked), self._footprint_free(~hard)
         cache: dict = {}
+        # a curved reference (a searched route) bends away from the straight frame
+        ref_d = reference_offsets(geo, origin, tangent, self._stations)
         for policy in ("reference", "left", "right"):
-            cor = self._corridor(ok, ok_hard, lam_da, hgt, s0, d0, psi0, policy, cache)
+            cor = self._corridor(ok, ok_hard, lam_da, hgt, s0, d0, psi0, policy, cache, ref_d)
             # bytes of the rounded bands: as tuples of floats, but without a Python float each
             # (the bands are lattice values, so no -0.0 / 0.0 pair can tell them apart)
             key = (round(cor.s_end, 2), np.round(cor.lo, 2).tobytes(),

@@ -295,3 +295,41 @@ def _frame(
     phase = float((centre - a[i]) @ tangent) % res
     k = math.floor((along - phase) / lattice_m + 1e-9)
     return a[i] + (k * lattice_m + phase) * tangent, tangent
+
+
+def reference_offsets(geo: PathGeometry, origin: np.ndarray, tangent: np.ndarray,
+                      stations: np.ndarray, sample_m: float = 0.1) -> np.ndarray | None:
+    """The reference's lateral offset ``d`` at each station of the frame, or None where the
+    reference is the frame's own line along all of them (a straight reference: the frame is
+    laid on it, so nothing moves a float of the paper's corridor).
+
+    The reference is sampled every ``sample_m`` from the frame's origin both ways for as long
+    as its station keeps increasing ahead (decreasing behind): a route that turns by more than
+    90 degrees from the frame holds its last offset beyond that point (the next frames,
+    laid further along it, take the rest)."""
+    nrm = np.array([-tangent[1], tangent[0]])
+    s_o = _project_arc(geo, origin)
+    span = float(stations[-1] - stations[0]) + 2.0
+    arc = np.arange(max(s_o - span, 0.0), min(s_o + span, geo.length_m) + 1e-9, sample_m)
+    if arc.size < 2:
+        return None
+    px = np.interp(arc, geo.s_cum_m, geo.points_xy[:, 0]) - origin[0]
+    py = np.interp(arc, geo.s_cum_m, geo.points_xy[:, 1]) - origin[1]
+    sk = px * tangent[0] + py * tangent[1]
+    dk = px * nrm[0] + py * nrm[1]
+    k0 = int(np.searchsorted(arc, s_o))
+    k0 = min(k0, arc.size - 1)
+    fwd = np.diff(sk[k0:]) > 0.0
+    k1 = k0 + 1 + (int(np.argmin(fwd)) if not fwd.all() else fwd.size)
+    back = np.diff(sk[:k0 + 1]) > 0.0
+    ka = k0 - (int(np.argmin(back[::-1])) if not back.all() else back.size)
+    sk, dk = sk[ka:k1], dk[ka:k1]
+    if sk.size < 2 or float(np.abs(dk).max()) < 1e-9:
+        return None
+    return np.interp(stations, sk, dk)
+
+
+def _project_arc(geo: PathGeometry, point: np.ndarray) -> float:
+    i, t = nearest_segment(geo.points_xy[:-1], geo.d_xy, geo.d_len2_m2, point)
+    return float(geo.d_s_cum_m[i] + t * np.sqrt(geo.d_len2_m2[i]))
+

@@ -64,6 +64,7 @@ class RoutePart:
     def _corridor(
         self, ok: np.ndarray, ok_hard: np.ndarray, lam_da: np.ndarray, hgt: np.ndarray,
         s0: float, d0: float, psi0: float, policy: str, cache: dict | None = None,
+        ref_d: np.ndarray | None = None,
     ) -> _Corridor:
         """The free band of one route policy, the route inside it and its hazard profiles.
 
@@ -74,6 +75,8 @@ class RoutePart:
         cells
         (:meth:`_footprint_free`). ``cache``: a dict shared by the calls of one control step
         (the free runs of each station, and corridors already built for the same band).
+        ``ref_d``: the reference's lateral offset at each station (None: 0, a reference along
+        the frame), which the "reference" policy keeps nearest and the route is drawn to.
         """
         cache = {} if cache is None else cache
         stations, lat = self._stations, self._lat
@@ -81,7 +84,10 @@ class RoutePart:
         k_lat = math.ceil(self.half_width_m / step_d)
         D = ok.shape[1]
         i0 = int(np.argmin(np.abs(stations - s0)))
-        j_ref = int(np.argmin(np.abs(lat)))  # the reference's own lateral cell
+        if ref_d is None:
+            ref_d = np.zeros(stations.size)
+        # the reference's own lateral cell at each station
+        j_ref = np.abs(lat[None, :] - ref_d[:, None]).argmin(axis=1).astype(np.int64)
         j0 = int(np.argmin(np.abs(lat - d0)))
         # 1. the route is chosen among what is known to be passable: unobserved cells may
         #    still open up, so they end the corridor (below) but do not steer the route
@@ -92,7 +98,7 @@ class RoutePart:
         key = (s_end, hard_end, lo_o.tobytes(), hi_o.tobytes())
         if key in cache:  # another policy made the same choices: the same corridor
             return dataclasses.replace(cache[key], name=policy)
-        route = self._route(stations, lo_o, hi_o, s_end, s0, d0, psi0)
+        route = self._route(stations, lo_o, hi_o, s_end, s0, d0, psi0, ref_d)
         # 2. the band the NLP may use: the free run (unobserved cells blocked) around the
         #    route at each station; where there is none, or the route leaves the known-free
         #    band, the corridor ends and the plan must stop before it
@@ -163,7 +169,8 @@ class RoutePart:
         return row_mass, row_h
 
     def _choose_band(
-        self, ok_hard: np.ndarray, i0: int, j0: int, j_ref: int, policy: str, cache: dict
+        self, ok_hard: np.ndarray, i0: int, j0: int, j_ref: np.ndarray, policy: str,
+        cache: dict,
     ) -> tuple[np.ndarray, np.ndarray, int]:
         """The free run (over ``ok_hard``) kept at each station by ``policy``: its first and
         last lateral index per station, and the station where no run continues the previous
@@ -202,8 +209,9 @@ class RoutePart:
                 elif policy == "right":
                     cur = min(cand, key=lambda r: r[0])
                 else:
-                    cur = min(cand, key=lambda r: 0 if r[0] <= j_ref <= r[1]
-                              else min(abs(r[0] - j_ref), abs(r[1] - j_ref)))
+                    jr = int(j_ref[i])
+                    cur = min(cand, key=lambda r: 0 if r[0] <= jr <= r[1]
+                              else min(abs(r[0] - jr), abs(r[1] - jr)))
             lo_j[i], hi_j[i] = cur
         return lo_j, hi_j, -1
 
@@ -251,16 +259,18 @@ class RoutePart:
 
     def _route(
         self, stations: np.ndarray, lo: np.ndarray, hi: np.ndarray, s_end: float, s0: float,
-        d0: float, psi0: float,
+        d0: float, psi0: float, ref_d: np.ndarray | None = None,
     ) -> np.ndarray:
         """Lateral offset of a kinematically feasible route from the rear axle's pose.
 
-        The target at station s is the point nearest the reference inside the band, moved
+        The target at station s is the point nearest the reference (``ref_d``) in the band, moved
         early toward what the band requires further on (within ``(s' - s)^2 / (4 R)`` of it,
         with R three times the smallest turning radius, so a lane change starts as soon as it
         is seen to be needed, not at the last moment). The route is pure pursuit of that
         target with the model's steering limit (90 %), integrated along the path.
         """
+        if ref_d is None:
+            ref_d = np.zeros(stations.size)
         r_ant = 3.0 * self._r_min_m
         L = self.wheelbase
         look = max(1.5, 1.5 * L)
@@ -270,9 +280,10 @@ class RoutePart:
         if self._kernels_on and _ck is not None:
             target = _ck.route_target(np.ascontiguousarray(stations, float),
                                       np.ascontiguousarray(lo, float),
-                                      np.ascontiguousarray(hi, float), float(s_end), r_ant, hold)
+                                      np.ascontiguousarray(hi, float), float(s_end), r_ant, hold,
+                                      np.ascontiguousarray(ref_d, float))
         else:
-            target = self._route_target(stations, lo, hi, s_end, r_ant, hold)
+            target = self._route_target(stations, lo, hi, s_end, r_ant, hold, ref_d)
         steer = 0.9 * self.steer_max
         ds = 0.05
         s_stop = float(stations[-1]) + look
@@ -285,7 +296,7 @@ class RoutePart:
 
     @staticmethod
     def _route_target(stations: np.ndarray, lo: np.ndarray, hi: np.ndarray, s_end: float,
-                      r_ant: float, hold: float) -> np.ndarray:
+                      r_ant: float, hold: float, pref: np.ndarray) -> np.ndarray:
         """The pursuit's target at each station (numpy reference of
         :func:`~testbed.control.corridor_kernels.route_target`)."""
         ahead = (stations[None, :] >= stations[:, None]) & (stations[None, :] < s_end)
@@ -298,7 +309,7 @@ class RoutePart:
         hi_back = np.where(behind, hi[None, :], np.inf).min(axis=1)
         lo_t = np.maximum(np.maximum(lo, lo_need), lo_back)
         hi_t = np.maximum(np.minimum(np.minimum(hi, hi_need), hi_back), lo_t)
-        return np.clip(0.0, lo_t, hi_t)
+        return np.minimum(np.maximum(pref, lo_t), hi_t)
 
 
 def _onto_route(

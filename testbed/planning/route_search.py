@@ -1,0 +1,338 @@
+"""Route search over the known map: a hybrid A* with the car's Ackermann arcs.
+
+:func:`search_route` finds, from the rear axle's pose, the cheapest forward route of arcs no
+tighter than 90 % of the smallest turning radius towards a *local goal* (the scenario's goal
+when it is on the map, else where the reference leaves the map). What the search reads of the
+map (the planner's view, :mod:`testbed.control.map_view`, as the NMPC sees it):
+
+- *hard-blocked* cells, never entered by the car's footprint: known cells that are not
+  climbable (``H >= R``: walls, poles, cones), forbidden cells (closed lanes, off the road),
+  and, at a zero threshold, every hazard (``lambda > 0``);
+- *unobserved* cells, never entered either: a route reaching them ends there (a *frontier*),
+  valued as if the unseen rest were free; the map grows and the route is searched again;
+- hazards the threshold lets the car cross (``0 < H < R`` at a positive threshold) cost the
+  time of crossing them at the speed the threshold allows: ``v_a = sqrt(2 r_th / (m cos^2
+  Psi(H)))`` (the paper's r with K = 1), ``v_max / v_a - 1`` metres per metre driven.
+
+The cost of a route is its length, plus ``deviation_weight`` times the rear axle's distance
+from the reference per metre, plus those crossing times, plus small curvature and steering
+change terms. The search is geometric: the NMPC chooses the speed along the route under the
+paper's hard ``E[r] <= r_threshold`` and every executed plan is verified exactly; what the
+search adds is the way around. No pybullet here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+from testbed.config import param, validate_fields
+from testbed.control.reference import path_geometry, project_onto_path
+from testbed.mapping.snapshot import MapSnapshot
+from testbed.planning import search_core
+
+_kernels: ModuleType | None
+try:  # numba is optional: without it the same functions run as Python
+    from testbed.planning import search_kernels as _kernels
+except ImportError:  # pragma: no cover - numba is a dependency, but keep the fallback honest
+    _kernels = None
+
+
+@dataclasses.dataclass(frozen=True)
+class RouteSearchConfig:
+    """Settings of the route search (SI units)."""
+
+    step_m: float = param(0.5, gt=0.0, doc="arc length of one motion primitive (m)")
+    samples_per_step: int = param(5, ge=1, doc="footprint checks along a primitive")
+    cell_m: float = param(0.25, gt=0.0, doc="position lattice for merging states (m)")
+    heading_bins: int = param(72, ge=8, doc="heading lattice for merging states")
+    steer_share: float = param(0.9, gt=0.0, le=1.0,
+                               doc="share of the steering limit the arcs use")
+    arcs: int = param(5, ge=3, doc="curvatures tried per expansion (odd)")
+    margin_m: float = param(0.1, ge=0.0, doc="clearance between footprint and blocked cells (m)")
+    deviation_weight_per_m: float = param(0.5, ge=0.0,
+                                          doc="cost per metre per metre off the reference")
+    curvature_weight_m: float = param(0.5, ge=0.0, doc="cost of |curvature| per metre (m^2)")
+    switch_weight_m2: float = param(2.0, ge=0.0, doc="cost of a curvature change (m^2)")
+    max_expansions: int = param(30000, ge=1, doc="search effort cap")
+    # a car already inside the clearance (the NMPC keeps only its own, smaller margin) may
+    # drive away: the clearance grows from the bare footprint at the start over this distance
+    clearance_ramp_m: float = param(1.5, ge=0.0, doc="distance to reach the full clearance (m)")
+    # the steepest heading off the reference assumed when a frontier route's way back to the
+    # reference is valued (it lies in unseen ground, so the search cannot walk it)
+    return_heading_rad: float = param(0.5, gt=0.0, lt=1.5,
+                                      doc="heading of the assumed way back to the reference")
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+        if self.arcs % 2 == 0:
+            raise ValueError(f"arcs must be odd, got {self.arcs}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SearchGrids:
+    """What the search reads of one map, on the map's own grid (``(ny, nx)``, metres)."""
+
+    origin_xy: tuple[float, float]
+    resolution_m: float
+    dist_hard_m: np.ndarray  # distance from each cell centre to the nearest hard-blocked one
+    dist_unknown_m: np.ndarray  # ... to the nearest unobserved one
+    nearest_hard: np.ndarray  # (2, ny, nx) index of that nearest hard-blocked cell
+    penalty: np.ndarray  # crossing time of the worst hazard within a disc radius (m per m)
+    deviation_m: np.ndarray  # distance from the reference (capped)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RouteResult:
+    """One search's outcome.
+
+    Attributes:
+        poses_xy_yaw: ``(n, 3)`` the route's rear-axle poses every ``step_m / samples`` metres
+            from the start (the start first); ``(1, 3)`` (the start) when there is none.
+        ended: ``"goal"`` (reaches the local goal), ``"frontier"`` (ends where unobserved
+            ground begins) or ``"none"`` (every way is closed by known cells).
+        cost: the route's cost (its length and penalties, metres).
+        value: ``cost`` plus the straight-line rest to the local goal (how searches compare).
+        local_goal_xy: where the search was heading.
+        expansions: nodes expanded.
+        plan_ms: wall time of the search (grids included).
+        blocked_xy: ``(m, 2)`` centres of the known cells that closed arcs (hard-blocked),
+            the nearest to the local goal first; the reason when ``ended == "none"``.
+    """
+
+    poses_xy_yaw: np.ndarray
+    ended: str
+    cost: float
+    value: float
+    local_goal_xy: tuple[float, float]
+    expansions: int
+    plan_ms: float
+    blocked_xy: np.ndarray
+
+    @property
+    def found(self) -> bool:
+        return self.ended != "none"
+
+
+class RouteSearch:
+    """The hybrid A* for one robot (see the module docstring).
+
+    Args:
+        robot: ``RobotConfig`` (wheelbase, track, wheel radius and width, steering limit,
+            speed limit, mass).
+        config: the search's settings.
+        use_numba: None compiles the loops when numba is importable, False runs them as
+            Python (the same functions), True requires numba.
+    """
+
+    def __init__(self, robot: Any, config: RouteSearchConfig | None = None,
+                 use_numba: bool | None = None) -> None:
+        from testbed.compiled import use_kernels
+        from testbed.risk.energy import WheelModel
+
+        self.config = c = config or RouteSearchConfig()
+        self.robot = robot
+        self.wheel = WheelModel.from_robot(robot)
+        self._core: Any = _kernels if use_kernels(use_numba, _kernels is not None) else (
+            search_core)
+        wheelbase = float(robot.wheelbase_m)
+        radius = float(robot.wheel_radius_m)
+        half_width = 0.5 * (float(robot.track_m) + float(robot.wheel_width_m))
+        # the tyres' footprint, from a wheel radius behind the rear axle to one ahead of the
+        # front axle, covered by discs: n discs over the length leave squares of half-side
+        # ``half_width`` by ``length / 2n`` whose half-diagonal is the radius
+        rear, front = -radius, wheelbase + radius
+        n = max(1, math.ceil((front - rear) / (2.0 * half_width)))
+        piece = (front - rear) / n
+        self.disc_offsets_m = rear + piece * (np.arange(n) + 0.5)
+        self.body_radius_m = math.hypot(half_width, 0.5 * piece)
+        kappa_max = c.steer_share * math.tan(float(robot.max_steer_rad)) / wheelbase
+        self.curvatures = np.linspace(-kappa_max, kappa_max, c.arcs)
+        self.v_max = float(robot.max_speed_mps)
+
+    def disc_radius_m(self, resolution_m: float) -> float:
+        """The discs' radius as checked on a grid: the body's, the margin, and a cell (cell
+        centre distances stand for distances to the cells' nearest points)."""
+        return self.body_radius_m + self.config.margin_m + resolution_m
+
+    # -- grids ---------------------------------------------------------------------------
+    def grids(self, snapshot: MapSnapshot, forbidden: np.ndarray | None, threshold_j: float,
+              reference_xy: np.ndarray, zero_threshold_j: float = 1e-9) -> SearchGrids:
+        """The search's grids on ``snapshot`` (already the planner's view)."""
+        res = snapshot.resolution_m
+        known = np.asarray(snapshot.known, bool)
+        lam = np.asarray(snapshot.lambda_, float)
+        hgt = np.asarray(snapshot.height_diff_m, float)
+        R = self.wheel.wheel_radius_m
+        hard = known & (hgt >= R)
+        if forbidden is not None:
+            hard |= np.asarray(forbidden, bool)
+        hazard = known & (lam > 0.0) & ~hard
+        if threshold_j <= zero_threshold_j:
+            hard |= hazard
+            hazard[:] = False
+        unknown = ~known & ~hard
+        if hard.any():
+            dist_hard, nearest = ndimage.distance_transform_edt(~hard, return_indices=True)
+        else:
+            dist_hard = np.full(hard.shape, np.inf)
+            nearest = np.full((2, *hard.shape), -1, np.int64)
+        dist_unknown = (ndimage.distance_transform_edt(~unknown) if unknown.any()
+                        else np.full(hard.shape, np.inf))
+        penalty = np.zeros(hard.shape)
+        if hazard.any():
+            h = np.minimum(hgt[hazard], R)
+            cos2 = 1.0 - ((R - h) / R) ** 2
+            v_a = np.sqrt(2.0 * threshold_j / (self.wheel.mass_kg * np.maximum(cos2, 1e-12)))
+            penalty[hazard] = np.maximum(self.v_max / np.minimum(v_a, self.v_max) - 1.0, 0.0)
+            size = 2 * math.ceil(self.disc_radius_m(res) / res) + 1
+            penalty = ndimage.maximum_filter(penalty, size=size, mode="constant")
+        ny, nx = hard.shape
+        x0, y0 = snapshot.origin_xy
+        ref = _near_window(np.asarray(reference_xy, float), x0, y0, nx * res, ny * res)
+        deviation = self._core.polyline_distance(ref, x0, y0, res, ny, nx, 20.0)
+        return SearchGrids((x0, y0), res, dist_hard * res, dist_unknown * res, nearest,
+                           penalty, deviation)
+
+    # -- search --------------------------------------------------------------------------
+    def search(self, grids: SearchGrids, start_xy_yaw: Any, local_goal_xy: Any,
+               goal_tolerance_m: float) -> RouteResult:
+        """The cheapest route from ``start_xy_yaw`` on ``grids`` (see the module docstring)."""
+        t0 = time.perf_counter()
+        c = self.config
+        x, y, yaw = (float(v) for v in start_xy_yaw)
+        gx, gy = (float(v) for v in local_goal_xy)
+        x0, y0 = grids.origin_xy
+        res = grids.resolution_m
+        r = self.disc_radius_m(res)
+        exempt = float(self.disc_offsets_m.max()) + r + 0.3
+        max_nodes = c.max_expansions * c.arcs + 1
+        nodes, _frontier, n_nodes, end, ended, expansions, blocked, n_blocked = (
+            self._core.hybrid_astar(
+                grids.dist_hard_m, grids.dist_unknown_m, grids.penalty, grids.deviation_m,
+                x0, y0, res, x, y, yaw, gx, gy, float(goal_tolerance_m),
+                self.disc_offsets_m, r, self.body_radius_m, c.clearance_ramp_m, exempt,
+                self.curvatures, c.step_m,
+                c.samples_per_step, c.cell_m, c.heading_bins, c.deviation_weight_per_m,
+                c.curvature_weight_m, c.switch_weight_m2, c.max_expansions, max_nodes))
+        del n_nodes
+        blocked_xy = self._blocked_cells(grids, blocked[:n_blocked], gx, gy)
+        if end < 0:
+            poses = np.array([[x, y, yaw]])
+            return RouteResult(poses, "none", math.inf, math.inf, (gx, gy), int(expansions),
+                               (time.perf_counter() - t0) * 1e3, blocked_xy)
+        poses = self._poses(nodes, int(end))
+        cost = float(nodes[end, 3])
+        value = cost + self.rest_value(grids, nodes[end, 0], nodes[end, 1], gx, gy)
+        return RouteResult(poses, "goal" if ended == 0 else "frontier", cost, value, (gx, gy),
+                           int(expansions), (time.perf_counter() - t0) * 1e3, blocked_xy)
+
+    def rest_value(self, grids: SearchGrids, x: float, y: float, gx: float, gy: float) -> float:
+        """What the unseen rest of a route ending at ``(x, y)`` is assumed to cost: the straight
+        line to the local goal, and the deviation integral of getting back to the reference
+        (off by ``d``) at ``return_heading_rad``: ``w d^2 / (2 tan(heading))``."""
+        res = grids.resolution_m
+        ny, nx = grids.deviation_m.shape
+        ix = min(max(int((x - grids.origin_xy[0]) / res), 0), nx - 1)
+        iy = min(max(int((y - grids.origin_xy[1]) / res), 0), ny - 1)
+        d = float(grids.deviation_m[iy, ix])
+        back = self.config.deviation_weight_per_m * d * d / (
+            2.0 * math.tan(self.config.return_heading_rad))
+        return math.hypot(gx - x, gy - y) + back
+
+    def route_cost(self, grids: SearchGrids, poses: np.ndarray, start_xy: Any
+                   ) -> tuple[float, int, int]:
+        """An existing route's cost on ``grids`` from its first pose, and the index of its
+        first closed and first frontier pose (-1: none); see
+        :func:`~testbed.planning.search_core.route_cost`."""
+        res = grids.resolution_m
+        r = self.disc_radius_m(res)
+        exempt = float(self.disc_offsets_m.max()) + r + 0.3
+        cost, closed, frontier = self._core.route_cost(
+            np.ascontiguousarray(poses, float), grids.dist_hard_m, grids.dist_unknown_m,
+            grids.penalty, grids.deviation_m, grids.origin_xy[0], grids.origin_xy[1], res,
+            self.disc_offsets_m, r, self.config.deviation_weight_per_m, float(start_xy[0]),
+            float(start_xy[1]), exempt)
+        return float(cost), int(closed), int(frontier)
+
+    def _poses(self, nodes: np.ndarray, end: int) -> np.ndarray:
+        """The dense poses from the start to node ``end`` (the arcs re-sampled)."""
+        chain = []
+        i = end
+        while i > 0:
+            chain.append(i)
+            i = int(nodes[i, 4])
+        c = self.config
+        ds = c.step_m / c.samples_per_step
+        out = [nodes[0, :3].copy()]
+        for i in reversed(chain):
+            p = nodes[int(nodes[i, 4])]
+            kappa = self.curvatures[int(nodes[i, 5])]
+            for j in range(1, c.samples_per_step + 1):
+                out.append(np.array(search_core.arc_pose(p[0], p[1], p[2], kappa, j * ds)))
+        return np.array(out)
+
+    @staticmethod
+    def _blocked_cells(grids: SearchGrids, cells: np.ndarray, gx: float, gy: float
+                       ) -> np.ndarray:
+        """The hard-blocked cells that closed arcs (the nearest blocked cell to each checked
+        point), unique, world centres, nearest to the local goal first."""
+        if cells.size == 0:
+            return np.zeros((0, 2))
+        iy, ix = grids.nearest_hard[0][cells[:, 0], cells[:, 1]], \
+            grids.nearest_hard[1][cells[:, 0], cells[:, 1]]
+        uniq = np.unique(np.stack([iy, ix], axis=1), axis=0)
+        res = grids.resolution_m
+        xy = np.stack([grids.origin_xy[0] + (uniq[:, 1] + 0.5) * res,
+                       grids.origin_xy[1] + (uniq[:, 0] + 0.5) * res], axis=1)
+        order = np.argsort(np.hypot(xy[:, 0] - gx, xy[:, 1] - gy), kind="stable")
+        return xy[order]
+
+
+def local_goal(reference_xy: np.ndarray, goal_xy: Any, pose_xy: Any, snapshot: MapSnapshot,
+               inset_m: float = 0.5) -> tuple[float, float]:
+    """Where the search heads: the goal when it lies on the map (``inset_m`` inside its
+    edges), else the first point ahead of the robot's projection where the reference leaves
+    that area (or its end on the map)."""
+    ny, nx = snapshot.shape
+    res = snapshot.resolution_m
+    x0, y0 = snapshot.origin_xy
+    lo = np.array([x0 + inset_m, y0 + inset_m])
+    hi = np.array([x0 + nx * res - inset_m, y0 + ny * res - inset_m])
+    g = np.asarray(goal_xy, float)
+    if np.all(g >= lo) and np.all(g <= hi):
+        return float(g[0]), float(g[1])
+    ref = np.asarray(reference_xy, float)
+    geo = path_geometry(ref)
+    s0 = project_onto_path(ref, float(pose_xy[0]), float(pose_xy[1]))
+    ds = 0.5 * res
+    s = np.arange(s0, geo.length_m + ds, ds)
+    px = np.interp(s, geo.s_cum_m, geo.points_xy[:, 0])
+    py = np.interp(s, geo.s_cum_m, geo.points_xy[:, 1])
+    inside = (px >= lo[0]) & (px <= hi[0]) & (py >= lo[1]) & (py <= hi[1])
+    if not inside.any():
+        return float(px[0]), float(py[0])
+    first_in = int(np.argmax(inside))
+    out = np.nonzero(~inside[first_in:])[0]
+    k = first_in + (int(out[0]) - 1 if out.size else inside.size - first_in - 1)
+    return float(px[k]), float(py[k])
+
+
+def _near_window(ref: np.ndarray, x0: float, y0: float, w: float, h: float,
+                 pad_m: float = 20.0) -> np.ndarray:
+    """The reference's segments that come within ``pad_m`` of the map (a long reference is
+    mostly far away); at least one segment."""
+    lo = np.array([x0 - pad_m, y0 - pad_m])
+    hi = np.array([x0 + w + pad_m, y0 + h + pad_m])
+    a, b = ref[:-1], ref[1:]
+    near = np.all(np.maximum(a, b) >= lo, axis=1) & np.all(np.minimum(a, b) <= hi, axis=1)
+    if not near.any():
+        return np.ascontiguousarray(ref[-2:])
+    idx = np.nonzero(near)[0]
+    return np.ascontiguousarray(ref[idx[0]:idx[-1] + 2])
