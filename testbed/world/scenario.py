@@ -8,18 +8,28 @@ File layout (TOML; every table is validated, unknown keys are errors)::
     robot = "../robots/ackermann_car.toml"   # relative to this file; must exist
 
     [start]   x_m, y_m, yaw_rad          # rear-axle centre
-    [route]   reference_xy = [[x, y], ...] (>= 2 points), goal_xy = [x, y], goal_tolerance_m
+    [route]   reference_xy = [[x, y], ...] (>= 2 points) or lane = K (the reference is road lane
+              K's centre line: from x_start_m to x_end_m at its centre y on a straight road, its
+              sampled offset polyline along a centre line), goal_xy = [x, y], goal_tolerance_m
     [run]     duration_s, risk_threshold_j, seed, control_period_s, lidar_period_s,
               lidar_pattern, range_noise_std_m, dropout_prob
     [world]   bounds, [world.road], [[world.speed_bumps]], [[world.curbs]], [[world.sidewalks]],
               [[world.cones]], [[world.poles]], [[world.walls]], [[world.buildings]],
               [[world.custom_obstacles]] (mesh_file relative to the file), [[world.forbidden_areas]]
+    [world.road]  either x_start_m, x_end_m, center_y_m (straight along +x) or
+              centerline_xy = [[x, y], ...] (>= 2 points) with corner_radius_m (each interior
+              vertex rounded by an arc of that radius; required when there is a corner; larger
+              than the half width + curb_width_m + sidewalk_width_m, the arcs fitting on the
+              segments); lane_count, lane_width_m (lane 0 the right-most along the direction of
+              the centre line), curb_height_m, curb_width_m, curb_edge_run_m, sidewalk_width_m
 
 ``extends``: the base file is read first (recursively, cycles are errors); then the tables of this
 file are merged into it key by key (a table merges into a table, any other value, arrays of tables
 included, replaces the base's). Relative paths (``robot``, ``mesh_file``, ``lidar_pattern`` files)
 are resolved against the file that wrote them. ``name`` and ``description`` are never inherited.
-Errors in the base file name the base file; errors in the merged result name this file.
+Errors in the base file name the base file; errors in the merged result name this file. The
+two forms of ``[route]`` (``reference_xy`` / ``lane``) and of ``[world.road]`` (straight /
+``centerline_xy``) replace each other: a file giving keys of one form only drops the base's other.
 
 Scenario families (:mod:`testbed.world.families`): a file giving at least one value as a
 distribution (``{uniform = [a, b]}``, ``{normal = [mu, sigma]}``, ``{choice = [...]}``) is a
@@ -42,7 +52,7 @@ import numpy as np
 from testbed.config import from_mapping, load_toml, param, validate_fields
 from testbed.errors import ConfigError
 from testbed.world.geometry import custom_mesh
-from testbed.world.schema import Pose2D, WorldConfig
+from testbed.world.schema import Pose2D, RoadConfig, WorldConfig
 
 
 @dataclass(frozen=True)
@@ -61,14 +71,22 @@ class RunSettings:
 
 @dataclass(frozen=True)
 class Route:
-    """The reference path (polyline) and the goal."""
+    """The reference path (a polyline, or a road lane whose centre line it is) and the goal."""
 
-    reference_xy: tuple[tuple[float, float], ...]
     goal_xy: tuple[float, float]
+    reference_xy: tuple[tuple[float, float], ...] = ()
+    lane: int | None = param(None, ge=0, doc="road lane whose centre line is the reference")
     goal_tolerance_m: float = param(0.5, gt=0.0)
 
     def __post_init__(self) -> None:
         validate_fields(self)
+        if self.lane is not None:
+            if self.reference_xy:
+                raise ConfigError("", "lane", "give either reference_xy or lane, not both",
+                                  self.lane)
+            return  # resolved against the world's road by the loader
+        if not self.reference_xy:
+            raise ConfigError("", "reference_xy", "missing required key (or give lane)")
         if len(self.reference_xy) < 2:
             raise ConfigError("", "reference_xy", "needs at least 2 points", self.reference_xy)
         for i in range(1, len(self.reference_xy)):
@@ -192,7 +210,30 @@ def _load_raw(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
     base = _load_raw(base_path, chain)
     base.pop("name", None)
     base.pop("description", None)
-    return _merge(base, data)
+    return _drop_replaced_forms(_merge(base, data), data)
+
+
+#: Tables with two exclusive forms: a file giving keys of one form only replaces the base's other.
+_EXCLUSIVE_FORMS: tuple[tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]], ...] = (
+    (("route",), ("reference_xy",), ("lane",)),
+    (("world", "road"), ("x_start_m", "x_end_m", "center_y_m"), ("centerline_xy",
+                                                                 "corner_radius_m")),
+)
+
+
+def _drop_replaced_forms(merged: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    for path, form_a, form_b in _EXCLUSIVE_FORMS:
+        table, own = merged, over
+        for key in path:
+            table = table.get(key) if isinstance(table, dict) else None
+            own = own.get(key) if isinstance(own, dict) else None
+        if not (isinstance(table, dict) and isinstance(own, dict)):
+            continue
+        for mine, other in ((form_a, form_b), (form_b, form_a)):
+            if any(k in own for k in mine) and not any(k in own for k in other):
+                for k in other:
+                    table.pop(k, None)  # a copy: _merge built every table it merged
+    return merged
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -213,6 +254,18 @@ def _load_scenario(path: Path, chain: tuple[Path, ...]) -> Scenario:
 
     refuse_family(data, str(path))  # a family is sampled, never loaded as one scenario
     return _build_scenario(data, path)
+
+
+def _lane_reference(lane: int, road: RoadConfig | None, source: str
+                    ) -> tuple[tuple[float, float], ...]:
+    """``[route] lane = K``: the reference is lane K's centre line (see
+    :meth:`~testbed.world.schema.RoadConfig.lane_centerline_xy`)."""
+    if road is None:
+        raise ConfigError(source, "route.lane", "needs a road ([world.road])", lane)
+    if lane >= road.lane_count:
+        raise ConfigError(source, "route.lane",
+                          f"must be < world.road.lane_count ({road.lane_count})", lane)
+    return tuple((float(x), float(y)) for x, y in road.lane_centerline_xy(lane))
 
 
 def _build_scenario(data: dict[str, Any], path: Path) -> Scenario:
@@ -240,7 +293,12 @@ def _build_scenario(data: dict[str, Any], path: Path) -> Scenario:
     w = world
     checks: list[tuple[str, tuple[float, float]]] = [("start", (sf.start.x_m, sf.start.y_m)),
                                                      ("route.goal_xy", sf.route.goal_xy)]
-    checks += [(f"route.reference_xy[{i}]", p) for i, p in enumerate(sf.route.reference_xy)]
+    reference = sf.route.reference_xy
+    if sf.route.lane is None:
+        checks += [(f"route.reference_xy[{i}]", p) for i, p in enumerate(reference)]
+    else:
+        reference = _lane_reference(sf.route.lane, world.road, source)
+        checks += [("route.lane", p) for p in reference]
     for field, (x, y) in checks:
         if not bool(w.contains_xy(x, y)):
             raise ConfigError(source, field, "lies outside the world bounds", (x, y))
@@ -265,7 +323,7 @@ def _build_scenario(data: dict[str, Any], path: Path) -> Scenario:
         world=dataclasses.replace(world, custom_obstacles=tuple(resolved)),
         robot_path=robot_path,
         start=sf.start,
-        reference_xy=sf.route.reference_xy,
+        reference_xy=reference,
         goal_xy=sf.route.goal_xy,
         goal_tolerance_m=sf.route.goal_tolerance_m,
         run=sf.run,

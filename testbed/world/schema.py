@@ -7,9 +7,12 @@ Frames and conventions (all SI, world frame, z up, the road surface is z = 0):
   ``width_m`` its extent across. Its cross-section (height against the local coordinate ``u``
   along the heading, ``u = 0`` at the centre) is the same everywhere across its width.
 - The road (optional) is straight along +x, from ``x_start_m`` to ``x_end_m``, centred on
-  ``center_y_m``. Lane 0 is the right-most lane (smallest y) when driving towards +x. The road
-  generates a curb and a sidewalk on both sides: ``curb_right`` / ``sidewalk_right`` (y < road) and
-  ``curb_left`` / ``sidewalk_left``.
+  ``center_y_m``, or follows a centre line ``centerline_xy`` whose corners are rounded by arcs of
+  ``corner_radius_m`` (geometry in :mod:`testbed.world.road`). Lane 0 is the right-most lane
+  (smallest y when driving towards +x; the right-most along the centre line's direction). The
+  road generates a curb and a sidewalk on both sides: ``curb_right`` / ``sidewalk_right`` (y < road)
+  and ``curb_left`` / ``sidewalk_left``; along a curved centre line each is a row of boxes
+  ``curb_right_0``, ``curb_right_1``, ...
 - Every object has a unique name; an empty ``name`` in the file becomes ``<kind>_<index>``.
 
 Cross-field rules (profile shape, objects inside the world, unique names, lane indices) are checked
@@ -172,11 +175,22 @@ class Sidewalk(RaisedSlab):
 
 @dataclass(frozen=True)
 class RoadConfig:
-    """A straight road along +x with lanes, curbs and sidewalks on both sides."""
+    """A road with lanes, curbs and sidewalks on both sides, in one of two forms:
 
-    x_start_m: float
-    x_end_m: float
-    center_y_m: float = 0.0
+    - straight along +x: ``x_start_m``, ``x_end_m``, ``center_y_m`` (default 0);
+    - along a centre line: ``centerline_xy`` (>= 2 points) with ``corner_radius_m`` (required
+      when it has a corner; every interior vertex rounded by an arc of that radius). Its geometry
+      is :mod:`testbed.world.road`.
+
+    Lane k lies at lateral offsets [-half_width + k w, -half_width + (k + 1) w] from the centre
+    line (left of the direction of travel positive), so lane 0 is the right-most.
+    """
+
+    x_start_m: float | None = None
+    x_end_m: float | None = None
+    center_y_m: float | None = None
+    centerline_xy: tuple[tuple[float, float], ...] = ()
+    corner_radius_m: float | None = param(None, gt=0.0, doc="radius of the rounded corners (m)")
     lane_count: int = param(2, ge=1, le=8)
     lane_width_m: float = param(3.0, gt=0.0, doc="width of one lane (m)")
     curb_height_m: float = param(0.13, gt=0.0, le=0.5, doc="curb height above the road (m)")
@@ -186,41 +200,95 @@ class RoadConfig:
 
     def __post_init__(self) -> None:
         validate_fields(self)
-        if not self.x_end_m > self.x_start_m:
-            raise ConfigError("", "x_end_m", "must be > x_start_m", self.x_end_m)
         if 2 * self.curb_edge_run_m >= self.curb_width_m:
             raise ConfigError("", "curb_edge_run_m", "must be < curb_width_m / 2",
                               self.curb_edge_run_m)
+        if self.centerline_xy:
+            for key in ("x_start_m", "x_end_m", "center_y_m"):
+                if getattr(self, key) is not None:
+                    raise ConfigError("", key, "not with centerline_xy: give either "
+                                      "centerline_xy or x_start_m/x_end_m/center_y_m",
+                                      getattr(self, key))
+            from testbed.world.road import centerline_of  # validates the centre line
+
+            centerline_of(self)
+            return
+        if self.corner_radius_m is not None:
+            raise ConfigError("", "corner_radius_m", "only with centerline_xy",
+                              self.corner_radius_m)
+        for key in ("x_start_m", "x_end_m"):
+            if getattr(self, key) is None:
+                raise ConfigError("", key, "missing required key (or give centerline_xy)")
+        if self.center_y_m is None:
+            object.__setattr__(self, "center_y_m", 0.0)
+        if not self.x_end_m > self.x_start_m:  # type: ignore[operator]
+            raise ConfigError("", "x_end_m", "must be > x_start_m", self.x_end_m)
+
+    @property
+    def has_centerline(self) -> bool:
+        """True for the ``centerline_xy`` form (even with 2 points); False: straight along +x."""
+        return bool(self.centerline_xy)
 
     @property
     def half_width_m(self) -> float:
         """Half the drivable width, from the centre line to the curb face (m)."""
         return self.lane_count * self.lane_width_m / 2.0
 
+    def lane_offset_range(self, lane: int) -> tuple[float, float]:
+        """(lo, hi) signed lateral offsets of lane ``lane`` from the centre line (m)."""
+        lo = -self.half_width_m + lane * self.lane_width_m
+        return (lo, lo + self.lane_width_m)
+
+    def _straight_only(self, what: str) -> None:
+        if self.has_centerline:
+            raise ValueError(f"{what} is only defined for a straight road along +x; use "
+                             "lane_offset_range, lane_centerline_xy or WorldConfig.lane_polygon")
+
     def lane_y_range(self, lane: int) -> tuple[float, float]:
-        """(y_low, y_high) of lane ``lane`` (0 = right-most when driving towards +x)."""
-        y0 = self.center_y_m - self.half_width_m + lane * self.lane_width_m
+        """(y_low, y_high) of lane ``lane`` (0 = right-most when driving towards +x); straight
+        roads only."""
+        self._straight_only("lane_y_range")
+        y0 = self.center_y_m - self.half_width_m + lane * self.lane_width_m  # type: ignore[operator]
         return (y0, y0 + self.lane_width_m)
 
     def lane_center_y(self, lane: int) -> float:
         lo, hi = self.lane_y_range(lane)
         return (lo + hi) / 2.0
 
+    def lane_centerline_xy(self, lane: int) -> np.ndarray:
+        """Lane ``lane``'s centre line, ``(N, 2)``: for a straight road from x_start_m to x_end_m
+        at the lane's centre y; along a centre line, its sampled offset polyline
+        (:mod:`testbed.world.road`)."""
+        if not 0 <= lane < self.lane_count:
+            raise ValueError(f"no lane {lane} (lane_count = {self.lane_count})")
+        if not self.has_centerline:
+            y = self.lane_center_y(lane)
+            return np.array([[self.x_start_m, y], [self.x_end_m, y]], dtype=float)
+        from testbed.world.road import centerline_of
+
+        lo, hi = self.lane_offset_range(lane)
+        return centerline_of(self).offset((lo + hi) / 2.0)
+
     def generated_slabs(self) -> list[tuple[str, RaisedSlab]]:
-        """The curbs and sidewalks of both sides, as (kind, slab) with their fixed names."""
-        length = self.x_end_m - self.x_start_m
-        xc = (self.x_start_m + self.x_end_m) / 2.0
+        """The curbs and sidewalks of both sides, as (kind, slab) with their fixed names (along a
+        centre line: one box per side of the sampled polyline, see :mod:`testbed.world.road`)."""
+        if self.has_centerline:
+            from testbed.world.road import swept_slabs
+
+            return swept_slabs(self)
+        length = self.x_end_m - self.x_start_m  # type: ignore[operator]
+        xc = (self.x_start_m + self.x_end_m) / 2.0  # type: ignore[operator]
         out: list[tuple[str, RaisedSlab]] = []
         for side, sign in (("right", -1.0), ("left", 1.0)):
             # heading points away from the road, so depth is across the road
             heading = sign * math.pi / 2
-            y_curb = self.center_y_m + sign * (self.half_width_m + self.curb_width_m / 2)
+            y_curb = self.center_y_m + sign * (self.half_width_m + self.curb_width_m / 2)  # type: ignore[operator]
             out.append(("curb", Curb(
                 x_m=xc, y_m=y_curb, heading_rad=heading, depth_m=self.curb_width_m,
                 width_m=length, height_m=self.curb_height_m, edge_run_m=self.curb_edge_run_m,
                 name=f"curb_{side}")))
             if self.sidewalk_width_m > 0:
-                y_sw = self.center_y_m + sign * (
+                y_sw = self.center_y_m + sign * (  # type: ignore[operator]
                     self.half_width_m + self.curb_width_m + self.sidewalk_width_m / 2)
                 out.append(("sidewalk", Sidewalk(
                     x_m=xc, y_m=y_sw, heading_rad=heading, depth_m=self.sidewalk_width_m,
@@ -640,11 +708,16 @@ class WorldConfig:
         return out
 
     def lane_polygon(self, lane: int) -> np.ndarray:
-        """Corners (4, 2) of a road lane (ConfigError without a road or for a bad index)."""
+        """Corners (4, 2) of a straight road's lane, or the polygon (N, 2) of a lane along a
+        centre line (ConfigError without a road or for a bad index)."""
         if self.road is None or not 0 <= lane < self.road.lane_count:
             raise ConfigError("", "lane", "no such lane", lane)
-        lo, hi = self.road.lane_y_range(lane)
         r = self.road
+        if r.has_centerline:
+            from testbed.world.road import lane_polygon
+
+            return lane_polygon(r, lane)
+        lo, hi = r.lane_y_range(lane)
         return np.array([[r.x_start_m, lo], [r.x_end_m, lo], [r.x_end_m, hi], [r.x_start_m, hi]])
 
     def forbidden_polygons(self) -> list[np.ndarray]:
@@ -661,6 +734,10 @@ class WorldConfig:
         if self.road is None:
             return inside
         r = self.road
+        if r.has_centerline:
+            from testbed.world.road import road_masks
+
+            return inside & road_masks(r, x, y)[0]
         return (inside & (x >= r.x_start_m) & (x <= r.x_end_m)
                 & (np.abs(y - r.center_y_m) <= r.half_width_m))
 
@@ -669,6 +746,19 @@ class WorldConfig:
         a polygon) or outside the drivable road (see :meth:`drivable_mask`)."""
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
+        r = self.road
+        if r is not None and r.has_centerline:
+            # one projection onto the centre line for the road and its closed lanes (a lane's
+            # polygon has a vertex per 0.1 m of bend: too many for points_in_polygon)
+            from testbed.world.road import road_masks
+
+            lanes = tuple(a.lane for a in self.forbidden_areas if a.lane is not None)
+            drivable, closed = road_masks(r, x, y, lanes)
+            mask = ~(self.contains_xy(x, y) & drivable) | closed
+            for a in self.forbidden_areas:
+                if a.lane is None:
+                    mask |= points_in_polygon(x, y, np.asarray(a.polygon_xy))
+            return mask
         mask = ~self.drivable_mask(x, y)
         for poly in self.forbidden_polygons():
             mask |= points_in_polygon(x, y, poly)
