@@ -177,12 +177,13 @@ class CenterLine:
     @staticmethod
     def _offsets(p: Primitive, x: np.ndarray, y: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(inside p's normal sweep, s, d) of points relative to one primitive."""
+        """(inside p's normal sweep, s, d) of points relative to one primitive (the sweep
+        reaches 1 nm / 1 nrad beyond its ends, so that the road's own end points are on it)."""
         if isinstance(p, Leg):
             rx, ry = x - p.start_xy[0], y - p.start_xy[1]
             u = rx * p.tangent[0] + ry * p.tangent[1]
             d = ry * p.tangent[0] - rx * p.tangent[1]
-            return (u >= 0.0) & (u <= p.length_m), p.s0_m + u, d
+            return (u >= -_EPS) & (u <= p.length_m + _EPS), p.s0_m + u, d
         vx, vy = x - p.center_xy[0], y - p.center_xy[1]
         a = vx * p.r0[0] + vy * p.r0[1]  # along r0
         b = p.turn * (p.r0[0] * vy - p.r0[1] * vx)  # along the start's direction of travel
@@ -190,7 +191,7 @@ class CenterLine:
         k = np.clip(np.rint(phi * (1.0 / p.step_rad)), 0, p.steps).astype(np.intp)
         cos_k, sin_k = p._side_cos_sin
         d = p.turn * (p.radius_m - (a * cos_k[k] + b * sin_k[k]))
-        return (phi >= 0.0) & (phi <= p.sweep_rad), p.s0_m + p.radius_m * phi, d
+        return (phi >= -_EPS) & (phi <= p.sweep_rad + _EPS), p.s0_m + p.radius_m * phi, d
 
     def project(self, x: np.ndarray, y: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
