@@ -40,6 +40,9 @@ CORNER = RoadConfig(centerline_xy=((-8.0, 0.045), (12.045, 0.045), (12.045, 30.0
 S_ROAD = RoadConfig(centerline_xy=((-8.0, 0.0), (10.0, 0.0), (20.7, 9.0), (42.0, 9.0)),
                     corner_radius_m=9.0, lane_count=3, lane_width_m=2.5, curb_edge_run_m=0.03,
                     sidewalk_width_m=1.0)
+# Two 120 deg turns whose radius is only 5 cm larger than the half width + curb + sidewalk.
+TIGHT = RoadConfig(centerline_xy=((0.0, 0.0), (20.0, 0.0), (10.0, 17.32), (30.0, 25.0)),
+                   corner_radius_m=5.2, curb_edge_run_m=0.03)
 
 
 def _world(road: RoadConfig, lanes: tuple[int, ...] = ()) -> WorldConfig:
@@ -143,7 +146,7 @@ def test_two_point_centre_line_along_x_is_the_straight_road() -> None:
 
 # --- the sampled centre line -------------------------------------------------------------------
 
-@pytest.mark.parametrize("road", [CORNER, S_ROAD], ids=["corner", "s"])
+@pytest.mark.parametrize("road", [CORNER, S_ROAD, TIGHT], ids=["corner", "s", "tight"])
 def test_sampled_centre_line_follows_its_arcs(road: RoadConfig) -> None:
     """Each arc's polygon: vertices at R / cos(h / 2) from the centre, every side tangent to the
     arc (1e-9 m), headings turning by h per vertex, and the offset curve farthest out within
@@ -212,7 +215,7 @@ def test_corner_arc_length_and_offsets_in_closed_form() -> None:
     assert not line.project(-8.01, 0.0)[2] and not line.project(12.0, 30.01)[2]
 
 
-@pytest.mark.parametrize("road", [CORNER, S_ROAD], ids=["corner", "s"])
+@pytest.mark.parametrize("road", [CORNER, S_ROAD, TIGHT], ids=["corner", "s", "tight"])
 def test_project_inverts_point_at_inside_the_band(road: RoadConfig) -> None:
     line = centerline_of(road)
     band = road.half_width_m + road.curb_width_m + road.sidewalk_width_m
@@ -226,7 +229,7 @@ def test_project_inverts_point_at_inside_the_band(road: RoadConfig) -> None:
 
 # --- lanes and masks ---------------------------------------------------------------------------
 
-@pytest.mark.parametrize("road", [CORNER, S_ROAD], ids=["corner", "s"])
+@pytest.mark.parametrize("road", [CORNER, S_ROAD, TIGHT], ids=["corner", "s", "tight"])
 def test_lane_polygons_partition_the_road(road: RoadConfig) -> None:
     """A point at lateral offset d lies in exactly lane floor((d + hw) / w)."""
     world = _world(road)
@@ -312,7 +315,7 @@ def test_masks_of_a_curved_road_are_fast() -> None:
 
 # --- curbs and sidewalks -----------------------------------------------------------------------
 
-@pytest.mark.parametrize("road", [CORNER, S_ROAD], ids=["corner", "s"])
+@pytest.mark.parametrize("road", [CORNER, S_ROAD, TIGHT], ids=["corner", "s", "tight"])
 def test_curb_and_sidewalk_boxes_are_watertight_with_the_profile(road: RoadConfig) -> None:
     world = _world(road)
     objs = [o for o in build_static_objects(world) if o.kind in ("curb", "sidewalk")]
@@ -331,31 +334,32 @@ def test_curb_and_sidewalk_boxes_are_watertight_with_the_profile(road: RoadConfi
         assert np.abs(z[top] - np.interp(u[top], chain[:, 0], chain[:, 1])).max() < 1e-3
 
 
-@pytest.mark.parametrize("road", [CORNER, S_ROAD], ids=["corner", "s"])
+@pytest.mark.parametrize("road", [CORNER, S_ROAD, TIGHT], ids=["corner", "s", "tight"])
 def test_curbs_and_sidewalks_cover_exactly_their_bands(road: RoadConfig) -> None:
     """The boxes' union is the band hw < |d| <= hw + curb + sidewalk of the sampled line: raised
-    there (to the profile), road level elsewhere."""
+    there (to the profile), road level elsewhere, on a grid over the whole world (the tight
+    road: 120 deg turns of a radius 5 cm above the band, its inner sidewalk ending 5 cm from the
+    arc's centre)."""
     world = _world(road)
     line = centerline_of(road)
-    hw, cw, sw = road.half_width_m, road.curb_width_m, road.sidewalk_width_m
-    rng = np.random.default_rng(4)
-    n = 40000
-    s, d = rng.uniform(0, line.length_m, n), rng.uniform(-(hw + cw + sw + 0.5), hw + cw + sw + 0.5,
-                                                         n)
-    xy = line.point_at(s, d)
-    z = terrain_height_m(world, xy[:, 0], xy[:, 1])
+    hw, cw, sw, er = (road.half_width_m, road.curb_width_m, road.sidewalk_width_m,
+                      road.curb_edge_run_m)
+    gx, gy = np.meshgrid(np.linspace(world.x_min_m, world.x_max_m, 300),
+                         np.linspace(world.y_min_m, world.y_max_m, 300))
+    x, y = gx.ravel(), gy.ravel()
+    _, d, on = line.project(x, y)
+    z = terrain_height_m(world, x, y)
     a = np.abs(d)
-    edges = np.array([hw, hw + cw, hw + cw + sw])
-    keep = np.abs(a[:, None] - edges).min(axis=1) > 1e-6
-    raised = (a > hw) & (a <= hw + cw + sw)
+    keep = np.abs(a[:, None] - np.array([hw, hw + cw, hw + cw + sw])).min(axis=1) > 1e-6
+    raised = on & (a > hw) & (a <= hw + cw + sw)
     assert (z[keep & ~raised] == 0).all()
-    assert (z[keep & raised] > 0).all()
-    flat = keep & (((a > hw + road.curb_edge_run_m) & (a < hw + cw - road.curb_edge_run_m))
-                   | ((a > hw + cw) & (a <= hw + cw + sw)))
+    assert (z[keep & raised] > 0).all() and (keep & raised).sum() > 1000
+    flat = keep & raised & ((a > hw + er) & (a < hw + cw - er) | (a > hw + cw))
     assert np.allclose(z[flat], road.curb_height_m, atol=1e-12)
-    names = obstacle_at(world, xy[keep & raised, 0], xy[keep & raised, 1])
-    side = np.where(d[keep & raised] > 0, "left", "right")
-    kind = np.where(a[keep & raised] <= hw + cw, "curb", "sidewalk")
+    sel = keep & raised
+    names = obstacle_at(world, x[sel], y[sel])
+    side = np.where(d[sel] > 0, "left", "right")
+    kind = np.where(a[sel] <= hw + cw, "curb", "sidewalk")
     assert all(nm.startswith(f"{k}_{sd}") for nm, k, sd in zip(names, kind, side, strict=True))
 
 

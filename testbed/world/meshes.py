@@ -9,7 +9,9 @@ them directly. Shapes:
   Bullet heightfield);
 - speed bumps, curbs, sidewalks: prisms of their profile (see :mod:`testbed.world.schema`),
   reaching :data:`~testbed.world.schema.EMBED_DEPTH_M` below the road into the ground box;
-  every profile is convex, so the prism is the convex hull of its corner points;
+  every profile is convex, so the prism is the convex hull of its corner points (a curved road's
+  curbs and sidewalks are one such prism per side of its sampled centre line, boxes without a
+  chamfer: :mod:`testbed.world.road`);
 - cones (32-sided), poles (32-sided cylinders), walls and buildings (boxes) standing on z = 0;
 - custom obstacles: the user's mesh file, transformed (see :class:`CustomObstacle`).
 """

@@ -141,10 +141,9 @@ class CenterLine:
         e = np.diff(pts, axis=0)
         seg_len = np.hypot(e[:, 0], e[:, 1])
         e = e / seg_len[:, None]
+        radius = 0.0 if radius_m is None else float(radius_m)  # None: no corner to round
         tan_len = np.zeros(len(pts))  # tangent length of the arc at each vertex (0: none)
-        if radius_m is not None:
-            tan_len[1:-1] = radius_m * np.tan(np.abs(turns) / 2)
-            tan_len[1:-1][np.abs(turns) < _EPS] = 0.0
+        tan_len[1:-1] = np.where(np.abs(turns) < _EPS, 0.0, radius * np.tan(np.abs(turns) / 2))
         prims: list[Primitive] = []
         verts: list[np.ndarray] = [pts[0]]
         s = 0.0
@@ -153,10 +152,10 @@ class CenterLine:
                 turn = math.copysign(1.0, turns[j - 1])
                 normal = np.array([-e[j - 1, 1], e[j - 1, 0]])
                 start = pts[j] - e[j - 1] * tan_len[j]
-                center = start + turn * radius_m * normal  # type: ignore[operator]
+                center = start + turn * radius * normal
                 sweep = abs(float(turns[j - 1]))
-                steps = _arc_steps(sweep, radius_m + outer_offset_m)  # type: ignore[operator]
-                arc = Arc(center, float(radius_m), turn, -turn * normal, sweep, steps, s)  # type: ignore[arg-type]
+                steps = _arc_steps(sweep, radius + outer_offset_m)
+                arc = Arc(center, radius, turn, -turn * normal, sweep, steps, s)
                 half = arc.step_rad / 2
                 verts.extend(center + arc.radius_m / math.cos(half)
                              * arc.direction(np.arange(steps) * arc.step_rad + half))
@@ -362,10 +361,12 @@ def centerline_of(road: RoadConfig) -> CenterLine:
     return line
 
 
-def swept_slabs(road: RoadConfig) -> list[tuple[str, RaisedSlab]]:
+@functools.lru_cache(maxsize=32)
+def swept_slabs(road: RoadConfig) -> tuple[tuple[str, RaisedSlab], ...]:
     """The curbs and sidewalks of both sides along the centre line, as (kind, slab): one box
     per side of the sampled polyline, named ``curb_right`` when a band has one box, else
-    ``curb_right_0``, ``curb_right_1``, ... (right before left, curb before sidewalk)."""
+    ``curb_right_0``, ``curb_right_1``, ... (right before left, curb before sidewalk). Cached:
+    ``terrain_height_m`` asks for every object at each call."""
     from testbed.world.schema import Curb, Sidewalk
 
     line = centerline_of(road)
@@ -388,7 +389,7 @@ def swept_slabs(road: RoadConfig) -> list[tuple[str, RaisedSlab]]:
                     out.append((kind, Sidewalk(x_m=x, y_m=y, heading_rad=away, depth_m=sw,
                                                width_m=length, height_m=road.curb_height_m,
                                                name=name)))
-    return out
+    return tuple(out)
 
 
 def lane_polygon(road: RoadConfig, lane: int) -> np.ndarray:

@@ -275,7 +275,7 @@ class RoadConfig:
         if self.has_centerline:
             from testbed.world.road import swept_slabs
 
-            return swept_slabs(self)
+            return list(swept_slabs(self))
         length = self.x_end_m - self.x_start_m  # type: ignore[operator]
         xc = (self.x_start_m + self.x_end_m) / 2.0  # type: ignore[operator]
         out: list[tuple[str, RaisedSlab]] = []
