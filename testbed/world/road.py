@@ -13,7 +13,7 @@ lane centre lines and the curb and sidewalk meshes agree exactly:
   touching the arc (the first and last sides run on into the straight legs). n is the smallest
   for which the offset curve farthest out (the outer sidewalk's back, R + D) lies at most
   ARC_TOLERANCE_M outside its arc: (R + D) (1 / cos(h / 2) - 1) <= 5 mm (R = 9 m, D = 4.74 m:
-  29 steps of 3.1 deg for 90 deg; the centre line 3.3 mm off its arc).
+  30 steps of 3 deg for 90 deg; the centre line 3.1 mm off its arc).
 - lateral offset ``d`` (left of the direction of travel positive) of a point: its distance to
   the side of the sampled polyline whose quadrilateral (between the miter lines of the side's
   two vertices) holds it. On an arc the miter lines are the radial lines through the vertices,
