@@ -15,6 +15,10 @@ The tuned allocator (:mod:`testbed.cli.allocator`) costs one re-execution of the
 :func:`entry` pays it only once the arguments are parsed and only for the commands that solve
 the NMPC (their parsers set ``tuned_allocator=True``: ``run``, ``bench``, ``validate``,
 ``compile``), never for ``--help``, ``--version``, a usage error or the light commands.
+
+Leaving at once: ``testbed run`` ends its process as soon as its log is finished and its summary
+printed, without the interpreter's teardown (about half a second of unloading numba, CasADi and
+PyBullet; :func:`testbed.startup.exit_now`).
 """
 
 from __future__ import annotations
@@ -48,11 +52,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None, *, tune_allocator: bool = False) -> int:
+def main(argv: Sequence[str] | None = None, *, tune_allocator: bool = False,
+         exit_when_done: bool = False) -> int:
     """Parse ``argv`` (default: the process's arguments) and run the command's handler.
 
     ``tune_allocator``: re-execute the process under the tuned allocator first when the
-    command asks for it (:func:`entry` does; a library caller such as the tests does not)."""
+    command asks for it (:func:`entry` does; a library caller such as the tests does not).
+    ``exit_when_done``: end the process as soon as a command that asks for it (its parser sets
+    ``exit_when_done=True``: ``run``) has returned, without the interpreter's teardown
+    (:func:`testbed.startup.exit_now`; :func:`entry` does)."""
     try:
         # inside the try: a Ctrl-C while the commands' modules are still imported is one line too
         parser = build_parser()
@@ -61,7 +69,12 @@ def main(argv: Sequence[str] | None = None, *, tune_allocator: bool = False) -> 
             from testbed.cli.allocator import reexec_tuned
 
             reexec_tuned()  # returns when it does not apply (or in the re-executed process)
-        return int(args.handler(args) or 0)
+        code = int(args.handler(args) or 0)
+        if exit_when_done and getattr(args, "exit_when_done", False):
+            from testbed.startup import exit_now
+
+            exit_now(code)
+        return code
     except TestbedError as exc:
         print(f"testbed: error: {exc}", file=sys.stderr)
         return 2
@@ -74,7 +87,7 @@ def entry() -> None:
     """The ``testbed`` command: :func:`main` on the process's arguments; the commands that solve
     the NMPC run under the tuned allocator (:mod:`testbed.cli.allocator`; the process
     re-executes itself once, after parsing, to get it)."""
-    sys.exit(main(tune_allocator=True))
+    sys.exit(main(tune_allocator=True, exit_when_done=True))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from testbed import __version__
+from testbed import __version__, startup
 from testbed.config import to_mapping
 from testbed.control.api import Command, Observation, Plan, RunContext
 from testbed.control.shield import Shield, ShieldConfig, ShieldDecision
@@ -249,6 +249,8 @@ class Episode:
         )
         self._lidar_offset = None
         self.shield.reset()
+        # a cold numba cache: this process's share of the kernels (the worker builds meanwhile)
+        startup.compile_kernels()
 
     def first_observation(self) -> Observation:
         """End the set-up (waits for the worker's scene) and observe the first control step."""

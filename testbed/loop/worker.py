@@ -15,9 +15,11 @@ order the loop made them, and writes the same messages as the inline classes wou
   where the map of each scan is (the maps themselves go through shared memory,
   :class:`MapSlots`), the answers to requests, its impact count, and a failure (raised as
   :class:`~testbed.errors.LogError` by the next call that sends).
-- The worker is a fresh ``python -c`` interpreter: unlike ``multiprocessing``'s spawn it never
-  re-runs the caller's ``__main__`` script, and unlike a fork it does not copy a process that
-  holds solver and compiler threads.
+- The worker is a fresh ``python -c`` interpreter (:func:`testbed.startup.spawn_worker`): unlike
+  ``multiprocessing``'s spawn it never re-runs the caller's ``__main__`` script, and unlike a
+  fork it does not copy a process that holds solver and compiler threads. The command line
+  starts it before it imports the stack (:func:`testbed.startup.prestart_worker`), so its first
+  message is its log's path.
 - The worker runs in a session of its own and ignores SIGINT and SIGTERM: the loop's process
   handles them and closes the worker, which finishes the file. If the loop's process dies, the
   worker sees its pipe close and finishes the file itself.
@@ -26,7 +28,6 @@ order the loop made them, and writes the same messages as the inline classes wou
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import math
 import os
 import shutil
@@ -41,15 +42,13 @@ from typing import Any
 
 import numpy as np
 
+from testbed import startup
 from testbed.errors import LogError
 from testbed.logs.live import LiveAddress, parse_live_address
 from testbed.logs.writer import check_writable
 from testbed.loop.perception import MapLatency, Perception, PerceptionSpec
 from testbed.loop.recorder import InlineRecorder, RecorderSummary, pack_contacts
 from testbed.mapping import MapSnapshot
-
-_F_SETPIPE_SZ = 1031  # fcntl.F_SETPIPE_SZ
-_PIPE_BYTES = 1 << 20  # the default /proc/sys/fs/pipe-max-size
 
 #: Recorder calls forwarded to the worker's :class:`InlineRecorder` as they are.
 _FORWARDED = frozenset({
@@ -183,36 +182,18 @@ class LoopWorker:
                  live: LiveAddress | None = None) -> None:
         self.path = Path(path)
         check_writable(self.path)
-        to_worker_r, to_worker_w = os.pipe()
-        from_worker_r, from_worker_w = os.pipe()
-        package_root = str(Path(__file__).resolve().parents[2])
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(
-            [package_root, *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])]
-        )
-        try:
-            self._proc = subprocess.Popen(
-                [sys.executable, "-c", "from testbed.loop.worker import _worker_entry; "
-                 f"_worker_entry({to_worker_r}, {from_worker_w})", str(self.path),
-                 *([str(live)] if live is not None else [])],
-                pass_fds=(to_worker_r, from_worker_w), stdin=subprocess.DEVNULL, env=env,
-                # its own session: a Ctrl-C in the terminal reaches the loop's process only,
-                # even while the worker is still starting (before it can ignore signals)
-                start_new_session=True,
-            )
+        try:  # started before the imports by the command line (testbed.startup), else now
+            started = startup.worker_process()
         except OSError as exc:
-            os.close(to_worker_w)
-            os.close(from_worker_r)
             raise LogError(f"cannot start the worker process ({sys.executable}): {exc}") from None
-        finally:
-            # Only the worker may hold these ends: its reads see EOF when this process dies.
-            os.close(to_worker_r)
-            os.close(from_worker_w)
-        for fd in (to_worker_w, from_worker_r):
-            with contextlib.suppress(OSError):  # Linux only; elsewhere the default buffer
-                fcntl.fcntl(fd, _F_SETPIPE_SZ, _PIPE_BYTES)
+        self._proc = started.proc
+        to_worker_w, from_worker_r = started.to_worker, started.from_worker
         self._to_worker = Connection(to_worker_w, readable=False)
         self._from_worker = Connection(from_worker_r, writable=False)
+        try:  # what it waits for: its log and live address (see _worker_entry)
+            self._to_worker.send((str(self.path), None if live is None else str(live)))
+        except OSError as exc:
+            raise LogError(f"the worker process is gone: {exc}") from None
         self._batch: list[tuple[str, tuple]] = []
         self._batch_items = batch_items
         self._contacts: list[bytes] = []  # packed steps not yet in the batch
@@ -427,17 +408,20 @@ class LoopWorker:
 
 
 def _worker_entry(inbox_fd: int, outbox_fd: int) -> None:
-    """``python -c`` entry of the worker: the log path is ``sys.argv[1]``, the live address
-    (``host:port``) ``sys.argv[2]`` if there is one."""
-    live = parse_live_address(sys.argv[2]) if len(sys.argv) > 2 else None
-    _worker_main(sys.argv[1], Connection(inbox_fd, writable=False),
-                 Connection(outbox_fd, readable=False), live)
+    """``python -c`` entry of the worker: imports the stack, then waits for the first message,
+    the log path and the live address (``host:port`` or None), so that it can be started
+    before the loop's process knows them (:func:`testbed.startup.prestart_worker`)."""
+    inbox = Connection(inbox_fd, writable=False)
+    try:
+        path, live = inbox.recv()
+    except (EOFError, OSError):  # started for a run that never came
+        startup.exit_now(0)
+    _worker_main(path, inbox, Connection(outbox_fd, readable=False),
+                 parse_live_address(live) if live else None)
     # The log is finished and its map slots are gone: skip the interpreter's teardown (the
     # loop's process waits for this one to exit, and unloading numba's and Embree's state
     # took ~0.8 s).
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(0)
+    startup.exit_now(0)
 
 
 def _worker_main(path: str, inbox: Connection, outbox: Connection,

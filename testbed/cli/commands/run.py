@@ -18,6 +18,7 @@ import math
 import time
 from pathlib import Path
 
+from testbed import startup
 from testbed.cli import note
 from testbed.cli.commands.worlds import WORLDS_DIR
 from testbed.errors import ConfigError
@@ -152,6 +153,13 @@ def _live_address(text: str) -> str:
 
 
 def _handle(args: argparse.Namespace) -> int:
+    try:
+        return _handle_run(args)
+    finally:
+        startup.discard_unused()  # started early, but no run took it (refused input)
+
+
+def _handle_run(args: argparse.Namespace) -> int:
     scenario = Path(args.scenario) if args.scenario else DEFAULT_SCENARIO
     risk = _number("--risk", args.risk, minimum=0.0)
     seed = _number("--seed", args.seed, minimum=0, integer=True)
@@ -176,6 +184,11 @@ def _handle(args: argparse.Namespace) -> int:
     from testbed.controllers import resolve
 
     resolve(args.controller)  # an unknown or broken controller: refused before anything runs
+    # The flags are good: the worker's interpreter and, on a cold numba cache, a second
+    # compiler start now, beside this process's imports (testbed.startup).
+    if not args.no_worker:
+        startup.prestart_worker()
+    startup.start_compile_helper()
     if args.out:
         out = Path(args.out)
     else:
@@ -327,4 +340,4 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="also stream the run to the Foxglove app (WebSocket, default 127.0.0.1:8765; "
         "needs the extra: pip install -e '.[live]')")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
-    p.set_defaults(handler=_handle, tuned_allocator=True)
+    p.set_defaults(handler=_handle, tuned_allocator=True, exit_when_done=True)
