@@ -217,14 +217,17 @@ def test_curb_at_three_joules_climbs_or_stalls_within_the_threshold(run_curb_3j)
 
 def _messages(path: Path) -> dict[str, list]:
     """Every message of a log as (log time, payload bytes) per topic, in file order; /control
-    without its wall-clock times (the only fields allowed to differ between two runs)."""
+    without its wall-clock times (the only fields allowed to differ between two runs: the
+    step's and the shield's, and the diagnostics' ``*_ms``)."""
     with path.open("rb") as fh:
         per_topic: dict[str, list] = {}
         for _, channel, message in make_reader(fh).iter_messages(log_time_order=False):
             data = message.data
             if channel.topic == "/control":
                 payload = json.loads(data)
-                del payload["solve_ms"], payload["shield_ms"], payload["diagnostics"]["solver_ms"]
+                del payload["solve_ms"], payload["shield_ms"]
+                payload["diagnostics"] = {k: v for k, v in payload["diagnostics"].items()
+                                          if not k.endswith("_ms")}
                 data = payload
             per_topic.setdefault(channel.topic, []).append((message.log_time, data))
     return per_topic

@@ -83,6 +83,7 @@ class NMPCController:
             if self._routes is None or self._routes.search.robot != context.robot:
                 self._routes = RouteLayer(
                     context.robot, RouteLayerConfig(occlusion_gap_m=c.occlusion_gap_m))
+            self._routes.warm_up()
             self._routes.reset()
         else:
             self._routes = None

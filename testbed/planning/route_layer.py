@@ -2,18 +2,22 @@
 
 :class:`RouteLayer.update` runs once a control step, before the NMPC:
 
-- It searches (:mod:`testbed.planning.route_search`) when there is no route, when the map now
-  closes the route being driven (a known blocked cell under its footprint), when the robot
-  nears the end of a route that ends at the frontier, and otherwise every
-  ``replan_period_s``.
-- It keeps the route being driven unless the new one is clearly better (cheaper by
-  ``switch_margin_m`` and ``switch_share`` of the current value) or lies within
-  ``same_route_m`` of it (the same way round, seen further): no dithering between sides.
-- It hands the NMPC a reference: the route ahead of the robot, then the scenario's reference
-  from there on, shifted by the route end's offset from it and faded back onto it over
-  ``rejoin_m`` (the ground beyond the frontier is unseen; the next search decides it), with
-  collinear points merged (a straight route is one segment, as the scenario's own reference
-  is).
+- It searches (:mod:`testbed.planning.route_search`) when the map now closes the route being
+  driven (a known blocked cell under its footprint with the search's clearance), when the
+  robot nears the end of a route that ends at the frontier, when the map has grown past such
+  an end (the route is *stale*: what lies beyond it is now known), and otherwise, route or
+  none, every ``replan_period_s``. A check reads the map around the route ahead only, a
+  search the map around the robot, the local goal and the route (``search_pad_m``), each
+  through the planner's view (:mod:`testbed.control.map_view`, filled as on the whole map).
+- A closed, stale or nearly driven route is replaced by the new one. Otherwise the route being
+  driven is kept unless the new one is clearly better (cheaper by ``switch_margin_m`` and
+  ``switch_share`` of the current value), or runs within ``same_route_m`` of it and reaches
+  further (the same way round, seen further): no dithering between sides.
+- It hands the NMPC a reference: the scenario's reference itself when the route runs within
+  ``on_reference_m`` of it (then the NMPC does exactly what it does without a route layer);
+  otherwise the route, then the scenario's reference from its end on, shifted by the end's
+  offset from it and faded back onto it over ``rejoin_m`` (the ground beyond the frontier is
+  unseen; the next search decides it), with collinear points merged.
 - When no route exists it hands the NMPC the scenario's reference (the NMPC's hard constraints
   stop the car before what closes the way) and says why: :attr:`RouteUpdate.no_route`.
 """
@@ -47,6 +51,8 @@ class RouteLayerConfig:
                                   doc="a route this close to the reference is the reference (m)")
     rejoin_m: float = param(8.0, gt=0.0, doc="fade from the route's end back to the reference (m)")
     simplify_m: float = param(0.02, gt=0.0, doc="tolerance of the handed-over polyline (m)")
+    search_pad_m: float = param(6.0, gt=0.0,
+                                doc="map read by a search around the robot and the goal (m)")
     occlusion_gap_m: float = param(0.6, ge=0.0, doc="the planner view's gap fill (m)")
 
     def __post_init__(self) -> None:
@@ -89,12 +95,21 @@ class RouteLayer:
                       "lambda_max_per_m2": mapping.lambda_max_per_m2}
         self.reset()
 
+    def warm_up(self) -> None:
+        """Compile (or load) the search's kernels now, before a run's clock starts."""
+        from testbed.planning import route_search
+
+        if route_search._kernels is not None and self.search._core is route_search._kernels:
+            route_search._kernels.warm_up()
+
     def reset(self) -> None:
         self.route: RouteResult | None = None
         self._last_search_s = -math.inf
         self.searches = 0
         self.switches = 0
         self.plan_ms: list[float] = []
+        self._handed: tuple[RouteResult, bool, np.ndarray] | None = None
+        self._no_route: str | None = None  # why the last search found none
 
     def update(self, time_s: float, pose_xy_yaw: Any, snapshot: MapSnapshot,
                forbidden: np.ndarray | None, reference_xy: np.ndarray, goal_xy: Any,
@@ -104,15 +119,27 @@ class RouteLayer:
         t0 = time.perf_counter()
         pose = np.asarray(pose_xy_yaw, float)
         ref = np.asarray(reference_xy, float)
-        ny, nx = snapshot.shape
-        view = map_view.fill_window(snapshot, (slice(0, ny), slice(0, nx)),
-                                    max_gap_m=c.occlusion_gap_m, **self._rule)
-        grids = self.search.grids(view, forbidden, threshold_j, ref)
-        goal = local_goal(ref, goal_xy, pose, view)
-        current, cur_value, closed, near_end = self._current(grids, pose, goal)
+        goal = local_goal(ref, goal_xy, pose, snapshot)
+        current = self._ahead(pose)
+        closed = near_end = stale = False
+        if current is not None:
+            # the check reads only the cells around the route ahead (and the arcs from its end)
+            pad = (self.search.disc_radius_m(snapshot.resolution_m)
+                   + float(self.search.disc_offsets_m.max()) + self.search.config.step_m + 0.3)
+            masks = self._masks(snapshot, forbidden, threshold_j, current[:, :2], pad)
+            closed, near_end = self._check(masks, current)
+            stale = (self.route is not None and self.route.ended == "frontier"
+                     and not self.search.at_frontier(masks, current[-1]))
+        spent = closed or near_end or stale
         due = time_s - self._last_search_s >= c.replan_period_s
         searched = switched = False
-        if current is None or closed or near_end or due:
+        # with no route, searched every replan_period_s as the map grows
+        if spent or due or (current is None and self.route is not None):
+            # the search reads the map around the robot and the local goal
+            span = np.vstack([pose[None, :2], np.asarray(goal)[None, :]]
+                             + ([] if current is None else [current[:, :2]]))
+            masks = self._masks(snapshot, forbidden, threshold_j, span, self.config.search_pad_m)
+            grids = self.search.grids(masks, ref)
             new = self.search.search(grids, pose, goal, goal_tolerance_m)
             self._last_search_s = time_s
             self.searches += 1
@@ -122,9 +149,12 @@ class RouteLayer:
                 switched = self.route is not None
                 self.route = None
                 current = None
-            elif current is None or closed or self._better(new, current, cur_value):
+                self._no_route = self._why(new, threshold_j)
+            elif (current is None or spent
+                  or self._better(new, current, self._value(grids, current, pose, goal))):
                 switched = current is not None and not self._same(new, current)
                 self.route = new
+                self._no_route = None
                 current = new.poses_xy_yaw
             if switched:
                 self.switches += 1
@@ -133,32 +163,76 @@ class RouteLayer:
         if searched:
             info.update(search_ms=new.plan_ms, expansions=new.expansions, ended=new.ended)
         if self.route is None or current is None:
-            why = self._why(new if searched else None, threshold_j)
+            why = self._no_route or self._why(None, threshold_j)
             return RouteUpdate(ref, None, searched, switched, why, info)
-        poses = self.route.poses_xy_yaw
-        info["on_reference"] = on_ref = self._on_reference(poses, ref)
-        handed = ref if on_ref else self._handed_over(poses, ref)
-        return RouteUpdate(handed, self.route, searched, switched, None, info)
+        if self._handed is None or self._handed[0] is not self.route:
+            poses = self.route.poses_xy_yaw
+            on_ref = self._on_reference(poses, ref)
+            self._handed = (self.route, on_ref, ref if on_ref else self._handed_over(poses, ref))
+        info["on_reference"] = self._handed[1]
+        return RouteUpdate(self._handed[2], self.route, searched, switched, None, info)
 
     # -- the route being driven ----------------------------------------------------------
-    def _current(self, grids: Any, pose: np.ndarray, goal: tuple[float, float]
-                 ) -> tuple[np.ndarray | None, float, bool, bool]:
-        """The route's poses from the robot on, its value on today's map, whether the map now
-        closes it, and whether the robot nears the end of a frontier route."""
+    def _masks(self, snapshot: MapSnapshot, forbidden: np.ndarray | None, threshold_j: float,
+               points_xy: np.ndarray, pad_m: float) -> Any:
+        """The search's masks on the planner's view of the map around ``points_xy`` (their box
+        widened by ``pad_m``, clipped to the map): filled as on the whole map (the fill's reach
+        is added), then cut to the box."""
+        lo = points_xy.min(axis=0) - pad_m
+        hi = points_xy.max(axis=0) + pad_m
+        xs, ys = np.array([lo[0], hi[0]]), np.array([lo[1], hi[1]])
+        window = map_view.covering_window(snapshot, xs, ys, self.config.occlusion_gap_m)
+        if window is None:  # nothing of it on the map: the map itself
+            ny, nx = snapshot.shape
+            window = (slice(0, ny), slice(0, nx))
+        view = map_view.fill_window(snapshot, window, max_gap_m=self.config.occlusion_gap_m,
+                                    **self._rule)
+        iy, ix = snapshot.world_to_cell(xs, ys)
+        ny, nx = snapshot.shape
+        box = (slice(max(int(iy.min()), 0), min(int(iy.max()) + 1, ny)),
+               slice(max(int(ix.min()), 0), min(int(ix.max()) + 1, nx)))
+        if box[0].start >= box[0].stop or box[1].start >= box[1].stop:
+            box = window
+        res = snapshot.resolution_m
+        part = view.derive(
+            origin_xy=(snapshot.origin_xy[0] + box[1].start * res,
+                       snapshot.origin_xy[1] + box[0].start * res),
+            **{name: getattr(view, name)[box] for name in
+               ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count",
+                "known")})
+        cut = None if forbidden is None else np.asarray(forbidden, bool)[box]
+        return self.search.masks(part, cut, threshold_j)
+
+    def _ahead(self, pose: np.ndarray) -> np.ndarray | None:
+        """The route's poses from the one nearest the robot on (None: no route left)."""
         if self.route is None:
-            return None, math.inf, False, False
+            return None
         poses = self.route.poses_xy_yaw
         i = int(np.argmin(np.hypot(poses[:, 0] - pose[0], poses[:, 1] - pose[1])))
         ahead = poses[i:]
-        if ahead.shape[0] < 2:
-            return None, math.inf, False, True
-        cost, first_closed, first_frontier = self.search.route_cost(grids, ahead, pose[:2])
-        closed = first_closed >= 0
-        end = ahead[first_frontier] if first_frontier >= 0 else ahead[-1]
-        value = cost + self.search.rest_value(grids, float(end[0]), float(end[1]), *goal)
-        rest_m = float(np.sum(np.hypot(*np.diff(ahead[:, :2], axis=0).T)))
-        near_end = self.route.ended != "goal" and rest_m < self.config.end_margin_m
-        return ahead, value, closed, near_end
+        return ahead if ahead.shape[0] >= 2 else None
+
+    def _check(self, masks: Any, ahead: np.ndarray) -> tuple[bool, bool]:
+        """Whether the map now closes the route ahead, and whether the robot nears the end of
+        a frontier route."""
+        arc = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(ahead[:, :2], axis=0).T))))
+        # checked as it was searched: the clearance is full from clearance_ramp_m on (nearer,
+        # the robot may stand inside it; the NMPC and the shield check that part exactly)
+        far = ahead[arc >= self.search.config.clearance_ramp_m]
+        closed = far.shape[0] > 0 and self.search.first_closed(masks, far) >= 0
+        assert self.route is not None
+        near_end = self.route.ended != "goal" and float(arc[-1]) < self.config.end_margin_m
+        return closed, near_end
+
+    def _value(self, grids: Any, current: np.ndarray, pose: np.ndarray,
+               goal: tuple[float, float]) -> float:
+        """The current route's value on today's map: its cost from the robot to where it
+        reaches the frontier (or its end), plus the assumed rest to the local goal."""
+        cost, first_closed, first_frontier = self.search.route_cost(grids, current, pose[:2])
+        if first_closed >= 0:
+            return math.inf
+        end = current[first_frontier] if first_frontier >= 0 else current[-1]
+        return cost + self.search.rest_value(grids, float(end[0]), float(end[1]), *goal)
 
     def _on_reference(self, poses: np.ndarray, ref: np.ndarray) -> bool:
         """Whether every pose of the route lies within ``on_reference_m`` of the reference:
@@ -217,14 +291,8 @@ class RouteLayer:
 
     @staticmethod
     def _why(result: RouteResult | None, threshold_j: float) -> str:
-        if result is None or result.blocked_xy.size == 0:
-            return f"no route at {threshold_j:g} J: every way ends in cells the map closes"
-        xy = result.blocked_xy
-        lo, hi = xy.min(axis=0), xy.max(axis=0)
-        near = ", ".join(f"({x:.2f}, {y:.2f})" for x, y in xy[:3])
-        return (f"no route at {threshold_j:g} J: {xy.shape[0]} known cells close the way "
-                f"(nearest the goal {near}; within x {lo[0]:.2f}..{hi[0]:.2f} m, "
-                f"y {lo[1]:.2f}..{hi[1]:.2f} m)")
+        what = "" if result is None else result.blockage
+        return f"no route at {threshold_j:g} J: {what or 'every way is closed'}"
 
 
 def simplify(points: np.ndarray, tolerance_m: float) -> np.ndarray:

@@ -76,6 +76,25 @@ class RouteSearchConfig:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class MapMasks:
+    """What the route layer reads of one map every step (cheap): the map's grid, why each cell
+    is hard-blocked (0: it is not; 1, 2, 3: :data:`BLOCK_KINDS`), the unobserved cells, the
+    hazards the threshold lets the car cross, H."""
+
+    origin_xy: tuple[float, float]
+    resolution_m: float
+    hard_kind: np.ndarray
+    unknown: np.ndarray
+    hazard: np.ndarray
+    height_m: np.ndarray
+    threshold_j: float
+
+    @property
+    def hard(self) -> np.ndarray:
+        return self.hard_kind > 0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class SearchGrids:
     """What the search reads of one map, on the map's own grid (``(ny, nx)``, metres)."""
 
@@ -86,6 +105,12 @@ class SearchGrids:
     nearest_hard: np.ndarray  # (2, ny, nx) index of that nearest hard-blocked cell
     penalty: np.ndarray  # crossing time of the worst hazard within a disc radius (m per m)
     deviation_m: np.ndarray  # distance from the reference (capped)
+    hard_kind: np.ndarray  # why a cell is hard-blocked: 0 not, then BLOCK_KINDS' order
+    height_m: np.ndarray  # the view's H (for the reasons given)
+
+
+#: what hard-blocks a cell, by ``SearchGrids.hard_kind`` (1, 2, 3)
+BLOCK_KINDS = ("not climbable (H >= R)", "forbidden", "hazard (closed at 0 J)")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -103,7 +128,9 @@ class RouteResult:
         expansions: nodes expanded.
         plan_ms: wall time of the search (grids included).
         blocked_xy: ``(m, 2)`` centres of the known cells that closed arcs (hard-blocked),
-            the nearest to the local goal first; the reason when ``ended == "none"``.
+            the nearest to the local goal first.
+        blockage: when ``ended == "none"``, what closes the way: each connected group of
+            hard-blocked cells that closed an arc, with why and where ("" otherwise).
     """
 
     poses_xy_yaw: np.ndarray
@@ -114,6 +141,7 @@ class RouteResult:
     expansions: int
     plan_ms: float
     blocked_xy: np.ndarray
+    blockage: str = ""
 
     @property
     def found(self) -> bool:
@@ -162,22 +190,31 @@ class RouteSearch:
         return self.body_radius_m + self.config.margin_m + resolution_m
 
     # -- grids ---------------------------------------------------------------------------
-    def grids(self, snapshot: MapSnapshot, forbidden: np.ndarray | None, threshold_j: float,
-              reference_xy: np.ndarray, zero_threshold_j: float = 1e-9) -> SearchGrids:
-        """The search's grids on ``snapshot`` (already the planner's view)."""
-        res = snapshot.resolution_m
+    def masks(self, snapshot: MapSnapshot, forbidden: np.ndarray | None, threshold_j: float,
+              zero_threshold_j: float = 1e-9) -> MapMasks:
+        """The cells the search may not enter and why, on ``snapshot`` (the planner's view)."""
         known = np.asarray(snapshot.known, bool)
         lam = np.asarray(snapshot.lambda_, float)
         hgt = np.asarray(snapshot.height_diff_m, float)
-        R = self.wheel.wheel_radius_m
-        hard = known & (hgt >= R)
+        hard = known & (hgt >= self.wheel.wheel_radius_m)
+        kind = hard.astype(np.int8)
         if forbidden is not None:
-            hard |= np.asarray(forbidden, bool)
+            closed = np.asarray(forbidden, bool) & ~hard
+            kind[closed] = 2
+            hard |= closed
         hazard = known & (lam > 0.0) & ~hard
         if threshold_j <= zero_threshold_j:
+            kind[hazard] = 3
             hard |= hazard
             hazard[:] = False
-        unknown = ~known & ~hard
+        return MapMasks(snapshot.origin_xy, snapshot.resolution_m, kind, ~known & ~hard, hazard,
+                        hgt, float(threshold_j))
+
+    def grids(self, masks: MapMasks, reference_xy: np.ndarray) -> SearchGrids:
+        """The search's distance, penalty and deviation grids (the costly part: a search)."""
+        res = masks.resolution_m
+        R = self.wheel.wheel_radius_m
+        hard, unknown, hazard, hgt = masks.hard, masks.unknown, masks.hazard, masks.height_m
         if hard.any():
             dist_hard, nearest = ndimage.distance_transform_edt(~hard, return_indices=True)
         else:
@@ -189,16 +226,25 @@ class RouteSearch:
         if hazard.any():
             h = np.minimum(hgt[hazard], R)
             cos2 = 1.0 - ((R - h) / R) ** 2
-            v_a = np.sqrt(2.0 * threshold_j / (self.wheel.mass_kg * np.maximum(cos2, 1e-12)))
+            v_a = np.sqrt(2.0 * masks.threshold_j
+                          / (self.wheel.mass_kg * np.maximum(cos2, 1e-12)))
             penalty[hazard] = np.maximum(self.v_max / np.minimum(v_a, self.v_max) - 1.0, 0.0)
             size = 2 * math.ceil(self.disc_radius_m(res) / res) + 1
             penalty = ndimage.maximum_filter(penalty, size=size, mode="constant")
         ny, nx = hard.shape
-        x0, y0 = snapshot.origin_xy
+        x0, y0 = masks.origin_xy
         ref = _near_window(np.asarray(reference_xy, float), x0, y0, nx * res, ny * res)
         deviation = self._core.polyline_distance(ref, x0, y0, res, ny, nx, 20.0)
         return SearchGrids((x0, y0), res, dist_hard * res, dist_unknown * res, nearest,
-                           penalty, deviation)
+                           penalty, deviation, masks.hard_kind, hgt)
+
+    def first_closed(self, masks: MapMasks, poses: np.ndarray) -> int:
+        """The first of ``poses`` whose footprint (with the full clearance) reaches a
+        hard-blocked cell, -1 when none: the search's own test, without its grids."""
+        r = self.disc_radius_m(masks.resolution_m)
+        return int(self._core.first_hit(
+            masks.hard, np.ascontiguousarray(poses, float), masks.origin_xy[0],
+            masks.origin_xy[1], masks.resolution_m, self.disc_offsets_m, r, False))
 
     # -- search --------------------------------------------------------------------------
     def search(self, grids: SearchGrids, start_xy_yaw: Any, local_goal_xy: Any,
@@ -226,7 +272,8 @@ class RouteSearch:
         if end < 0:
             poses = np.array([[x, y, yaw]])
             return RouteResult(poses, "none", math.inf, math.inf, (gx, gy), int(expansions),
-                               (time.perf_counter() - t0) * 1e3, blocked_xy)
+                               (time.perf_counter() - t0) * 1e3, blocked_xy,
+                               describe_blockage(grids, blocked_xy))
         poses = self._poses(nodes, int(end))
         cost = float(nodes[end, 3])
         value = cost + self.rest_value(grids, nodes[end, 0], nodes[end, 1], gx, gy)
@@ -245,6 +292,29 @@ class RouteSearch:
         back = self.config.deviation_weight_per_m * d * d / (
             2.0 * math.tan(self.config.return_heading_rad))
         return math.hypot(gx - x, gy - y) + back
+
+    def at_frontier(self, masks: MapMasks, pose: Any) -> bool:
+        """Whether some arc of the search from ``pose`` still reaches unobserved ground (or
+        leaves the map) before a blocked cell: a frontier route's end stays one until the map
+        has grown past it."""
+        c = self.config
+        res = masks.resolution_m
+        r = self.disc_radius_m(res)
+        x, y, yaw = (float(v) for v in pose)
+        ds = c.step_m / c.samples_per_step
+        core = self._core
+        x0, y0 = masks.origin_xy
+        hard, unknown = masks.hard, masks.unknown
+        for kappa in self.curvatures:
+            for j in range(1, c.samples_per_step + 1):
+                qx, qy, qyaw = core.arc_pose(x, y, yaw, float(kappa), j * ds)
+                if core.disc_hit(hard, qx, qy, qyaw, x0, y0, res, self.disc_offsets_m, r,
+                                 False):
+                    break
+                if core.disc_hit(unknown, qx, qy, qyaw, x0, y0, res, self.disc_offsets_m, r,
+                                 True):
+                    return True
+        return False
 
     def route_cost(self, grids: SearchGrids, poses: np.ndarray, start_xy: Any
                    ) -> tuple[float, int, int]:
@@ -293,6 +363,35 @@ class RouteSearch:
                        grids.origin_xy[1] + (uniq[:, 0] + 0.5) * res], axis=1)
         order = np.argsort(np.hypot(xy[:, 0] - gx, xy[:, 1] - gy), kind="stable")
         return xy[order]
+
+
+def describe_blockage(grids: SearchGrids, blocked_xy: np.ndarray) -> str:
+    """What closes the way, from the cells ``blocked_xy`` that closed the search's arcs: the
+    connected group of each kind of blocked cells they lie in (a forbidden area, which may be
+    everything off the road, by the extent of the blocking cells only), largest first."""
+    if blocked_xy.size == 0:
+        return "every way ends in known blocked cells"
+    res = grids.resolution_m
+    x0, y0 = grids.origin_xy
+    ix = np.floor((blocked_xy[:, 0] - x0) / res).astype(int)
+    iy = np.floor((blocked_xy[:, 1] - y0) / res).astype(int)
+    found = []
+    for k, name in enumerate(BLOCK_KINDS, start=1):
+        labels, _ = ndimage.label(grids.hard_kind == k, structure=np.ones((3, 3), bool))
+        here = labels[iy, ix]
+        for g in np.unique(here[here > 0]):
+            if name == "forbidden":
+                cy, cx = iy[here == g], ix[here == g]
+            else:
+                cy, cx = np.nonzero(labels == g)
+            found.append((cy.size, name, cy, cx))
+    parts = []
+    for count, name, cy, cx in sorted(found, key=lambda f: -f[0]):
+        parts.append(
+            f"{name} at x {x0 + cx.min() * res:.1f}..{x0 + (cx.max() + 1) * res:.1f} m, "
+            f"y {y0 + cy.min() * res:.1f}..{y0 + (cy.max() + 1) * res:.1f} m "
+            f"({count} cells, H up to {grids.height_m[cy, cx].max():.2f} m)")
+    return "; ".join(parts)
 
 
 def local_goal(reference_xy: np.ndarray, goal_xy: Any, pose_xy: Any, snapshot: MapSnapshot,

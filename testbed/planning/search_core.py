@@ -57,6 +57,46 @@ def pose_status(
     return status, cell_y, cell_x
 
 
+def disc_hit(
+    mask: np.ndarray, x: float, y: float, yaw: float, x0: float, y0: float, res: float,
+    disc_offsets: np.ndarray, disc_radius: float, off_grid: bool,
+) -> bool:
+    """Whether a disc of the car at rear-axle pose ``(x, y, yaw)`` reaches a ``mask`` cell: a
+    cell whose centre lies within ``disc_radius`` of the centre of the disc's cell (the same
+    test as a distance transform read at that cell). A disc off the grid counts as
+    ``off_grid``."""
+    ny, nx = mask.shape
+    c = math.cos(yaw)
+    s = math.sin(yaw)
+    reach = math.ceil(disc_radius / res)
+    r2 = (disc_radius / res) ** 2
+    for k in range(disc_offsets.size):
+        ix = math.floor((x + disc_offsets[k] * c - x0) / res)
+        iy = math.floor((y + disc_offsets[k] * s - y0) / res)
+        if ix < 0 or iy < 0 or ix >= nx or iy >= ny:
+            if off_grid:
+                return True
+            continue
+        for jy in range(max(iy - reach, 0), min(iy + reach + 1, ny)):
+            for jx in range(max(ix - reach, 0), min(ix + reach + 1, nx)):
+                if mask[jy, jx] and (jy - iy) ** 2 + (jx - ix) ** 2 < r2:
+                    return True
+    return False
+
+
+def first_hit(
+    mask: np.ndarray, poses: np.ndarray, x0: float, y0: float, res: float,
+    disc_offsets: np.ndarray, disc_radius: float, off_grid: bool,
+) -> int:
+    """The index of the first of the rear-axle ``poses`` (n, 3) at which :func:`disc_hit`
+    holds, -1 when none."""
+    for i in range(poses.shape[0]):
+        if disc_hit(mask, poses[i, 0], poses[i, 1], poses[i, 2], x0, y0, res, disc_offsets,
+                    disc_radius, off_grid):
+            return i
+    return -1
+
+
 def sample_cost(
     x: float, y: float, yaw: float, penalty: np.ndarray, deviation: np.ndarray,
     x0: float, y0: float, res: float, disc_offsets: np.ndarray, w_dev: float,

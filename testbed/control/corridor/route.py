@@ -98,7 +98,17 @@ class RoutePart:
         key = (s_end, hard_end, lo_o.tobytes(), hi_o.tobytes())
         if key in cache:  # another policy made the same choices: the same corridor
             return dataclasses.replace(cache[key], name=policy)
-        route = self._route(stations, lo_o, hi_o, s_end, s0, d0, psi0, ref_d)
+        # a band that ends at something known and squeezes the reference out on its way there
+        # (an edge at an angle across it): the plan stops before the end, so the route does
+        # not swerve into the last sliver of band; it ignores the band from where the
+        # reference leaves it for good
+        s_steer = s_end
+        if hard_end:
+            inside = (lo_o[:i_end] <= ref_d[:i_end] + 1e-9) & (ref_d[:i_end] <= hi_o[:i_end] + 1e-9)
+            if inside[: i0 + 1].all() and not inside[-1]:
+                k = i_end - int(np.argmax(inside[::-1]))  # first station of the last outside run
+                s_steer = min(s_end, float(stations[k]))
+        route = self._route(stations, lo_o, hi_o, s_steer, s0, d0, psi0, ref_d)
         # 2. the band the NLP may use: the free run (unobserved cells blocked) around the
         #    route at each station; where there is none, or the route leaves the known-free
         #    band, the corridor ends and the plan must stop before it
