@@ -22,17 +22,23 @@ In none of them does any part of the car touch a curb, cone, pole or wall.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from run_checks import (
+    RISK_TOLERANCE_J,
+    assert_border_speeds_within,
+    assert_footprint_allowed,
+    assert_no_forbidden_contacts,
+    hits_on,
+    touched,
+)
 
 from testbed.logs.reader import read_log
 from testbed.loop.config import RunOptions
 from testbed.loop.runner import ClosedLoop, RunResult
-from testbed.risk import max_speed_for_energy_mps
 from testbed.robot.config import load_robot
 from testbed.world import load_scenario
 
@@ -40,10 +46,6 @@ pytestmark = pytest.mark.slow  # closed-loop runs: `pytest -m "not slow"` skips 
 
 WORLDS = Path(__file__).resolve().parents[1] / "worlds"
 BUMP = "speed_bump"
-#: physical speed tracking of the commanded speed (motor lag, pitch on the ramp)
-SPEED_TOLERANCE = 0.05
-#: the verifier's threshold is exact; logging rounds nothing, so only float noise is allowed
-RISK_TOLERANCE_J = 1e-6
 
 
 def _run(tmp_path_factory, scenario: str, risk: float, seed: int = 0, **kw) -> tuple:
@@ -80,32 +82,20 @@ def run_closed(tmp_path_factory):
 
 
 def _touched(log) -> set[str]:
-    """Every object any wheel touched, from the 200 Hz /wheels/contact log."""
-    names = set()
-    for m in log.topic("/wheels/contact"):
-        names |= {w["touching"] for w in m.data["wheels"].values()}
-    return names - {"", "ground"}
+    return touched(log)
 
 
 def _assert_no_forbidden_contacts(result: RunResult, log) -> None:
-    assert result.collision is None, result.collision
-    touched = _touched(log)
-    assert not {n for n in touched if n.startswith(("curb", "cone", "light_pole", "building",
-                                                    "sidewalk"))}, touched
+    assert_no_forbidden_contacts(result, log)
 
 
 def _bump_hits(result: RunResult) -> list[dict]:
-    return [i for i in result.impacts if i["obstacle"] == BUMP]
+    return hits_on(result, BUMP)
 
 
 def _assert_border_speeds_within(result: RunResult, threshold_j: float) -> None:
     robot = load_robot(load_scenario(WORLDS / "speed_bump.toml").robot_path)
-    for hit in _bump_hits(result):
-        limit = max_speed_for_energy_mps(
-            threshold_j, hit["height_m"], stiffness_n_per_m=robot.tyre_stiffness_n_per_m,
-            mass_kg=robot.mass_kg, wheel_radius_m=robot.wheel_radius_m,
-        )
-        assert hit["speed_mps"] <= limit * (1 + SPEED_TOLERANCE), (hit, limit)
+    assert_border_speeds_within(result, BUMP, threshold_j, robot)
 
 
 def test_zero_joule_goes_around_the_bump_through_the_other_lane(run_0j) -> None:
@@ -189,14 +179,7 @@ def test_closed_lane_at_zero_joule_keeps_out_of_the_lane_and_off_the_bump(run_cl
     robot = load_robot(scenario.robot_path)
     states = [m.data for m in log.topic("/vehicle/state")]
     # The car's whole footprint (wheel contact rectangle) stays out of the closed lane.
-    half = 0.5 * (robot.track_m + robot.wheel_width_m)
-    for s in states:
-        c, si = math.cos(s["yaw_rad"]), math.sin(s["yaw_rad"])
-        for dx in (0.0, robot.wheelbase_m):
-            for dy in (-half, half):
-                x = s["x_m"] + c * dx - si * dy
-                y = s["y_m"] + si * dx + c * dy
-                assert not scenario.world.forbidden_mask(np.array([x]), np.array([y]))[0], s
+    assert_footprint_allowed(log, scenario.world, robot)
     final_x = states[-1]["x_m"] + robot.wheelbase_m + robot.wheel_radius_m
     assert final_x < 10.13  # the front of the front wheels is short of the bump's border
     assert result.stop_reason is not None and result.stop_reason.startswith("at rest")

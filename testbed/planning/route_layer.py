@@ -50,7 +50,10 @@ class RouteLayerConfig:
     on_reference_m: float = param(0.2, ge=0.0,
                                   doc="a route this close to the reference is the reference (m)")
     rejoin_m: float = param(8.0, gt=0.0, doc="fade from the route's end back to the reference (m)")
+    past_goal_m: float = param(3.0, gt=0.0, doc="reference handed past a route to the goal (m)")
     simplify_m: float = param(0.02, gt=0.0, doc="tolerance of the handed-over polyline (m)")
+    goal_share: float = param(0.3, gt=0.0, le=1.0,
+                              doc="share of the goal tolerance a route must end within")
     search_pad_m: float = param(6.0, gt=0.0,
                                 doc="map read by a search around the robot and the goal (m)")
     occlusion_gap_m: float = param(0.6, ge=0.0, doc="the planner view's gap fill (m)")
@@ -140,7 +143,9 @@ class RouteLayer:
                              + ([] if current is None else [current[:, :2]]))
             masks = self._masks(snapshot, forbidden, threshold_j, span, self.config.search_pad_m)
             grids = self.search.grids(masks, ref)
-            new = self.search.search(grids, pose, goal, goal_tolerance_m)
+            # the route ends near the goal itself (the car's tracking takes the rest of the
+            # tolerance): a route ending at its edge, at an angle, leads the car past it
+            new = self.search.search(grids, pose, goal, c.goal_share * goal_tolerance_m)
             self._last_search_s = time_s
             self.searches += 1
             self.plan_ms.append(new.plan_ms)
@@ -168,7 +173,8 @@ class RouteLayer:
         if self._handed is None or self._handed[0] is not self.route:
             poses = self.route.poses_xy_yaw
             on_ref = self._on_reference(poses, ref)
-            self._handed = (self.route, on_ref, ref if on_ref else self._handed_over(poses, ref))
+            self._handed = (self.route, on_ref, ref if on_ref else self._handed_over(
+                poses, ref, self.route.ended == "goal"))
         info["on_reference"] = self._handed[1]
         return RouteUpdate(self._handed[2], self.route, searched, switched, None, info)
 
@@ -265,9 +271,11 @@ class RouteLayer:
         return bool(gap.max() <= self.config.same_route_m)
 
     # -- what the NMPC gets ----------------------------------------------------------------
-    def _handed_over(self, route: np.ndarray, ref: np.ndarray) -> np.ndarray:
-        """The route ahead, then the reference shifted by the route end's offset and faded
-        back onto it over ``rejoin_m``; simplified to ``simplify_m``."""
+    def _handed_over(self, route: np.ndarray, ref: np.ndarray, to_goal: bool) -> np.ndarray:
+        """The route, then the reference shifted by the route end's offset and faded back onto
+        it over ``rejoin_m`` (``to_goal``: only ``past_goal_m`` of it: the run ends at the
+        goal, and the NMPC's corridor is not steered by what lies past it); simplified to
+        ``simplify_m``."""
         c = self.config
         end = route[-1]
         geo = path_geometry(ref)
@@ -275,8 +283,9 @@ class RouteLayer:
         px = np.interp(s_end, geo.s_cum_m, geo.points_xy[:, 0])
         py = np.interp(s_end, geo.s_cum_m, geo.points_xy[:, 1])
         offset = np.array([end[0] - px, end[1] - py])
-        tail_s = np.arange(s_end + 0.5, geo.length_m + 1e-9, 0.5)
-        if tail_s.size == 0 or geo.length_m - s_end < 0.5:
+        stop_s = min(geo.length_m, s_end + c.past_goal_m) if to_goal else geo.length_m
+        tail_s = np.arange(s_end + 0.5, stop_s + 1e-9, 0.5)
+        if tail_s.size == 0 or stop_s - s_end < 0.5:
             # past the reference's end: straight on along the route's last heading
             tail = end[:2] + np.outer([2.0, 5.0], [math.cos(end[2]), math.sin(end[2])])
         else:
@@ -284,7 +293,7 @@ class RouteLayer:
             tail = np.stack([np.interp(tail_s, geo.s_cum_m, geo.points_xy[:, 0]),
                              np.interp(tail_s, geo.s_cum_m, geo.points_xy[:, 1])], axis=1)
             tail = tail + fade[:, None] * offset
-            if geo.length_m > tail_s[-1] + 1e-6:
+            if not to_goal and geo.length_m > tail_s[-1] + 1e-6:
                 tail = np.vstack([tail, geo.points_xy[-1]])
         points = np.vstack([route[:, :2], tail])
         return simplify(points, c.simplify_m)

@@ -60,7 +60,8 @@ class RouteSearchConfig:
                                           doc="cost per metre per metre off the reference")
     curvature_weight_m: float = param(0.5, ge=0.0, doc="cost of |curvature| per metre (m^2)")
     switch_weight_m2: float = param(2.0, ge=0.0, doc="cost of a curvature change (m^2)")
-    max_expansions: int = param(30000, ge=1, doc="search effort cap")
+    max_expansions: int = param(12000, ge=1, doc="search effort cap (~70 ms)")
+    heuristic_weight: float = param(1.5, ge=1.0, doc="weighted A*'s factor on the heuristic")
     # a car already inside the clearance (the NMPC keeps only its own, smaller margin) may
     # drive away: the clearance grows from the bare footprint at the start over this distance
     clearance_ramp_m: float = param(1.5, ge=0.0, doc="distance to reach the full clearance (m)")
@@ -266,7 +267,8 @@ class RouteSearch:
                 self.disc_offsets_m, r, self.body_radius_m, c.clearance_ramp_m, exempt,
                 self.curvatures, c.step_m,
                 c.samples_per_step, c.cell_m, c.heading_bins, c.deviation_weight_per_m,
-                c.curvature_weight_m, c.switch_weight_m2, c.max_expansions, max_nodes))
+                c.curvature_weight_m, c.switch_weight_m2, c.max_expansions, max_nodes,
+                c.heuristic_weight))
         del n_nodes
         blocked_xy = self._blocked_cells(grids, blocked[:n_blocked], gx, gy)
         if end < 0:

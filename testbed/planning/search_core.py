@@ -137,7 +137,7 @@ def hybrid_astar(
     disc_offsets: np.ndarray, disc_radius: float, disc_radius_start: float, ramp_m: float,
     exempt_radius: float, curvatures: np.ndarray, step_m: float, n_sub: int, cell_m: float,
     n_heading: int, w_dev: float, w_curvature: float, w_switch: float, max_expansions: int,
-    max_nodes: int,
+    max_nodes: int, heuristic_weight: float,
 ) -> tuple[np.ndarray, np.ndarray, int, int, int, int, np.ndarray, int]:
     """Hybrid A* from the rear-axle start pose towards ``goal``, forward arcs only.
 
@@ -145,7 +145,10 @@ def hybrid_astar(
     points); states are merged on a ``cell_m`` x ``cell_m`` x ``2 pi / n_heading`` lattice.
     The cost of an arc is the integral of :func:`sample_cost` plus ``w_curvature |k| step_m``
     and ``w_switch |k - k_parent|`` (smooth routes); the heuristic is the straight-line
-    distance to the goal (admissible: every metre costs at least 1). The discs' radius grows
+    distance to the goal (admissible: every metre costs at least 1), weighted by
+    ``heuristic_weight`` in the open list's order (weighted A*: a route at most that many
+    times the cheapest one's cost, for far fewer expansions where going around costs much
+    more than the straight line). The discs' radius grows
     from ``disc_radius_start`` at the start to ``disc_radius`` over the first ``ramp_m``: a car
     that stands closer to an obstacle than the full clearance may still drive away from it.
 
@@ -177,21 +180,21 @@ def hybrid_astar(
     nodes[0, 5] = float(k_mid)
     nodes[0, 6] = 0.0
     n_nodes = 1
-    heap = [(math.hypot(goal_x - start_x, goal_y - start_y), 0)]
+    heap = [(heuristic_weight * math.hypot(goal_x - start_x, goal_y - start_y), 0)]
     best_end = -1
     best_end_value = np.inf
     ended = 2
     expansions = 0
     ds = step_m / n_sub
     while len(heap) > 0:
-        f, node = heapq.heappop(heap)
-        if f >= best_end_value:
-            ended = 1
-            break
+        _f, node = heapq.heappop(heap)
         x = nodes[node, 0]
         y = nodes[node, 1]
         yaw = nodes[node, 2]
         g = nodes[node, 3]
+        if g + math.hypot(goal_x - x, goal_y - y) >= best_end_value:
+            ended = 1
+            break
         if math.hypot(goal_x - x, goal_y - y) <= goal_tolerance:
             best_end = node
             ended = 0
@@ -245,7 +248,8 @@ def hybrid_astar(
             nodes[n_nodes, 4] = float(node)
             nodes[n_nodes, 5] = float(ki)
             nodes[n_nodes, 6] = nodes[node, 6] + step_m
-            heapq.heappush(heap, (g_new + math.hypot(goal_x - px, goal_y - py), n_nodes))
+            heapq.heappush(heap, (g_new + heuristic_weight * math.hypot(goal_x - px, goal_y - py),
+                                  n_nodes))
             n_nodes += 1
     if ended == 2 and best_end >= 0:
         ended = 1

@@ -48,7 +48,7 @@ def warm_up() -> None:
     curvatures = np.array([-0.2, 0.0, 0.2])
     hybrid_astar(grid, grid, np.zeros((12, 12)), np.zeros((12, 12)), 0.0, 0.0, 0.1, 0.3, 0.6,
                  0.0, 0.9, 0.6, 0.2, discs, 0.2, 0.1, 0.5, 0.5, curvatures, 0.3, 3, 0.25, 16,
-                 0.5, 0.5, 2.0, 50, 151)
+                 0.5, 0.5, 2.0, 50, 151, 1.5)
     poses = np.array([[0.3, 0.6, 0.0], [0.5, 0.6, 0.0]])
     route_cost(poses, grid, grid, np.zeros((12, 12)), np.zeros((12, 12)), 0.0, 0.0, 0.1, discs,
                0.2, 0.5, 0.3, 0.6, 0.5)

@@ -205,8 +205,11 @@ class CorridorNMPC(ProfilesPart, RoutePart, NLPPart, SolvePart):
         cache: dict = {}
         # a curved reference (a searched route) bends away from the straight frame
         ref_d = reference_offsets(geo, origin, tangent, self._stations)
+        # past the reference's end there is nothing to drive to: the band there does not steer
+        ref_end_s = float((geo.points_xy[-1] - origin) @ tangent)
         for policy in ("reference", "left", "right"):
-            cor = self._corridor(ok, ok_hard, lam_da, hgt, s0, d0, psi0, policy, cache, ref_d)
+            cor = self._corridor(ok, ok_hard, lam_da, hgt, s0, d0, psi0, policy, cache, ref_d,
+                                 ref_end_s)
             # bytes of the rounded bands: as tuples of floats, but without a Python float each
             # (the bands are lattice values, so no -0.0 / 0.0 pair can tell them apart)
             key = (round(cor.s_end, 2), np.round(cor.lo, 2).tobytes(),
@@ -336,9 +339,18 @@ class CorridorNMPC(ProfilesPart, RoutePart, NLPPart, SolvePart):
 
     def adopt_plan(self, poses: np.ndarray, controls: np.ndarray) -> None:
         """The plan that was executed instead of this controller's (the shield's fallback):
-        the next step's warm start shifts it (no multipliers: it is not a solution)."""
+        the next step's warm start shifts it (no multipliers: it is not a solution). A plan of
+        another length (a braking stop longer than the horizon) is cut to the horizon, or held
+        at a stop to fill it, and rolled out again from its first pose."""
         poses = np.array(poses, float)
         controls = np.array(controls, float)
+        n = self.config.horizon_steps
+        if controls.shape[0] != n:
+            held = np.zeros((max(n - controls.shape[0], 0), 2))
+            if controls.shape[0]:
+                held[:, 1] = controls[-1, 1]
+            controls = np.vstack([controls[:n], held])
+            poses = self._simulate(poses[0], controls)
         self._last_plan = (poses, controls)
         self._last_w = np.concatenate([poses.reshape(-1), controls.reshape(-1)])
         self._last_duals = None

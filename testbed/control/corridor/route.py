@@ -64,7 +64,7 @@ class RoutePart:
     def _corridor(
         self, ok: np.ndarray, ok_hard: np.ndarray, lam_da: np.ndarray, hgt: np.ndarray,
         s0: float, d0: float, psi0: float, policy: str, cache: dict | None = None,
-        ref_d: np.ndarray | None = None,
+        ref_d: np.ndarray | None = None, ref_end_s: float = math.inf,
     ) -> _Corridor:
         """The free band of one route policy, the route inside it and its hazard profiles.
 
@@ -76,7 +76,9 @@ class RoutePart:
         (:meth:`_footprint_free`). ``cache``: a dict shared by the calls of one control step
         (the free runs of each station, and corridors already built for the same band).
         ``ref_d``: the reference's lateral offset at each station (None: 0, a reference along
-        the frame), which the "reference" policy keeps nearest and the route is drawn to.
+        the frame), which the "reference" policy keeps nearest and the route is drawn to;
+        ``ref_end_s``: the station of the reference's end (the band beyond does not steer the
+        route).
         """
         cache = {} if cache is None else cache
         stations, lat = self._stations, self._lat
@@ -102,12 +104,12 @@ class RoutePart:
         # (an edge at an angle across it): the plan stops before the end, so the route does
         # not swerve into the last sliver of band; it ignores the band from where the
         # reference leaves it for good
-        s_steer = s_end
+        s_steer = min(s_end, ref_end_s)
         if hard_end:
             inside = (lo_o[:i_end] <= ref_d[:i_end] + 1e-9) & (ref_d[:i_end] <= hi_o[:i_end] + 1e-9)
             if inside[: i0 + 1].all() and not inside[-1]:
                 k = i_end - int(np.argmax(inside[::-1]))  # first station of the last outside run
-                s_steer = min(s_end, float(stations[k]))
+                s_steer = min(s_steer, float(stations[k]))
         route = self._route(stations, lo_o, hi_o, s_steer, s0, d0, psi0, ref_d)
         # 2. the band the NLP may use: the free run (unobserved cells blocked) around the
         #    route at each station; where there is none, or the route leaves the known-free
