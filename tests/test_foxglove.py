@@ -287,6 +287,7 @@ def _log_one_of_each(log: McapLogger, t: float, robot, once: bool) -> None:
     log.log_grid("/map/lambda", t, (-1.0, 2.0), 0.1, np.ones((3, 4)), "lambda")
     log.log_grid("/map/elevation", t, (-1.0, 2.0), 0.1, np.zeros((3, 4)), "elevation")
     log.log_plan(t, np.array([[0, 0, 0], [1, 0, 0.5]]))
+    log.log_route(t, np.array([[0.0, 0.0], [5.0, 0.0], [8.0, 2.0]]))
     log.log_json("/vehicle/state", t, {"time_s": t, "x_m": t, "y_m": 0.0, "z_m": 0.0,
                  "yaw_rad": 0.0, "roll_rad": 0.0, "pitch_rad": 0.0, "speed_mps": 1.0,
                  "steer_rad": 0.0})
@@ -316,9 +317,9 @@ def test_live_view_serves_every_topic(tmp_path) -> None:
     try:
         server = log.live
         assert isinstance(server, LiveServer) and server.port > 0
-        topics = {"/tf", "/lidar/points", "/map/lambda", "/map/elevation", "/plan", "/scene",
-                  "/impacts/markers", "/vehicle/state", "/control", "/wheels/contact",
-                  "/impacts", "/run/events"}
+        topics = {"/tf", "/lidar/points", "/map/lambda", "/map/elevation", "/plan", "/route",
+                  "/scene", "/impacts/markers", "/vehicle/state", "/control",
+                  "/wheels/contact", "/impacts", "/run/events"}
         received: dict[str, list[tuple[int, bytes]]] = {}
         # foxglove-sdk 0.30's server speaks "foxglove.sdk.v1" (it refuses the older
         # "foxglove.websocket.v1" with HTTP 400)

@@ -119,6 +119,9 @@ class Command:
             that ends "stopped" gives it in its stop reason.
         none_reason: set by :meth:`none`: the controller has no acceptable command; the shield
             falls back and logs this reason.
+        route_xy: optional ``(K, 2)`` polyline the controller follows beyond its plan (a
+            searched route); logged on ``/route`` whenever it changes (the scenario's reference
+            is logged there at the start). Not checked: the plan is what is executed.
     """
 
     speed_mps: float
@@ -127,6 +130,7 @@ class Command:
     predicted_risk_j: float | None = None
     diagnostics: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     none_reason: str | None = None
+    route_xy: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "speed_mps", float(self.speed_mps))

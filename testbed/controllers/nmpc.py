@@ -107,31 +107,34 @@ class NMPCController:
             nmpc.adopt_plan(executed.poses_xy_yaw, executed.controls)
         reference = observation.reference_xy
         route_info: dict[str, Any] = {}
+        route_xy = None
         if self._routes is not None:
             update = self._routes.update(
                 observation.time_s, observation.pose_xy_yaw, observation.map,
                 observation.forbidden, reference, observation.goal_xy,
                 observation.goal_tolerance_m, observation.risk_threshold_j)
-            reference = update.reference_xy
+            reference = route_xy = update.reference_xy
             route_info = {f"route_{k}": v for k, v in update.info.items()}
             if update.no_route is not None:
                 route_info["no_route"] = update.no_route
         r = nmpc.step(observation.pose_xy_yaw, observation.map, reference,
                       observation.risk_threshold_j, forbidden=observation.forbidden)
-        command = command_from_result(r, nmpc.config.dt_s)
+        command = command_from_result(r, nmpc.config.dt_s, route_xy)
         command.diagnostics.update(route_info)
         self._last_controls = None if command.plan is None else command.plan.controls
         return command
 
 
-def command_from_result(r: Any, dt_s: float) -> Command:
+def command_from_result(r: Any, dt_s: float, route_xy: np.ndarray | None = None) -> Command:
     """The :class:`~testbed.control.api.Command` of one
-    :class:`~testbed.control.nmpc.ControlResult` (plan intervals of ``dt_s``)."""
+    :class:`~testbed.control.nmpc.ControlResult` (plan intervals of ``dt_s``), following
+    ``route_xy``."""
     diagnostics = {"solver_ms": r.solver_ms, "iterations": r.iterations, "guess": r.guess,
                    "attempts": "; ".join(r.candidates), "status": r.status}
     if r.no_plan is not None:
-        return Command.none(r.no_plan, diagnostics)
+        return dataclasses.replace(Command.none(r.no_plan, diagnostics), route_xy=route_xy)
     return Command(float(r.speed_mps), float(r.steer_rad),
                    Plan(r.plan_speeds, r.plan_steers, dt_s, r.plan_xy_yaw),
-                   predicted_risk_j=float(r.exact_risk_j), diagnostics=diagnostics)
+                   predicted_risk_j=float(r.exact_risk_j), diagnostics=diagnostics,
+                   route_xy=route_xy)
 

@@ -29,6 +29,7 @@ from testbed.logs.topics import (
     LAMBDA_TOPIC,
     PLAN_TOPIC,
     POINTS_TOPIC,
+    ROUTE_TOPIC,
     SCENE_TOPIC,
     VEHICLE_STATE_TOPIC,
     WHEELS_TOPIC,
@@ -65,7 +66,7 @@ def _plot(title: str, paths: list[dict[str, Any]], y_label: str) -> dict[str, An
 
 def _three_d() -> dict[str, Any]:
     return {
-        "foxglovePanelTitle": "3D: scene, car, lidar, Lambda-Field, plan, impacts",
+        "foxglovePanelTitle": "3D: scene, car, lidar, Lambda-Field, plan, route, impacts",
         "cameraState": {
             "distance": 9.0, "perspective": True, "phi": 55.0, "thetaOffset": 135.0,
             "target": [0.0, 0.0, 0.0], "targetOffset": [0.0, 0.0, 0.0],
@@ -102,6 +103,10 @@ def _three_d() -> dict[str, Any]:
             PLAN_TOPIC: {
                 "visible": True, "type": "line", "lineWidth": 0.05,
                 "gradient": ["#00ff66ff", "#00ff6640"],
+            },
+            ROUTE_TOPIC: {
+                "visible": True, "type": "line", "lineWidth": 0.03,
+                "gradient": ["#3399ffcc", "#3399ffcc"],
             },
             IMPACT_MARKERS_TOPIC: {"visible": True},
         },

@@ -14,6 +14,9 @@ POINTS_TOPIC = "/lidar/points"
 LAMBDA_TOPIC = "/map/lambda"
 ELEVATION_TOPIC = "/map/elevation"
 PLAN_TOPIC = "/plan"
+#: The path the controller follows beyond its plan (a searched route; else the reference),
+#: logged when it changes.
+ROUTE_TOPIC = "/route"
 #: The static world meshes (once) and the car's body and wheels (once, in ``base_link``).
 SCENE_TOPIC = "/scene"
 #: One sphere + text per detected impact, at its contact point (world frame).

@@ -57,6 +57,7 @@ from testbed.logs.topics import (
     IMPACT_MARKERS_TOPIC,
     LAYOUT_METADATA_NAME,
     LIDAR_FRAME,
+    ROUTE_TOPIC,
     SCENE_TOPIC,
     WORLD_FRAME,
 )
@@ -170,7 +171,8 @@ def _json_info(topic: str, schema: Mapping[str, Any]) -> tuple[str, str, str, st
 #: The Foxglove-typed topics a run logs, and their message types.
 PROTO_TOPICS: dict[str, Any] = {
     "/tf": FrameTransform, "/lidar/points": PointCloud, "/map/lambda": Grid,
-    "/map/elevation": Grid, "/plan": PosesInFrame, SCENE_TOPIC: SceneUpdate,
+    "/map/elevation": Grid, "/plan": PosesInFrame, ROUTE_TOPIC: PosesInFrame,
+    SCENE_TOPIC: SceneUpdate,
     IMPACT_MARKERS_TOPIC: SceneUpdate,
 }
 
@@ -428,6 +430,17 @@ class McapLogger:
         ]
         msg = PosesInFrame(timestamp=_stamp(time_s), frame_id=WORLD_FRAME, poses=poses)
         self._add(self._proto_channel("/plan", msg), time_s, msg.SerializeToString())
+
+    def log_route(self, time_s: float, points_xy: np.ndarray, z_m: float = 0.0) -> None:
+        """``/route`` foxglove.PosesInFrame of the (K, 2) polyline the controller follows, each
+        point heading along the segment that leaves it (the last along the one before)."""
+        p = np.asarray(points_xy, float)
+        d = np.diff(p, axis=0)
+        yaw = np.arctan2(d[:, 1], d[:, 0]) if d.size else np.zeros(0)
+        yaw = np.concatenate([yaw, yaw[-1:]]) if yaw.size else np.zeros(len(p))
+        poses = [_pose((x, y, z_m), yaw_to_quat(h)) for (x, y), h in zip(p, yaw, strict=True)]
+        msg = PosesInFrame(timestamp=_stamp(time_s), frame_id=WORLD_FRAME, poses=poses)
+        self._add(self._proto_channel(ROUTE_TOPIC, msg), time_s, msg.SerializeToString())
 
     def log_scene(self, time_s: float, meshes: Iterable[SceneMesh]) -> None:
         """``/scene`` foxglove.SceneUpdate with one triangle-list entity per static object."""

@@ -243,6 +243,8 @@ class Episode:
         ))
         self.reference = np.asarray(self.scenario.reference_path_xy, dtype=float)
         self.goal = np.asarray(self.scenario.goal_xy, dtype=float)
+        recorder.log_route(0.0, self.reference)
+        self._route_logged: np.ndarray | None = self.reference
         recorder.log_scene(
             0.0,
             [SceneMesh(o.name, o.kind, o.mesh.vertices, o.mesh.faces) for o in static_objects],
@@ -314,6 +316,12 @@ class Episode:
         if decision.fault is not None:
             recorder.event(t, "controller fault", decision.fault)
         recorder.log_plan(t, decision.executed.poses_xy_yaw)
+        route = command.route_xy if isinstance(command, Command) else None
+        if route is not None and route is not self._route_logged and not (
+                np.shape(route) == np.shape(self._route_logged)
+                and np.array_equal(route, self._route_logged)):
+            recorder.log_route(t, np.asarray(route, float))
+            self._route_logged = route
         self.timers.add("logging", t0)
         monitor = getattr(recorder, "monitor", None)
         n_impacts = 0 if monitor is None else len(monitor.impacts)

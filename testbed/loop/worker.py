@@ -52,7 +52,8 @@ from testbed.mapping import MapSnapshot
 
 #: Recorder calls forwarded to the worker's :class:`InlineRecorder` as they are.
 _FORWARDED = frozenset({
-    "log_json", "log_transform", "log_point_cloud", "log_grid", "log_plan", "log_scene",
+    "log_json", "log_transform", "log_point_cloud", "log_grid", "log_plan", "log_route",
+    "log_scene",
     "add_metadata", "start_contacts", "vehicle_speed", "event", "flush", "log_car",
 })
 
