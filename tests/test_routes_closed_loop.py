@@ -92,8 +92,29 @@ def _states(log) -> np.ndarray:
 def _checks(result, log, threshold_j: float, outcome: str = "goal") -> None:
     assert result.outcome == outcome, (result.outcome, result.stop_reason)
     assert max_predicted_risk_j(log) <= threshold_j + RISK_TOLERANCE_J
-    assert result.shield_counts["over_threshold"] == 0
+    assert result.shield["over_threshold"] == 0
     assert_no_forbidden_contacts(result, log)
+
+
+def _wheels_clear_of(states: np.ndarray, robot, centre_xy, heading: float, depth_m: float,
+                     width_m: float) -> float:
+    """The smallest margin by which the wheels' contact rectangle (rear axle to front axle,
+    track plus a tyre's width across, its sides sampled every 5 cm) stays outside an object's
+    rectangle, over every state: negative when a point of it was inside."""
+    half = 0.5 * (robot.track_m + robot.wheel_width_m)
+    along = np.arange(0.0, robot.wheelbase_m + 1e-9, 0.05)
+    across = np.arange(-half, half + 1e-9, 0.05)
+    pts = np.array([(a, b) for a in along for b in (-half, half)]
+                   + [(a, b) for a in (0.0, robot.wheelbase_m) for b in across])
+    t = np.array([math.cos(heading), math.sin(heading)])
+    n = np.array([-t[1], t[0]])
+    c, s = np.cos(states[:, 3]), np.sin(states[:, 3])
+    x = states[:, 0:1] + c[:, None] * pts[None, :, 0] - s[:, None] * pts[None, :, 1]
+    y = states[:, 1:2] + s[:, None] * pts[None, :, 0] + c[:, None] * pts[None, :, 1]
+    u = (x - centre_xy[0]) * t[0] + (y - centre_xy[1]) * t[1]
+    v = (x - centre_xy[0]) * n[0] + (y - centre_xy[1]) * n[1]
+    outside = np.maximum(np.abs(u) - 0.5 * depth_m, np.abs(v) - 0.5 * width_m)
+    return float(outside.min())
 
 
 def _offset_beside(states: np.ndarray, centre_xy, heading: float, depth_m: float
@@ -115,10 +136,11 @@ def test_zero_joule_goes_around_a_bump_after_a_bend_or_on_a_diagonal(run, scene)
     _checks(result, log, 0.0)
     assert "speed_bump" not in touched(log) and not hits_on(result, "speed_bump")
     bump = scenario.world.speed_bumps[0]
-    across = _offset_beside(_states(log), (bump.x_m, bump.y_m), bump.heading_rad, bump.depth_m)
-    # the wheels' rectangle stays clear of the bump's 3 m width on one side
-    half = 0.5 * (robot.track_m + robot.wheel_width_m)
-    assert np.all(np.abs(across) > 0.5 * bump.width_m + half)
+    states = _states(log)
+    # the wheels' rectangle stays clear of the bump, passing it on one side
+    assert _wheels_clear_of(states, robot, (bump.x_m, bump.y_m), bump.heading_rad,
+                            bump.depth_m, bump.width_m) > 0.0
+    across = _offset_beside(states, (bump.x_m, bump.y_m), bump.heading_rad, bump.depth_m)
     assert len(set(np.sign(across))) == 1
     if scenario.world.road is not None:
         assert_footprint_allowed(log, scenario.world, robot)
@@ -184,22 +206,24 @@ def test_an_obstacle_seen_late_behind_a_corner_is_passed_around(run, threshold_j
 
 
 def test_two_hazards_in_a_row_take_two_lane_changes_at_zero_joule(run) -> None:
-    result, log, _, _ = run("two_bumps", 0.0)
+    result, log, _, robot = run("two_bumps", 0.0)
     _checks(result, log, 0.0)
     assert not ({"bump_lane_0", "bump_lane_1"} & touched(log))
     states = _states(log)
+    for centre in ((10.5, -1.5), (22.5, 1.59)):
+        assert _wheels_clear_of(states, robot, centre, 0.0, 0.74, 3.0) > 0.0
     first = _offset_beside(states, (10.5, -1.5), 0.0, 0.74)
     second = _offset_beside(states, (22.5, 1.59), 0.0, 0.74)
-    assert np.all(first > 1.5 + 0.35)  # in lane 1, its wheels clear of the first bump
-    assert np.all(second < -1.5 - 0.35)  # back in lane 0 beside the second
+    assert np.all(first > 0.0)  # in lane 1 beside the first bump (lane 0's)
+    assert np.all(second < 0.0)  # back in lane 0 beside the second (lane 1's)
 
 
 @pytest.mark.parametrize("threshold_j", [0.0, 3.0, 40.0])
 def test_a_cone_in_the_lane_is_passed_around_at_every_threshold(run, threshold_j) -> None:
     result, log, _, robot = run("lane_cone", threshold_j)
     _checks(result, log, threshold_j)
-    across = _offset_beside(_states(log), (12.0, -1.5), 0.0, 0.4)
-    assert np.all(np.abs(across) > 0.5 * (robot.track_m + robot.wheel_width_m) + 0.2)
+    # the cone's base is 0.4 m across
+    assert _wheels_clear_of(_states(log), robot, (12.0, -1.5), 0.0, 0.4, 0.4) > 0.0
 
 
 def test_a_bump_across_both_lanes_stops_the_car_at_zero_joule_and_says_why(run) -> None:

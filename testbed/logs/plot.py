@@ -2,7 +2,8 @@
 
 - ``path_lambda.png`` (paper Fig. 3 / top of Fig. 2): the driven path and the reference path over
   the Lambda-Field (a mosaic of every ``/map/lambda`` grid in the log, latest value per cell),
-  with the static obstacles of ``/scene`` outlined.
+  with the static obstacles of ``/scene`` outlined and the routes the controller followed
+  (``/route``, when it logged its own: a searched route each time it changed).
 - ``timeseries.png`` (bottom of Fig. 2): speed (measured and commanded), predicted risk of the
   executed plan (the shield's fallbacks marked) and measured wheel energy over time, with the
   time any wheel spends on each obstacle shaded.
@@ -128,6 +129,11 @@ def plot_log(log_path: str | Path, out_dir: str | Path) -> list[Path]:
     if ref:
         ref = np.asarray(ref, dtype=float)
         ax.plot(ref[:, 0], ref[:, 1], color="tab:green", ls="--", lw=1.5, label="reference")
+    routes = [np.array([(p.position.x, p.position.y) for p in m.data.poses])
+              for m in log.topic("/route")[1:]]  # the first is the scenario's reference
+    for k, route in enumerate(routes):
+        ax.plot(route[:, 0], route[:, 1], color="tab:orange", lw=0.8, alpha=0.35,
+                label="searched routes (each change)" if k == 0 else None)
     ax.plot(xy[:, 0], xy[:, 1], color="tab:blue", lw=2.0, label="driven path (rear axle)")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
