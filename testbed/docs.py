@@ -2,7 +2,9 @@
 
 ``testbed report measure`` runs what the tables show and writes the JSON into
 ``docs/results/`` with the machine and the date: the paper's runs (``paper.json``), the shipped
-controllers on the paper's scene (``controllers.json``) and a series of every benchmark
+controllers on the paper's scene (``controllers.json``), the scenes beyond the paper's road
+(``routes.json``, and the figure of a searched route, ``docs/figures/routes-*.png``, drawn from
+its run's log by ``testbed plot``) and a series of every benchmark
 (``bench.json``: each benchmark run ``--runs`` times as its own ``testbed bench NAME --json``
 process). ``testbed report render`` rewrites the README's generated blocks from those files;
 ``testbed report check`` exits 1 when the README differs from what ``render`` would write
@@ -43,7 +45,26 @@ CONTROLLER_RUNS = (
     ("speed-cap", "speed-cap", {}, False),
 )
 CONTROLLER_RUNS_OPTIONS = {label: options for label, _, options, _ in CONTROLLER_RUNS}
-BENCHMARKS = ("physics", "lidar", "mapping", "nmpc", "loop", "evaluate")
+#: (scene, scenario file relative to the repository, threshold J) beyond the paper's road; the
+#: first is the README's figure of a searched route
+ROUTE_RUNS = (
+    ("corner, bump after it", "worlds/corner_bump.toml", 0.0),
+    ("corner, bump after it", "worlds/corner_bump.toml", 3.0),
+    ("S-curve, bump in lane 0", "worlds/s_curve.toml", 0.0),
+    ("open area, bend, bump after it", "worlds/open_area.toml", 0.0),
+    ("open area, bend, bump after it", "worlds/open_area.toml", 3.0),
+    ("open area, bend, bump after it", "worlds/open_area.toml", 40.0),
+    ("diagonal route (30 deg)", "suites/worlds/diagonal_bump.toml", 0.0),
+    ("cone in the lane", "tests/worlds/routes/lane_cone.toml", 3.0),
+    ("cone behind a building's corner", "tests/worlds/routes/late_cone.toml", 0.0),
+    ("bumps in lane 0 then lane 1", "tests/worlds/routes/two_bumps.toml", 0.0),
+    ("chamfered curb, 1 cm per cell", "tests/worlds/routes/chamfered_curb_long.toml", 0.0),
+    ("chamfered curb, 2 cm per cell", "tests/worlds/routes/chamfered_curb.toml", 0.0),
+    ("bump across both lanes", "tests/worlds/routes/both_lanes_bump.toml", 0.0),
+    ("bump across both lanes", "tests/worlds/routes/both_lanes_bump.toml", 3.0),
+)
+ROUTE_FIGURE = ROOT / "docs" / "figures" / "routes-corner_bump-0J-path_lambda.png"
+BENCHMARKS = ("physics", "lidar", "mapping", "nmpc", "route", "loop", "evaluate")
 #: the suites whose results the README shows (``testbed evaluate``)
 SUITES = ("paper", "generalization")
 _BLOCK = re.compile(
@@ -70,23 +91,35 @@ def _stamp() -> dict[str, Any]:
 
 
 # -- measuring ------------------------------------------------------------------------------
-def _closed_loop(scenario: str, risk: float, controller: str = "nmpc",
-                 options: dict[str, Any] | None = None, shield: bool = True) -> dict[str, Any]:
+def _closed_loop(scenario: str | Path, risk: float, controller: str = "nmpc",
+                 options: dict[str, Any] | None = None, shield: bool = True,
+                 figure: Path | None = None) -> dict[str, Any]:
+    """One run's result (``scenario``: a shipped world's name or a scenario path); with
+    ``figure``, its path-over-Lambda-Field figure is written there."""
+    import shutil
     import tempfile
 
     from testbed.loop.config import RunOptions
     from testbed.loop.runner import ClosedLoop
 
+    path = scenario if isinstance(scenario, Path) else WORLDS / f"{scenario}.toml"
     with tempfile.TemporaryDirectory() as tmp:
         result = ClosedLoop(RunOptions(
-            scenario_path=WORLDS / f"{scenario}.toml", out_path=Path(tmp) / "run.mcap",
+            scenario_path=path, out_path=Path(tmp) / "run.mcap",
             risk_threshold_j=risk, controller=controller, controller_options=options or {},
-            shield=shield)).run()
+            shield=shield, log_points_every=0)).run()
+        if figure is not None:
+            from testbed.logs.plot import plot_log
+
+            drawn = [p for p in plot_log(Path(tmp) / "run.mcap", tmp)
+                     if p.name.endswith("path_lambda.png")]
+            figure.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(drawn[0], figure)
     return result.to_json()
 
 
 def measure(runs: int = 5,
-            parts: tuple[str, ...] = ("paper", "controllers", "evaluate", "bench"),
+            parts: tuple[str, ...] = ("paper", "controllers", "routes", "evaluate", "bench"),
             note: Callable[[str], None] = print) -> None:
     """Run what the tables show and write ``docs/results/*.json``."""
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -103,6 +136,13 @@ def measure(runs: int = 5,
             out["runs"].append({"label": label, "shielded": shield,
                                 **_closed_loop("speed_bump", 3.0, name, options, shield)})
         _write("controllers.json", out)
+    if "routes" in parts:
+        out = {**_stamp(), "runs": []}
+        for k, (label, scenario, risk) in enumerate(ROUTE_RUNS):
+            note(f"route scene {label} at {risk:g} J")
+            result = _closed_loop(ROOT / scenario, risk, figure=ROUTE_FIGURE if k == 0 else None)
+            out["runs"].append({"label": label, "file": scenario, **result})
+        _write("routes.json", out)
     if "evaluate" in parts:
         import tempfile
 
@@ -204,6 +244,19 @@ def controllers_table(data: dict[str, Any]) -> str:
     return "\n".join(rows) + f"\n\nAt {data['threshold_j']:g} J, measured {_where(data)}.\n"
 
 
+def routes_table(data: dict[str, Any]) -> str:
+    rows = ["| scene | file | threshold | outcome | largest exact E[r] executed | largest "
+            "measured impact | shield fallbacks |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in data["runs"]:
+        outcome = _outcome(r)
+        if r["outcome"] == "stopped" and r.get("stop_reason"):
+            outcome += ": " + r["stop_reason"].split("; ", 1)[-1]
+        rows.append(f"| {r['label']} | `{r['file']}` | {r['risk_threshold_j']:g} J | {outcome} | "
+                    f"{r['max_predicted_risk_j']:.2f} J | {_measured(r)} | "
+                    f"{r['shield']['fallbacks']} |")
+    return "\n".join(rows) + f"\n\nMeasured {_where(data)}.\n"
+
+
 def evaluation_table(data: dict[str, Any]) -> str:
     s = data["summary"]
     rows = [f"`testbed evaluate suites/{s['suite']}.toml`: {s['overall']['runs']} runs, "
@@ -260,6 +313,11 @@ def bench_table(data: dict[str, Any]) -> str:
         nm = b["nmpc"]
         row("nmpc", "control step p50 [ms] (150 replayed steps at 3 J)",
             [r["solve_ms"]["p50"] for r in nm], "<= 5")
+        if all("controller_step_ms" in r for r in nm):
+            row("nmpc", "the route layer's step p50 [ms] (in the same replay)",
+                [r["route_layer_ms"]["p50"] for r in nm], "", "{:.2f}")
+            row("nmpc", "`nmpc` controller step p50, route layer + NMPC [ms]",
+                [r["controller_step_ms"]["p50"] for r in nm], "<= 5")
         row("nmpc", "control step p99 [ms]", [r["solve_ms"]["p99"] for r in nm], "<= 20")
         row("nmpc", "control step max [ms]", [r["solve_ms"]["max"] for r in nm], "< 100")
         row("nmpc", "shield p50 [ms] (its check of each command)",
@@ -267,6 +325,12 @@ def bench_table(data: dict[str, Any]) -> str:
         row("nmpc", "IPOPT alone p50 [ms]", [r["solver_only_ms"]["p50"] for r in nm], "")
         row("nmpc", "faster per step than a plain Opti + IPOPT baseline [x]",
             [r["baseline_solve_ms"]["p50"] / r["solve_ms"]["p50"] for r in nm], ">= 3", "{:.1f}")
+    if "route" in b:
+        rt = b["route"]
+        row("route", "a search step p50 [ms] (maps of the shipped worlds, 20 m x 20 m)",
+            [r["plan_ms"]["p50"] for r in rt], "<= 20")
+        row("route", "a search step max [ms]", [r["plan_ms"]["max"] for r in rt], "<= 100")
+        row("route", "expansions p99", [r["expansions"]["p99"] for r in rt], "", "{:.0f}")
     if "loop" in b:
         lp = b["loop"]
         for name in lp[0]["controllers"]:
@@ -311,6 +375,7 @@ def _where(data: dict[str, Any]) -> str:
 RENDERERS: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "paper-runs": ("paper.json", paper_table),
     "controllers": ("controllers.json", controllers_table),
+    "routes": ("routes.json", routes_table),
     "benchmarks": ("bench.json", bench_table),
     **{f"evaluate-{suite}": (f"evaluate-{suite}.json", evaluation_table) for suite in SUITES},
 }
@@ -360,14 +425,15 @@ def main(argv: list[str] | None = None) -> int:
     m = sub.add_parser("measure", help="run the paper's runs, the controllers and the "
                        "benchmarks; write docs/results/*.json")
     m.add_argument("--runs", type=int, default=5, help="runs of each benchmark (default 5)")
-    m.add_argument("--only", choices=("paper", "controllers", "evaluate", "bench"),
+    m.add_argument("--only", choices=("paper", "controllers", "routes", "evaluate", "bench"),
                    action="append",
                    help="measure only this part (repeatable)")
     sub.add_parser("render", help="rewrite the README's generated blocks")
     sub.add_parser("check", help="exit 1 when the README's generated blocks are stale")
     args = parser.parse_args(argv)
     if args.action == "measure":
-        measure(args.runs, tuple(args.only or ("paper", "controllers", "evaluate", "bench")))
+        measure(args.runs, tuple(args.only or ("paper", "controllers", "routes", "evaluate",
+                                               "bench")))
         render()
         return 0
     if args.action == "render":

@@ -11,7 +11,11 @@ The controller is the closed loop's, :class:`~testbed.control.corridor.CorridorN
 functions are native code by default (``--native build`` compiles them once, about 10 s, see
 :mod:`testbed.control.native`; ``nmpc_functions`` says which were used); ``solve_ms`` is its
 whole control step (map preparation, route choice, all solves, exact verification);
-``solver_only_ms`` the IPOPT calls alone; ``shield_ms`` the shield's check of each command (and
+``solver_only_ms`` the IPOPT calls alone; ``route_layer_ms`` the route layer's step before it
+(:mod:`testbed.planning`: the check of the route on the map, a search every 0.5 s; the
+``nmpc`` controller's first part) and ``controller_step_ms`` the two together, what the
+``nmpc`` controller spends a step (``--no-route-layer``: the NMPC on the scenario's reference
+alone); ``shield_ms`` the shield's check of each command (and
 its fallback when the NMPC has no verified plan), as in the loop. All are timed in the loop:
 the mapper runs between the steps, as it runs between control periods. ``back_to_back`` has the
 same steps run again, one after the other, on the recorded states and maps (``same_plans``:
@@ -57,6 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--baseline-every", type=int, default=5, help="replay every n-th step")
     parser.add_argument("--baseline-max", type=int, default=12, help="at most this many")
     parser.add_argument("--synthetic", action="store_true", help="force the synthetic map")
+    parser.add_argument("--no-route-layer", action="store_true",
+                        help="the NMPC alone on the scenario's reference")
     parser.add_argument(
         "--native", choices=NATIVE_MODES, default="build",
         help="the NLP's functions as native code (default: build them when missing, ~10 s once)",
@@ -163,7 +169,8 @@ class _Replay:
     problems: list[tuple[int, Any]]
     crossing_mps: list[float]
     final_state: np.ndarray
-    inputs: list[tuple[np.ndarray, Any, Any]] = dataclasses.field(default_factory=list)
+    inputs: list[tuple[np.ndarray, Any, Any, Any]] = dataclasses.field(default_factory=list)
+    layer_ms: list[float] = dataclasses.field(default_factory=list)
     decisions: list[Any] = dataclasses.field(default_factory=list)  # the shield's
 
 
@@ -179,11 +186,23 @@ def _replay(ctl: Any, scene: Any, args: argparse.Namespace, dt_s: float,
     st = scene.start.copy()
     out = _Replay([], [], [], st)
     goal = (float(scene.reference[-1, 0]), float(scene.reference[-1, 1]))
+    layer = None
+    if not args.no_route_layer:
+        from testbed.planning.route_layer import RouteLayer
+
+        layer = RouteLayer(ctl.robot)
+        layer.warm_up()
     for k in range(args.steps):
         snap, forbidden = scene.update(st)
-        r = ctl.step(st, snap, scene.reference, args.threshold, forbidden)
+        reference = scene.reference
+        if layer is not None:
+            t0 = time.perf_counter()
+            reference = layer.update(k * dt_s, st, snap, forbidden, scene.reference, goal, 0.5,
+                                     args.threshold).reference_xy
+            out.layer_ms.append((time.perf_counter() - t0) * 1e3)
+        r = ctl.step(st, snap, reference, args.threshold, forbidden)
         out.results.append(r)
-        out.inputs.append((st.copy(), snap, forbidden))
+        out.inputs.append((st.copy(), snap, forbidden, reference))
         obs = Observation(
             time_s=k * dt_s, step=k, pose_xy_yaw=(float(st[0]), float(st[1]), float(st[2])),
             speed_mps=0.0, steer_rad=0.0, map=snap, forbidden=forbidden,
@@ -203,14 +222,13 @@ def _replay(ctl: Any, scene: Any, args: argparse.Namespace, dt_s: float,
     return out
 
 
-def _back_to_back(ctl: Any, rep: _Replay, reference: np.ndarray,
-                  threshold_j: float) -> dict[str, Any]:
+def _back_to_back(ctl: Any, rep: _Replay, threshold_j: float) -> dict[str, Any]:
     """The replay's steps again, from a reset controller, one right after the other on the
     recorded inputs (no mapping in between): their times, and whether every step gave the
     same command and iteration count as in the loop (the controller is deterministic)."""
     ctl.reset()
     solve_ms, solver_ms, same = [], [], True
-    for (st, snap, forbidden), r0 in zip(rep.inputs, rep.results, strict=True):
+    for (st, snap, forbidden, reference), r0 in zip(rep.inputs, rep.results, strict=True):
         r = ctl.step(st, snap, reference, threshold_j, forbidden)
         solve_ms.append(r.solve_ms)
         solver_ms.append(r.solver_ms)
@@ -239,7 +257,8 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
         if r.no_plan is not None:
             why = r.no_plan.split(";")[0]
             reasons[why.split(" J")[0] if "exact risk" in why else why] += 1
-    back_to_back = _back_to_back(ctl, rep, scene.reference, args.threshold)
+    back_to_back = _back_to_back(ctl, rep, args.threshold)
+    layer_ms = rep.layer_ms or [0.0] * len(solve_ms)
     rep.inputs.clear()  # the maps (~1.7 MB a step) are not needed any more
     kept = rep.problems[: args.baseline_max]
     base_ms: list[float] = []
@@ -261,6 +280,9 @@ def _corridor_replay(args: argparse.Namespace, robot: Any, scene_cls: Any) -> di
         "controller": "corridor",
         "solve_ms": fast,
         "solver_only_ms": step_stats(solver_ms),
+        "route_layer_ms": step_stats(rep.layer_ms),
+        "controller_step_ms": step_stats([a + b for a, b in zip(solve_ms, layer_ms,
+                                                                strict=True)]),
         "iterations": step_stats([float(r.iterations) for r in rep.results]),
         "back_to_back": back_to_back,
         "baseline_solve_ms": base,

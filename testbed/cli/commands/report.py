@@ -26,7 +26,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("action", choices=("measure", "render", "check"))
     p.add_argument("--runs", type=int, default=5, help="measure: runs of each benchmark")
-    p.add_argument("--only", choices=("paper", "controllers", "evaluate", "bench"),
+    p.add_argument("--only", choices=("paper", "controllers", "routes", "evaluate", "bench"),
                    action="append",
                    help="measure: only this part (repeatable)")
     p.set_defaults(handler=_handle, tuned_allocator=True)
