@@ -29,7 +29,11 @@ used, in ``controller_info``; ``--native off`` benchmarks the expression graphs)
 ``--end-to-end`` also times ``testbed run`` as a whole process, from start to exit, as a user
 at a shell sees it: ``end_to_end_real_time_factor`` with the caches of an earlier run in place
 (numba's compiled kernels, the native NLP library), and ``first_run_s`` with both caches empty
-(a fresh clone's first run: the kernels are compiled and the NLP is evaluated from its graphs).
+(a fresh clone's first run: the kernels are compiled, on two cores (:mod:`testbed.startup`),
+and the NLP is evaluated from its graphs). ``end_to_end_*_s`` and ``first_run_*_s`` split each
+process's wall time: ``outside_run`` (interpreter start and imports before the run's clock
+starts, the exit after it), ``setup`` (the run's own set-up: world, worker, solver, kernels)
+and ``loop``.
 
 ``--map-latency 0`` benchmarks the loop whose planner waits for the map of the scan taken at
 the same instant; ``--no-worker`` the loop with everything in one process (then the breakdown
@@ -173,25 +177,36 @@ def _end_to_end(scenario: Path, risk: float, duration: float | None) -> dict[str
     script = Path(sys.executable).with_name("testbed")
     command = [str(script)] if script.exists() else [sys.executable, "-m", "testbed.cli.main"]
 
-    def once(env: dict[str, str], out: Path) -> tuple[float, float]:
+    def once(env: dict[str, str], out: Path) -> tuple[float, dict[str, Any]]:
         cmd = [*command, "run", str(scenario), "--risk",
                f"{risk:g}", "--out", str(out), "--json",
                *([] if duration is None else ["--duration", f"{duration:g}"])]
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
         wall = time.perf_counter() - t0
-        return wall, float(json.loads(proc.stdout.strip().splitlines()[-1])["sim_time_s"])
+        return wall, json.loads(proc.stdout.strip().splitlines()[-1])
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run.mcap"
         env = dict(os.environ)
         once(env, out)  # warms the caches this machine keeps between runs
-        wall, sim = once(env, out)
+        wall, result = once(env, out)
+        # the testbed cache also holds the record of which kernels are compiled (startup.py)
         cold = {**env, "NUMBA_CACHE_DIR": str(Path(tmp) / "numba"),
                 "TESTBED_CACHE_DIR": str(Path(tmp) / "native")}
-        first_wall, _ = once(cold, out)
+        first_wall, first = once(cold, out)
+    sim = float(result["sim_time_s"])
     return {"end_to_end_wall_s": wall, "end_to_end_real_time_factor": sim / wall,
-            "first_run_s": first_wall, "end_to_end_sim_time_s": sim}
+            "first_run_s": first_wall, "end_to_end_sim_time_s": sim,
+            **_split("end_to_end", wall, result), **_split("first_run", first_wall, first)}
+
+
+def _split(prefix: str, wall_s: float, result: dict[str, Any]) -> dict[str, float]:
+    """Where a ``testbed run`` process's wall time went: outside the run's clock (interpreter
+    start and imports before it, the exit after it), the run's set-up, its loop."""
+    return {f"{prefix}_outside_run_s": wall_s - result["wall_time_s"],
+            f"{prefix}_setup_s": result["setup_s"],
+            f"{prefix}_loop_s": result["wall_time_s"] - result["setup_s"]}
 
 
 def _prebuild_native(scenario: Path) -> float:
