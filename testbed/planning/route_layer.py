@@ -4,13 +4,16 @@
 
 - It searches (:mod:`testbed.planning.route_search`) when the map now closes the route being
   driven (a known blocked cell under its footprint with the search's clearance), when the
-  robot nears the end of a route that ends at the frontier, when the map has grown past such
-  an end (the route is *stale*: what lies beyond it is now known), and otherwise, route or
-  none, every ``replan_period_s``. A check reads the map around the route ahead only, a
-  search the map around the robot, the local goal and the route (``search_pad_m``), each
-  through the planner's view (:mod:`testbed.control.map_view`, filled as on the whole map).
-- A closed, stale or nearly driven route is replaced by the new one. Otherwise the route being
-  driven is kept unless the new one is clearly better (cheaper by ``switch_margin_m`` and
+  robot nears the end of a route that ends at the frontier, when the map, grown past such an
+  end, closes the way on from it (every arc from the end is closed within ``probe_m``: the
+  route leads into something), and otherwise, route or none, every ``replan_period_s``. A
+  check reads the map around the route ahead only, a search the map around the robot, the
+  local goal and the route (``search_pad_m``), each through the planner's view
+  (:mod:`testbed.control.map_view`, filled as on the whole map).
+- A closed or nearly driven route, one that leads into something, and a frontier route the
+  map has grown past (its end is no longer at unobserved ground within ``probe_m``: what it
+  was valued on is out of date) are replaced by the new one. Otherwise the route being driven
+  is kept unless the new one is clearly better (cheaper by ``switch_margin_m`` and
   ``switch_share`` of the current value), or runs within ``same_route_m`` of it and reaches
   further (the same way round, seen further): no dithering between sides.
 - It hands the NMPC a reference: the scenario's reference itself when the route runs within
@@ -44,6 +47,7 @@ class RouteLayerConfig:
 
     replan_period_s: float = param(0.5, gt=0.0, doc="search at least this often (s)")
     end_margin_m: float = param(3.0, ge=0.0, doc="search again this close to a frontier end (m)")
+    probe_m: float = param(3.0, gt=0.0, doc="how far the way on from a frontier end is checked")
     switch_margin_m: float = param(1.0, ge=0.0, doc="a new route must be this much cheaper (m)")
     switch_share: float = param(0.1, ge=0.0, lt=1.0, doc="... and this share cheaper")
     same_route_m: float = param(0.5, gt=0.0, doc="routes this close are the same way round (m)")
@@ -124,16 +128,17 @@ class RouteLayer:
         ref = np.asarray(reference_xy, float)
         goal = local_goal(ref, goal_xy, pose, snapshot)
         current = self._ahead(pose)
-        closed = near_end = stale = False
+        closed = near_end = blocked = grown = False
         if current is not None:
             # the check reads only the cells around the route ahead (and the arcs from its end)
             pad = (self.search.disc_radius_m(snapshot.resolution_m)
-                   + float(self.search.disc_offsets_m.max()) + self.search.config.step_m + 0.3)
+                   + float(self.search.disc_offsets_m.max()) + c.probe_m + 0.3)
             masks = self._masks(snapshot, forbidden, threshold_j, current[:, :2], pad)
             closed, near_end = self._check(masks, current)
-            stale = (self.route is not None and self.route.ended == "frontier"
-                     and not self.search.at_frontier(masks, current[-1]))
-        spent = closed or near_end or stale
+            if self.route is not None and self.route.ended == "frontier":
+                way = self.search.way_on(masks, current[-1], c.probe_m)
+                blocked, grown = way == "closed", way == "open"
+        spent = closed or near_end or blocked
         due = time_s - self._last_search_s >= c.replan_period_s
         searched = switched = False
         # with no route, searched every replan_period_s as the map grows
@@ -155,7 +160,7 @@ class RouteLayer:
                 self.route = None
                 current = None
                 self._no_route = self._why(new, threshold_j)
-            elif (current is None or spent
+            elif (current is None or spent or grown
                   or self._better(new, current, self._value(grids, current, pose, goal))):
                 switched = current is not None and not self._same(new, current)
                 self.route = new

@@ -61,7 +61,12 @@ class RouteSearchConfig:
     curvature_weight_m: float = param(0.5, ge=0.0, doc="cost of |curvature| per metre (m^2)")
     switch_weight_m2: float = param(2.0, ge=0.0, doc="cost of a curvature change (m^2)")
     max_expansions: int = param(12000, ge=1, doc="search effort cap (~70 ms)")
-    heuristic_weight: float = param(1.5, ge=1.0, doc="weighted A*'s factor on the heuristic")
+    # A* first, on a third of the effort: its routes are the cheapest (a weighted search heads
+    # for the goal and leaves a slightly turned car's heading error uncorrected, drifting off
+    # the reference); when it runs out, weighted A* on the whole effort (going around on a
+    # fully known map costs far more than the straight line the heuristic sees)
+    heuristic_weight: float = param(1.5, ge=1.0,
+                                    doc="weighted A*'s factor when plain A* runs out")
     # a car already inside the clearance (the NMPC keeps only its own, smaller margin) may
     # drive away: the clearance grows from the bare footprint at the start over this distance
     clearance_ramp_m: float = param(1.5, ge=0.0, doc="distance to reach the full clearance (m)")
@@ -260,16 +265,21 @@ class RouteSearch:
         r = self.disc_radius_m(res)
         exempt = float(self.disc_offsets_m.max()) + r + 0.3
         max_nodes = c.max_expansions * c.arcs + 1
-        nodes, _frontier, n_nodes, end, ended, expansions, blocked, n_blocked = (
-            self._core.hybrid_astar(
-                grids.dist_hard_m, grids.dist_unknown_m, grids.penalty, grids.deviation_m,
-                x0, y0, res, x, y, yaw, gx, gy, float(goal_tolerance_m),
-                self.disc_offsets_m, r, self.body_radius_m, c.clearance_ramp_m, exempt,
-                self.curvatures, c.step_m,
-                c.samples_per_step, c.cell_m, c.heading_bins, c.deviation_weight_per_m,
-                c.curvature_weight_m, c.switch_weight_m2, c.max_expansions, max_nodes,
-                c.heuristic_weight))
-        del n_nodes
+        spent = 0
+        for weight, budget in ((1.0, max(c.max_expansions // 3, 1)),
+                               (c.heuristic_weight, c.max_expansions)):
+            nodes, _frontier, _n, end, ended, expansions, blocked, n_blocked = (
+                self._core.hybrid_astar(
+                    grids.dist_hard_m, grids.dist_unknown_m, grids.penalty, grids.deviation_m,
+                    x0, y0, res, x, y, yaw, gx, gy, float(goal_tolerance_m),
+                    self.disc_offsets_m, r, self.body_radius_m, c.clearance_ramp_m, exempt,
+                    self.curvatures, c.step_m,
+                    c.samples_per_step, c.cell_m, c.heading_bins, c.deviation_weight_per_m,
+                    c.curvature_weight_m, c.switch_weight_m2, budget, max_nodes, weight))
+            spent += int(min(expansions, budget))
+            if expansions <= budget:  # finished within its effort
+                break
+        expansions = spent
         blocked_xy = self._blocked_cells(grids, blocked[:n_blocked], gx, gy)
         if end < 0:
             poses = np.array([[x, y, yaw]])
@@ -295,28 +305,33 @@ class RouteSearch:
             2.0 * math.tan(self.config.return_heading_rad))
         return math.hypot(gx - x, gy - y) + back
 
-    def at_frontier(self, masks: MapMasks, pose: Any) -> bool:
-        """Whether some arc of the search from ``pose`` still reaches unobserved ground (or
-        leaves the map) before a blocked cell: a frontier route's end stays one until the map
-        has grown past it."""
-        c = self.config
+    def way_on(self, masks: MapMasks, pose: Any, probe_m: float) -> str:
+        """The way on from ``pose`` (a frontier route's end), probed with the search's arcs over
+        ``probe_m``: ``"frontier"`` when one reaches unobserved ground (or leaves the map)
+        before a blocked cell, ``"open"`` when none does but one runs the whole length clear
+        (the map has grown past the end), ``"closed"`` when every arc is closed (the route
+        leads into something)."""
         res = masks.resolution_m
         r = self.disc_radius_m(res)
         x, y, yaw = (float(v) for v in pose)
-        ds = c.step_m / c.samples_per_step
+        ds = self.config.step_m / self.config.samples_per_step
         core = self._core
         x0, y0 = masks.origin_xy
         hard, unknown = masks.hard, masks.unknown
+        steps = max(1, round(probe_m / ds))
+        way = "closed"
         for kappa in self.curvatures:
-            for j in range(1, c.samples_per_step + 1):
+            for j in range(1, steps + 1):
                 qx, qy, qyaw = core.arc_pose(x, y, yaw, float(kappa), j * ds)
                 if core.disc_hit(hard, qx, qy, qyaw, x0, y0, res, self.disc_offsets_m, r,
                                  False):
                     break
                 if core.disc_hit(unknown, qx, qy, qyaw, x0, y0, res, self.disc_offsets_m, r,
                                  True):
-                    return True
-        return False
+                    return "frontier"
+            else:
+                way = "open"
+        return way
 
     def route_cost(self, grids: SearchGrids, poses: np.ndarray, start_xy: Any
                    ) -> tuple[float, int, int]:
