@@ -1,6 +1,6 @@
 """3-D terrain (``[world.terrain]``): height function against the mesh, generators, heightmap
-files, the disk cache, config errors and two terrain worlds (tests/worlds/: the simulator does
-not load a terrain ground yet, see testbed/sim/static_objects.py)."""
+files, the disk cache, config errors and two terrain worlds (tests/worlds/; the physics of a
+terrain ground: tests/test_terrain_contact.py)."""
 
 from __future__ import annotations
 
@@ -304,13 +304,20 @@ def test_shipped_rough_world() -> None:
     assert float(t.height_m(20.0, 3.0)) == 0.0
 
 
-def test_the_simulator_refuses_a_terrain_ground_with_one_line() -> None:
+def test_the_simulator_loads_a_terrain_ground_and_refuses_an_oversized_one(monkeypatch) -> None:
     from testbed.robot.config import load_robot
+    from testbed.sim import static_objects
     from testbed.sim.simulation import Simulation
 
     sc = load_scenario(TERRAIN_WORLDS / "terrain_slope.toml")
+    robot = load_robot(sc.robot_path)
+    with Simulation(sc, robot) as sim:  # the heightfield and the tyres' proxies
+        assert sim.terrain_contacts is not None
+        sim.step(200)
+        assert sim.collision() is None
+    monkeypatch.setattr(static_objects, "MAX_HEIGHTFIELD_NODES", 1000)
     with pytest.raises(ConfigError) as info:
-        Simulation(sc, load_robot(sc.robot_path))
+        Simulation(sc, robot)
     assert info.value.field == "world.terrain" and "\n" not in str(info.value)
 
 

@@ -91,6 +91,31 @@ def connect(gui: bool = False) -> Any:
         return bullet_client.BulletClient(connection_mode=p.GUI if gui else p.DIRECT)
 
 
+def _pose_on_terrain(world: Any, robot: RobotConfig, x: float, y: float, yaw: float,
+                     up: float) -> tuple[list[float], list[float]]:
+    """Base position and orientation of a car whose rear axle is at (x, y) with ``yaw``, tilted
+    onto the plane fitted to the terrain under its four wheels (on a slope a level car would
+    start with its front wheels in the ground), its axle ``up`` above that plane."""
+    from scipy.spatial.transform import Rotation
+
+    from testbed.world import terrain_height_m
+
+    c, s = math.cos(yaw), math.sin(yaw)
+    half = robot.track_m / 2
+    fwd = np.array([0.0, 0.0, robot.wheelbase_m, robot.wheelbase_m])
+    lat = np.array([half, -half, half, -half])
+    px = x + fwd * c - lat * s
+    py = y + fwd * s + lat * c
+    pz = np.asarray(terrain_height_m(world, px, py), dtype=float)
+    a, b, z0 = np.linalg.lstsq(np.column_stack([px - x, py - y, np.ones(4)]), pz, rcond=None)[0]
+    n = np.array([-a, -b, 1.0]) / math.sqrt(a * a + b * b + 1.0)
+    heading = np.array([c, s, a * c + b * s])  # the yaw direction along the plane
+    heading /= np.linalg.norm(heading)
+    rot = np.column_stack([heading, np.cross(n, heading), n])
+    pos = np.array([x, y, z0]) + n * up
+    return pos.tolist(), Rotation.from_matrix(rot).as_quat().tolist()
+
+
 class _FlatGround:
     """The ground used without a scenario: a 200 m x 200 m slab whose top face is z = 0."""
 
@@ -182,9 +207,29 @@ class Simulation:
         self._step_fn = c.stepSimulation
         self._pose_fn = c.getBasePositionAndOrientation
         self.car = Car(c, body, self.robot, self._names, lambda: self.time_s)
+        self.terrain_contacts = self._attach_terrain(ph)
         self.car.ground_body_ids = frozenset(
             b for b, o in self.static_objects.items() if o.kind == "ground"
         )
+
+    def _attach_terrain(self, ph: PhysicsConfig) -> Any:
+        """The wheels' proxies on a terrain ground (:mod:`testbed.sim.terrain_contact`), or
+        None. The proxies are the ground's bodies (its name, kind and object) from here on."""
+        grounds = [(b, o) for b, o in self.static_objects.items()
+                   if getattr(o, "terrain", None) is not None]
+        if not grounds:
+            return None
+        from testbed.sim.terrain_contact import TerrainContacts
+
+        (ground_body, ground), = grounds
+        tc = TerrainContacts(self.client, ground.terrain, ground_body, self.car.body_id,
+                             self.car.wheel_links, self.robot.wheel_radius_m,
+                             ph.static_friction)
+        for b in tc.body_ids:
+            self.static_objects[b] = ground
+            self._names[b] = ground.name
+        tc.update()
+        return tc
 
     def _urdf_file(self) -> tuple[str, bool]:
         text = car_urdf(self.robot)
@@ -214,12 +259,15 @@ class Simulation:
             ground = float(np.max(terrain_height_m(self.scenario.world, np.array([x]),
                                                    np.array([y]))))
         # Start in static equilibrium: the tyres already compressed by their share of the load.
-        z = ground + r.wheel_radius_m - r.static_wheel_load_n / r.tyre_stiffness_n_per_m
+        up = r.wheel_radius_m - r.static_wheel_load_n / r.tyre_stiffness_n_per_m
+        pos = [x, y, ground + up]
+        orn = c.getQuaternionFromEuler([0.0, 0.0, yaw])
+        if self.scenario is not None and self.scenario.world.terrain is not None:
+            pos, orn = _pose_on_terrain(self.scenario.world, r, x, y, yaw, up)
         path, temporary = self._urdf_file()
         try:
             body = c.loadURDF(
-                path, basePosition=[x, y, z],
-                baseOrientation=c.getQuaternionFromEuler([0.0, 0.0, yaw]),
+                path, basePosition=pos, baseOrientation=orn,
                 flags=c.URDF_USE_INERTIA_FROM_FILE,
             )
         finally:
@@ -240,7 +288,10 @@ class Simulation:
     def step(self, n: int = 1) -> None:
         """Advance ``n`` physics steps. Raises SimulationError if the car's state goes NaN/inf."""
         step_fn, pose_fn, body = self._step_fn, self._pose_fn, self.car.body_id
+        before = self.terrain_contacts.update if self.terrain_contacts is not None else None
         for _ in range(n):
+            if before is not None:
+                before()  # the tyres' terrain contacts, from this step's poses
             step_fn()
             self._steps += 1
             pos, orn = pose_fn(body)

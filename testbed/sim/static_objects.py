@@ -16,11 +16,12 @@ Shape choice per :class:`~testbed.world.StaticObject` (measured with the spheric
   490 N load), because Bullet's concave pipeline reports the contact from both triangles.
   That is why convex shapes are preferred whenever the mesh allows it.
 
-A ground with terrain (``[world.terrain]``, :mod:`testbed.world.terrain`) is refused with a
-one-line error: its mesh (hundreds of thousands of triangles) is above the vertex limit, and as
-a concave mesh the kicks above would hit every tyre at every 5 cm grid edge, which the impact
-detector would count as impacts. The world layer (meshes, height function, the Embree lidar's
-scene) supports terrain; the physics of it does not yet.
+A ground with terrain (``[world.terrain]``, :mod:`testbed.world.terrain`) is a
+``GEOM_HEIGHTFIELD`` on the terrain's grid, with exactly the mesh's triangles; the wheels touch
+it through tangent-plane proxies placed every step (:mod:`testbed.sim.terrain_contact`), because
+the heightfield's own tyre contacts kick like the concave mesh's. A terrain whose grid Bullet
+cannot hold as one field (more than :data:`MAX_HEIGHTFIELD_NODES` nodes) is refused with one
+error line.
 """
 
 from __future__ import annotations
@@ -39,6 +40,9 @@ from testbed.errors import ConfigError
 HULL_MARGIN_M = 0.001
 #: Bullet's per-shape vertex limit for meshes.
 MAX_MESH_VERTICES = 131_072
+#: Largest terrain grid loaded as one heightfield: the heights go through pybullet's command
+#: buffer as one list (a 55 m x 18 m world at 5 cm has 397k nodes; measured to load in 0.2 s).
+MAX_HEIGHTFIELD_NODES = 4_000_000
 
 
 class StaticObjectLike(Protocol):
@@ -98,12 +102,11 @@ def load_static_objects(
         if obj.name in names:
             raise ConfigError("", f"objects.{obj.name}", "duplicate object name", obj.name)
         names.add(obj.name)
-        if getattr(obj, "terrain", None) is not None:
-            raise ConfigError(
-                "", "world.terrain", "the physics does not simulate terrain yet (a concave "
-                "ground mesh kicks the tyres at every triangle edge); the world layer, the "
-                "height function and the lidar's scene support it", obj.name)
         mesh = obj.mesh
+        terrain = getattr(obj, "terrain", None)
+        if terrain is not None:
+            out[_load_terrain(client, obj, terrain, friction, visual)] = obj
+            continue
         if len(mesh.vertices) > MAX_MESH_VERTICES:
             raise ConfigError(
                 "", f"objects.{obj.name}", f"mesh exceeds {MAX_MESH_VERTICES} vertices",
@@ -151,3 +154,33 @@ def load_static_objects(
         client.changeDynamics(body, -1, lateralFriction=friction)
         out[body] = obj
     return out
+
+
+def _load_terrain(client: Any, obj: StaticObjectLike, terrain: Any, friction: float,
+                  visual: bool) -> int:
+    """The terrain ground as one heightfield body (:mod:`testbed.sim.terrain_contact`)."""
+    import pybullet as p
+
+    from testbed.sim.terrain_contact import create_heightfield, heightfield_pose
+
+    nodes = terrain.heights.size
+    if nodes > MAX_HEIGHTFIELD_NODES:
+        raise ConfigError("", "world.terrain", f"a grid of {nodes} nodes is more than the "
+                          f"physics loads as one heightfield ({MAX_HEIGHTFIELD_NODES}): use a "
+                          "coarser resolution_m or smaller world bounds", nodes)
+    col = create_heightfield(client, terrain)
+    _, _, pos, _, _, orn = heightfield_pose(terrain)
+    vis = -1
+    if visual:
+        # the visual is the mesh itself, in the world frame: undo the body's pose
+        mesh = obj.mesh.copy()
+        mesh.apply_translation(-np.asarray(pos))
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [0, 0, 1]))
+        vis = client.createVisualShape(
+            p.GEOM_MESH, vertices=np.asarray(mesh.vertices, dtype=float).tolist(),
+            indices=np.asarray(mesh.faces, dtype=int).ravel().tolist())
+    body = client.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=col,
+                                  baseVisualShapeIndex=vis, basePosition=pos,
+                                  baseOrientation=orn)
+    client.changeDynamics(body, -1, lateralFriction=friction)
+    return body
