@@ -181,14 +181,14 @@ def _handle_run(args: argparse.Namespace) -> int:
     options = controller_options(args.controller_option)
     if args.native is not None:
         options["native"] = args.native
-    from testbed.controllers import resolve
-
-    resolve(args.controller)  # an unknown or broken controller: refused before anything runs
     # The flags are good: the worker's interpreter and, on a cold numba cache, a second
     # compiler start now, beside this process's imports (testbed.startup).
     if not args.no_worker:
         startup.prestart_worker()
     startup.start_compile_helper()
+    from testbed.controllers import resolve
+
+    resolve(args.controller)  # an unknown or broken controller: refused before anything runs
     if args.out:
         out = Path(args.out)
     else:
