@@ -45,7 +45,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, NoReturn
 
-_PACKAGE_DIR = Path(__file__).resolve().parent
+# as imported (not resolved): numba keys a NUMBA_CACHE_DIR folder by the path a module has
+_PACKAGE_DIR = Path(os.path.abspath(__file__)).parent
 _F_SETPIPE_SZ = 1031  # fcntl.F_SETPIPE_SZ
 _PIPE_BYTES = 1 << 20  # the default /proc/sys/fs/pipe-max-size
 

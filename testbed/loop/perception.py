@@ -38,8 +38,9 @@ class PerceptionSpec:
             seeded with the run's seed (the worker process gets a copy in the same state).
         mapper: the mapper's configuration.
         map_center_xy: where the mapper's window starts (m).
-        prior_center_xy, prior_radius_m, prior_elevation_m: the flat-ground prior around the
-            start (:meth:`LambdaFieldMapper.seed_flat_ground`).
+        prior_center_xy, prior_radius_m, prior_elevation_m, prior_gradient: the ground prior
+            around the start (:meth:`LambdaFieldMapper.seed_flat_ground`): the plane the car
+            stands on, ``prior_gradient`` its (dz/dx, dz/dy) from the car's attitude.
         dt_s: physics step (s): scan times are ``step * dt_s``.
         steps_per_grid_log: physics steps per ``/map/lambda`` + ``/map/elevation`` message; the
             grids are logged with the first scan of each such period (the map changes only at
@@ -62,6 +63,7 @@ class PerceptionSpec:
     dt_s: float
     steps_per_grid_log: int
     log_points_every: int = 1
+    prior_gradient: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         n = self.log_points_every
@@ -100,7 +102,8 @@ class Perception:
         self.mapper = LambdaFieldMapper(spec.mapper, spec.map_center_xy)
         self._warm_up()
         self.mapper.seed_flat_ground(spec.prior_center_xy, spec.prior_radius_m,
-                                     elevation_m=spec.prior_elevation_m)
+                                     elevation_m=spec.prior_elevation_m,
+                                     gradient=spec.prior_gradient)
         self._last_grid_period = -1
         self._scans_logged = 0  # scans passed through log_scan (which clouds are logged)
         self._unlogged: tuple[int, np.ndarray, MapSnapshot] | None = None

@@ -209,10 +209,15 @@ class Episode:
         start = self.scenario.start
         mapper_config = MapperConfig.for_robot(self.robot)
         # The lidar never sees the disk around itself (VLP-16 at 1 m: 3.7 m radius), and the
-        # planners refuse unknown cells: state the prior that the car was placed on free flat
-        # ground at the height its own pose gives (observed cells are never overwritten).
+        # planners refuse unknown cells: state the prior that the car was placed on free ground,
+        # the plane its own pose gives (its height and its attitude: on a slope, a flat prior
+        # ends in a step at the disk's edge), observed cells never overwritten.
         vs0 = car.state()
-        lidar_xy = car.lidar_pose()[0][:2]
+        lidar_pos, lidar_quat = car.lidar_pose()
+        lidar_xy = lidar_pos[:2]
+        up = _body_up(lidar_quat)
+        gradient = (float(-up[0] / up[2]), float(-up[1] / up[2]))
+        ground_z = vs0.z_m - self.robot.wheel_radius_m / up[2]  # under the rear axle
         spec = PerceptionSpec(
             world=self.scenario.world, cast_rays=opts.lidar_backend == "embree",
             lidar_pattern=str(self.scenario.lidar_pattern_path or run_cfg.lidar_pattern),
@@ -220,8 +225,10 @@ class Episode:
             rng=rng, mapper=mapper_config, map_center_xy=(start.x_m, start.y_m),
             prior_center_xy=(float(lidar_xy[0]), float(lidar_xy[1])),
             prior_radius_m=START_CLEAR_RADIUS_M,
-            prior_elevation_m=vs0.z_m - self.robot.wheel_radius_m,
-            dt_s=dt, steps_per_grid_log=steps_grid, log_points_every=opts.log_points_every,
+            prior_elevation_m=ground_z + gradient[0] * (float(lidar_xy[0]) - vs0.x_m)
+            + gradient[1] * (float(lidar_xy[1]) - vs0.y_m),
+            prior_gradient=gradient, dt_s=dt, steps_per_grid_log=steps_grid,
+            log_points_every=opts.log_points_every,
         )
         latency = MapLatency(opts.map_latency_scans, self.steps_lidar)
         if self._worker is not None:
@@ -233,8 +240,10 @@ class Episode:
         # PyBullet rays need the physics client: that scan is cast here, mapped there
         self._sensor = None
         if not spec.cast_rays:
+            # the rays see the terrain's heightfield, not the tyres' contact proxies under it
+            proxies = [] if sim.terrain_contacts is None else sorted(sim.terrain_contacts.body_ids)
             self._sensor = make_sensor(spec, PyBulletRayBackend(
-                sim.client, ignore_body_ids=[car.body_id]), rng)
+                sim.client, ignore_body_ids=[car.body_id, *proxies]), rng)
         recorder.start_contacts(ContactSpec(
             robot=self.robot, world=self.scenario.world,
             objects=tuple(ObjectInfo(o.name, o.kind, float(o.height_m), bool(o.traversable))
@@ -644,3 +653,9 @@ def _relative_pose(p0, q0, p1, q1):
     rel_p = r0.inv().apply(np.asarray(p1) - np.asarray(p0))
     rel_q = (r0.inv() * Rotation.from_quat(q1)).as_quat()
     return tuple(rel_p), tuple(rel_q)
+
+
+def _body_up(quat_xyzw: Any) -> np.ndarray:
+    """The body's z axis in the world frame, from its orientation quaternion (x, y, z, w)."""
+    x, y, z, w = (float(v) for v in quat_xyzw)
+    return np.array([2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)])

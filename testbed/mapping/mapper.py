@@ -236,10 +236,13 @@ class LambdaFieldMapper:
         self.scan_count = 0
 
     def seed_flat_ground(
-        self, center_xy: tuple[float, float], radius_m: float, elevation_m: float = 0.0
+        self, center_xy: tuple[float, float], radius_m: float, elevation_m: float = 0.0,
+        gradient: tuple[float, float] = (0.0, 0.0),
     ) -> int:
         """Opt-in prior: cells (centres) within ``radius_m`` of ``center_xy`` that have no
-        elevation yet become flat ground at ``elevation_m`` with one *safe* measurement.
+        elevation yet become ground at ``elevation_m`` (at ``center_xy``; rising by
+        ``gradient`` = (dz/dx, dz/dy), the plane the robot stands on) with one *safe*
+        measurement.
 
         For the start of a run: a spinning lidar never sees the disk around itself (VLP-16 at
         1 m: radius ``1 / tan 15 deg = 3.7 m``), so a planner that refuses unknown cells could
@@ -250,13 +253,16 @@ class LambdaFieldMapper:
         Raises:
             ValueError: on a negative or non-finite radius or a non-finite elevation.
         """
-        if not (math.isfinite(radius_m) and radius_m >= 0 and math.isfinite(elevation_m)):
-            raise ValueError("radius_m must be finite and >= 0, elevation_m finite")
+        if not (math.isfinite(radius_m) and radius_m >= 0 and math.isfinite(elevation_m)
+                and all(math.isfinite(g) for g in gradient)):
+            raise ValueError("radius_m must be finite and >= 0, elevation_m and gradient finite")
         x, y = self.cell_center(*np.mgrid[0 : self._ny, 0 : self._nx])
         inside = np.hypot(x - center_xy[0], y - center_xy[1]) <= radius_m
         interior = self._E[1:-1, 1:-1]
         seed = inside & np.isnan(interior) & (self._s + self._h == 0)
-        interior[seed] = elevation_m
+        plane = (elevation_m + gradient[0] * (x - center_xy[0])
+                 + gradient[1] * (y - center_xy[1]))
+        interior[seed] = plane[seed]
         self._s[seed] += 1
         self._dirty = True
         return int(seed.sum())
