@@ -67,6 +67,28 @@ def test_shipped_family_first_20_samples_load():
     assert lanes == {-1.5, 1.59}
 
 
+def test_the_rough_field_family_draws_terrains_that_differ_as_declared():
+    fam = load_family(WORLDS_DIR / "families" / "rough_field_random.toml")
+    assert {d.field for d in fam.distributions} == {
+        "world.terrain.seed", "world.terrain.amplitude_m", "world.terrain.layers[0].depth_m",
+        "world.terrain.layers[0].count", "world.terrain.layers[1].rock_height_mean_m",
+        "world.terrain.layers[1].density_per_m2"}
+    from testbed.world import terrain_height_m
+
+    heights = []
+    for k in range(4):
+        terrain = fam.sample(k).world.terrain
+        holes, rocks = terrain.layers
+        assert 0.005 <= terrain.amplitude_m <= 0.03
+        assert 0.03 <= holes.depth_m <= 0.10 and holes.count in (2, 4, 6, 8)
+        assert 0.02 <= rocks.rock_height_mean_m <= 0.05 and 0.0 <= rocks.density_per_m2 <= 0.1
+        x, y = np.meshgrid(np.arange(4.0, 30.0, 0.5), np.arange(-7.0, 7.0, 0.5))
+        heights.append(terrain_height_m(fam.sample(k).world, x, y))
+        # the holes go as deep as drawn (below the rough ground's own amplitude)
+        assert heights[-1].min() >= -holes.depth_m - terrain.amplitude_m - 1e-9
+    assert all(not np.array_equal(heights[0], h) for h in heights[1:])
+
+
 def test_generate_writes_loadable_files_distributed_as_declared(tmp_path):
     fam = _family(tmp_path, """
 [start]
