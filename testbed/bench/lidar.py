@@ -105,25 +105,28 @@ def run(args: argparse.Namespace) -> dict:
         add_static_objects,
         load_pattern,
     )
-    from testbed.world import build_static_objects, load_scenario
+    from testbed.world import build_static_objects, load_scenario, terrain_height_m
 
     scenario = load_scenario(args.scenario)
     pattern = load_pattern(args.pattern)
     objects = build_static_objects(scenario.world)
     s = scenario.start
-    pos = np.array([s.x_m, s.y_m, args.height])
+    ground_z = float(terrain_height_m(scenario.world, np.array([s.x_m]), np.array([s.y_m]))[0])
+    pos = np.array([s.x_m, s.y_m, ground_z + args.height])
     quat = np.array([0.0, 0.0, np.sin(s.yaw_rad / 2), np.cos(s.yaw_rad / 2)])
     result: dict[str, Any] = {"pattern": pattern.name, "rays_per_scan": pattern.ray_count,
                               "scenario": scenario.name, "noise_std_m": args.noise,
                               "dropout_prob": args.dropout, "backends": {}}
+    result["triangles"] = int(sum(len(o.mesh.faces) for o in objects))
     client = BulletClient(connection_mode=pybullet.DIRECT)
     try:
-        add_static_objects(client, objects)
-        backends = {
-            "pybullet": (PyBulletRayBackend(client, num_threads=args.threads),
-                         args.pybullet_scans),
-            "embree": (EmbreeRayBackend(objects), args.scans),
-        }
+        backends = {"embree": (EmbreeRayBackend(objects), args.scans)}
+        if scenario.world.terrain is None:
+            add_static_objects(client, objects)
+            backends["pybullet"] = (PyBulletRayBackend(client, num_threads=args.threads),
+                                    args.pybullet_scans)
+        else:  # the simulation's heightfield ground is not a mesh this client can take
+            result["pybullet"] = "not measured on a terrain ground"
         for name, (backend, n) in backends.items():
             sensor = LidarSensor(pattern, backend, range_noise_std_m=args.noise,
                                  dropout_prob=args.dropout, rng=np.random.default_rng(0),
