@@ -20,9 +20,10 @@ decides which process does a piece of set-up work, and when.
    *stale* unless a record written after its warm-up (:func:`record_warm`, in the testbed
    cache) still names the same sources and numba's index files are still there; on a warm
    cache nothing is started and nothing changes.
-3. **The command exits without the interpreter's teardown** (:func:`exit_now`): once the log
-   is finished and the summary printed, unloading numba's, CasADi's and PyBullet's state took
-   ~0.5 s that nobody waits for (the worker already skips it).
+3. **The command imports without the garbage collector** (:func:`hold_gc`, :func:`release_gc`)
+   **and exits without the interpreter's teardown** (:func:`exit_now`): once the log is
+   finished and the summary printed, unloading numba's, CasADi's and PyBullet's state took
+   ~0.5 s that nobody waits for (the worker skips it too).
 
 Only the standard library at import: the command line calls this before it imports numpy.
 """
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import gc
 import hashlib
 import json
 import os
@@ -377,7 +379,23 @@ def compile_kernels(timeout_s: float = 600.0) -> None:
         shutil.rmtree(helper.lock_dir, ignore_errors=True)
 
 
-# -- 3. the exit -------------------------------------------------------------------------------
+# -- 3. the imports and the exit ---------------------------------------------------------------
+def hold_gc() -> None:
+    """No cyclic garbage collection while the command imports the simulator stack: the imports
+    create ~100k long-lived objects (modules, functions, numba's and SciPy's tables), which the
+    collector's passes would scan again and again (~0.1 s of the start; none are garbage). The
+    command process only (:func:`testbed.cli.main.main`); :func:`release_gc` ends it."""
+    gc.disable()
+
+
+def release_gc() -> None:
+    """After the imports: their objects frozen (never scanned again, never collected) and the
+    collector on as usual (a cold cache's compiles make garbage). Nothing when it was on."""
+    if not gc.isenabled():
+        gc.freeze()
+        gc.enable()
+
+
 def exit_now(code: int) -> NoReturn:
     """End the process with ``code`` now: streams flushed, no interpreter teardown (no atexit
     handlers, no module or extension unloading). For the command line, once its work is done

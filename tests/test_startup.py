@@ -180,3 +180,10 @@ def test_the_quick_exit_keeps_what_was_printed() -> None:
     proc = _python("import sys\nfrom testbed.startup import exit_now\n"
                    "sys.stdout.write('out'); sys.stderr.write('err'); exit_now(3)")
     assert (proc.returncode, proc.stdout, proc.stderr) == (3, "out", "err")
+
+
+def test_the_imports_run_without_the_collector_then_it_is_back() -> None:
+    proc = _python("import gc\nfrom testbed import startup\nstartup.hold_gc()\n"
+                   "off = not gc.isenabled()\nimport numpy\nstartup.release_gc()\n"
+                   "print(off, gc.isenabled(), gc.get_freeze_count() > 0)")
+    assert proc.stdout.split() == ["True", "True", "True"], proc.stderr

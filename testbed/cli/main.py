@@ -58,9 +58,10 @@ def main(argv: Sequence[str] | None = None, *, tune_allocator: bool = False,
 
     ``tune_allocator``: re-execute the process under the tuned allocator first when the
     command asks for it (:func:`entry` does; a library caller such as the tests does not).
-    ``exit_when_done``: end the process as soon as a command that asks for it (its parser sets
-    ``exit_when_done=True``: ``run``) has returned, without the interpreter's teardown
-    (:func:`testbed.startup.exit_now`; :func:`entry` does)."""
+    ``exit_when_done``: a command that asks for it (its parser sets ``exit_when_done=True``:
+    ``run``) imports without the garbage collector and ends the process as soon as it has
+    returned, without the interpreter's teardown (:mod:`testbed.startup`; :func:`entry` does
+    this, a library caller does not)."""
     try:
         # inside the try: a Ctrl-C while the commands' modules are still imported is one line too
         parser = build_parser()
@@ -69,11 +70,14 @@ def main(argv: Sequence[str] | None = None, *, tune_allocator: bool = False,
             from testbed.cli.allocator import reexec_tuned
 
             reexec_tuned()  # returns when it does not apply (or in the re-executed process)
-        code = int(args.handler(args) or 0)
-        if exit_when_done and getattr(args, "exit_when_done", False):
-            from testbed.startup import exit_now
+        quick = exit_when_done and getattr(args, "exit_when_done", False)
+        if quick:
+            from testbed import startup
 
-            exit_now(code)
+            startup.hold_gc()  # the handler's imports: released by its startup.release_gc()
+        code = int(args.handler(args) or 0)
+        if quick:
+            startup.exit_now(code)
         return code
     except TestbedError as exc:
         print(f"testbed: error: {exc}", file=sys.stderr)

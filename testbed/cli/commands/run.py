@@ -215,6 +215,7 @@ def _handle_run(args: argparse.Namespace) -> int:
     from testbed.loop.config import RunOptions
     from testbed.loop.runner import ClosedLoop
 
+    startup.release_gc()  # the stack is imported (see startup.hold_gc)
     run_options = RunOptions(
         scenario_path=scenario,
         out_path=out,
