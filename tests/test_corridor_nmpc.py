@@ -171,7 +171,9 @@ def test_solver_exception_falls_back_to_the_last_plan(monkeypatch) -> None:
     assert d.fallback == "last plan shifted" and "injected" in d.reason
     assert d.speed_mps == float(r0.plan_speeds[1]) and d.exact_risk_j <= 3.0
     # the NMPC's next warm start is what was executed
-    np.testing.assert_array_equal(c._last_plan[1], d.executed.controls)
+    # the warm start is the executed plan cut to the horizon (the fallback's brake is longer)
+    n = c.config.horizon_steps
+    np.testing.assert_array_equal(c._last_plan[1], d.executed.controls[:n])
 
 
 def test_time_out_falls_back() -> None:

@@ -23,7 +23,9 @@ def test_world_steps_one_second(path) -> None:
     scenario = load_scenario(path)
     robot = load_robot(scenario.robot_path)
     with Simulation(scenario, robot) as sim:
-        assert len(sim.static_objects) == len(build_static_objects(scenario.world))
+        # a terrain ground adds the tyres' contact proxies (static bodies named "ground")
+        proxies = set() if sim.terrain_contacts is None else set(sim.terrain_contacts.body_ids)
+        assert len(set(sim.static_objects) - proxies) == len(build_static_objects(scenario.world))
         s0 = sim.car.state()
         sim.car.command(0.5, 0.0)
         sim.step(sim.steps_per_period(1.0))  # raises SimulationError on NaN
