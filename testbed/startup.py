@@ -10,9 +10,9 @@ decides which process does a piece of set-up work, and when.
 2. **A cold numba cache is compiled on two cores.** The kernels of every ``*_kernels.py``
    module of the package whose warm-up is known (a ``warm_up()`` in that module, or in the
    module of the same name without ``_kernels``) are compiled from their warm-ups. On a fresh
-   clone that is ~13 s of compiling in the loop's process while the worker compiles the
-   lidar's. :func:`start_compile_helper` starts a helper process that compiles the stale
-   modules from the end of the list into numba's shared on-disk cache, and
+   clone that is 15-20 s of compiling in the loop's process alone (the worker compiles the
+   lidar's meanwhile). :func:`start_compile_helper` starts a helper process that compiles
+   the stale modules from the end of the list into numba's shared on-disk cache, and
    :func:`compile_kernels` (at the end of the episode's set-up) compiles them from the start:
    each module is taken under a file lock, so a module is compiled once, by whichever process
    gets to it first, and the other loads it from the cache. They meet in the middle; a module
@@ -90,10 +90,10 @@ def spawn_worker() -> WorkerProcess:
     """Start a worker interpreter (raises OSError when it cannot be started).
 
     A fresh ``python -c`` interpreter: unlike ``multiprocessing``'s spawn it never re-runs the
-    caller's ``__main__``, unlike a fork it copies no solver or compiler threads
-    (:func:`_child_env`: it imports this very package). Its own
-    session: a Ctrl-C in the terminal reaches the loop's process only, even while the worker
-    is still starting (before it can ignore signals)."""
+    caller's ``__main__``, unlike a fork it copies no solver or compiler threads; it imports
+    this very package (:func:`_child_env`). Its own session: a Ctrl-C in the terminal reaches
+    the loop's process only, even while the worker is still starting (before it can ignore
+    signals)."""
     to_worker_r, to_worker_w = os.pipe()
     from_worker_r, from_worker_w = os.pipe()
     try:
