@@ -448,7 +448,9 @@ def _near_window(ref: np.ndarray, x0: float, y0: float, w: float, h: float,
     hi = np.array([x0 + w + pad_m, y0 + h + pad_m])
     a, b = ref[:-1], ref[1:]
     near = np.all(np.maximum(a, b) >= lo, axis=1) & np.all(np.minimum(a, b) <= hi, axis=1)
+    # a writable copy: the kernels are compiled for the warm-up's writable arrays (a read-only
+    # reference would compile a second signature in the middle of a run)
     if not near.any():
-        return np.ascontiguousarray(ref[-2:])
+        return np.array(ref[-2:], float)
     idx = np.nonzero(near)[0]
-    return np.ascontiguousarray(ref[idx[0]:idx[-1] + 2])
+    return np.array(ref[idx[0]:idx[-1] + 2], float)
