@@ -126,7 +126,6 @@ class RouteLayer:
         t0 = time.perf_counter()
         pose = np.asarray(pose_xy_yaw, float)
         ref = np.asarray(reference_xy, float)
-        goal = local_goal(ref, goal_xy, pose, snapshot)
         current = self._ahead(pose)
         closed = near_end = blocked = grown = False
         if current is not None:
@@ -144,6 +143,7 @@ class RouteLayer:
         # with no route, searched every replan_period_s as the map grows
         if spent or due or (current is None and self.route is not None):
             # the search reads the map around the robot and the local goal
+            goal = local_goal(ref, goal_xy, pose, snapshot)
             span = np.vstack([pose[None, :2], np.asarray(goal)[None, :]]
                              + ([] if current is None else [current[:, :2]]))
             masks = self._masks(snapshot, forbidden, threshold_j, span, self.config.search_pad_m)
