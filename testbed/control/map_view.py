@@ -107,12 +107,7 @@ def fill_window(
         return snapshot.derive(lambda_=handed_over(lam), height_diff_m=handed_over(hgt),
                                known=handed_over(known))
     # views of the snapshot's read-only arrays: shared, not copied
-    part = snapshot.derive(
-        origin_xy=(snapshot.origin_xy[0] + x0 * snapshot.resolution_m,
-                   snapshot.origin_xy[1] + y0 * snapshot.resolution_m),
-        **{name: getattr(snapshot, name)[y0:y1, x0:x1] for name in
-           ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count", "known")},
-    )
+    part = snapshot.window(ys, xs)
     # gaps first: a hole on a step must get the step, not its neighbours' flat values
     filled = fill_small_holes(
         fill_occlusion_gaps(part, max_gap_m=max_gap_m, use_numba=False, **rule),

@@ -109,6 +109,15 @@ class MapSnapshot:
             object.__setattr__(out, name, _frozen(name, arr, shape, take=True))
         return out
 
+    def window(self, rows: slice, cols: slice) -> MapSnapshot:
+        """The cells ``[rows, cols]`` (slices with steps of 1) as a snapshot of their own, its
+        origin at the window's corner; the arrays are views of this one's (read-only)."""
+        res = self.resolution_m
+        return self.derive(
+            origin_xy=(self.origin_xy[0] + (cols.start or 0) * res,
+                       self.origin_xy[1] + (rows.start or 0) * res),
+            **{name: getattr(self, name)[rows, cols] for name in _ARRAYS})
+
     def __reduce__(self) -> tuple:
         # through the constructor, so that an unpickled snapshot is read-only too
         return (MapSnapshot, (self.origin_xy, self.resolution_m,
