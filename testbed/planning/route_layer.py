@@ -114,7 +114,6 @@ class RouteLayer:
         self._last_search_s = -math.inf
         self.searches = 0
         self.switches = 0
-        self.plan_ms: list[float] = []
         self._handed: tuple[RouteResult, bool, np.ndarray] | None = None
         self._no_route: str | None = None  # why the last search found none
 
@@ -153,7 +152,6 @@ class RouteLayer:
             new = self.search.search(grids, pose, goal, c.goal_share * goal_tolerance_m)
             self._last_search_s = time_s
             self.searches += 1
-            self.plan_ms.append(new.plan_ms)
             searched = True
             if not new.found:
                 switched = self.route is not None
@@ -204,15 +202,8 @@ class RouteLayer:
                slice(max(int(ix.min()), 0), min(int(ix.max()) + 1, nx)))
         if box[0].start >= box[0].stop or box[1].start >= box[1].stop:
             box = window
-        res = snapshot.resolution_m
-        part = view.derive(
-            origin_xy=(snapshot.origin_xy[0] + box[1].start * res,
-                       snapshot.origin_xy[1] + box[0].start * res),
-            **{name: getattr(view, name)[box] for name in
-               ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count",
-                "known")})
         cut = None if forbidden is None else np.asarray(forbidden, bool)[box]
-        return self.search.masks(part, cut, threshold_j)
+        return self.search.masks(view.window(*box), cut, threshold_j)
 
     def _ahead(self, pose: np.ndarray) -> np.ndarray | None:
         """The route's poses from the one nearest the robot on (None: no route left)."""
