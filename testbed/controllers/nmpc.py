@@ -79,10 +79,13 @@ class NMPCController:
         self._last_controls = None
         if c.route_search:
             from testbed.planning.route_layer import RouteLayer, RouteLayerConfig
+            from testbed.planning.route_search import RouteSearchConfig
 
             if self._routes is None or self._routes.search.robot != context.robot:
+                # the route closes hazards at the thresholds the NMPC does
                 self._routes = RouteLayer(
-                    context.robot, RouteLayerConfig(occlusion_gap_m=c.occlusion_gap_m))
+                    context.robot, RouteLayerConfig(occlusion_gap_m=c.occlusion_gap_m),
+                    RouteSearchConfig(zero_threshold_j=self._nmpc.config.zero_threshold_j))
             self._routes.warm_up()
             self._routes.reset()
         else:

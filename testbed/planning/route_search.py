@@ -1,6 +1,6 @@
 """Route search over the known map: a hybrid A* with the car's Ackermann arcs.
 
-:func:`search_route` finds, from the rear axle's pose, the cheapest forward route of arcs no
+:meth:`RouteSearch.search` finds, from the rear axle's pose, the cheapest forward route of arcs no
 tighter than 90 % of the smallest turning radius towards a *local goal* (the scenario's goal
 when it is on the map, else where the reference leaves the map). What the search reads of the
 map (the planner's view, :mod:`testbed.control.map_view`, as the NMPC sees it):
@@ -36,6 +36,7 @@ from testbed.config import param, validate_fields
 from testbed.control.reference import path_geometry, project_onto_path
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.planning import search_core
+from testbed.risk.energy import max_speed_for_energy_mps
 
 _kernels: ModuleType | None
 try:  # numba is optional: without it the same functions run as Python
@@ -74,6 +75,9 @@ class RouteSearchConfig:
     # reference is valued (it lies in unseen ground, so the search cannot walk it)
     return_heading_rad: float = param(0.5, gt=0.0, lt=1.5,
                                       doc="heading of the assumed way back to the reference")
+    # the NMPC's own (NMPCConfig.zero_threshold_j; the nmpc controller passes it): a threshold
+    # this low closes every hazard, for the route as for the corridor
+    zero_threshold_j: float = param(1e-6, ge=0.0, doc="thresholds up to this close hazards (J)")
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -129,7 +133,8 @@ class RouteResult:
         ended: ``"goal"`` (reaches the local goal), ``"frontier"`` (ends where unobserved
             ground begins) or ``"none"`` (every way is closed by known cells).
         cost: the route's cost (its length and penalties, metres).
-        value: ``cost`` plus the straight-line rest to the local goal (how searches compare).
+        value: ``cost`` plus the assumed rest to the local goal (:meth:`RouteSearch.rest_value`;
+            how routes compare).
         local_goal_xy: where the search was heading.
         expansions: nodes expanded.
         plan_ms: wall time of the search (grids included).
@@ -195,9 +200,14 @@ class RouteSearch:
         centre distances stand for distances to the cells' nearest points)."""
         return self.body_radius_m + self.config.margin_m + resolution_m
 
+    def _exempt_radius_m(self, resolution_m: float) -> float:
+        """Around the start, unobserved cells count as free: the car's own footprint (the lidar
+        never sees under the car) and its clearance."""
+        return float(self.disc_offsets_m.max()) + self.disc_radius_m(resolution_m) + 0.3
+
     # -- grids ---------------------------------------------------------------------------
-    def masks(self, snapshot: MapSnapshot, forbidden: np.ndarray | None, threshold_j: float,
-              zero_threshold_j: float = 1e-9) -> MapMasks:
+    def masks(self, snapshot: MapSnapshot, forbidden: np.ndarray | None, threshold_j: float
+              ) -> MapMasks:
         """The cells the search may not enter and why, on ``snapshot`` (the planner's view)."""
         known = np.asarray(snapshot.known, bool)
         lam = np.asarray(snapshot.lambda_, float)
@@ -209,7 +219,7 @@ class RouteSearch:
             kind[closed] = 2
             hard |= closed
         hazard = known & (lam > 0.0) & ~hard
-        if threshold_j <= zero_threshold_j:
+        if threshold_j <= self.config.zero_threshold_j:
             kind[hazard] = 3
             hard |= hazard
             hazard[:] = False
@@ -219,7 +229,6 @@ class RouteSearch:
     def grids(self, masks: MapMasks, reference_xy: np.ndarray) -> SearchGrids:
         """The search's distance, penalty and deviation grids (the costly part: a search)."""
         res = masks.resolution_m
-        R = self.wheel.wheel_radius_m
         hard, unknown, hazard, hgt = masks.hard, masks.unknown, masks.hazard, masks.height_m
         if hard.any():
             dist_hard, nearest = ndimage.distance_transform_edt(~hard, return_indices=True)
@@ -230,10 +239,10 @@ class RouteSearch:
                         else np.full(hard.shape, np.inf))
         penalty = np.zeros(hard.shape)
         if hazard.any():
-            h = np.minimum(hgt[hazard], R)
-            cos2 = 1.0 - ((R - h) / R) ** 2
-            v_a = np.sqrt(2.0 * masks.threshold_j
-                          / (self.wheel.mass_kg * np.maximum(cos2, 1e-12)))
+            w = self.wheel
+            v_a = max_speed_for_energy_mps(masks.threshold_j, hgt[hazard],
+                                           stiffness_n_per_m=w.stiffness_n_per_m,
+                                           mass_kg=w.mass_kg, wheel_radius_m=w.wheel_radius_m)
             penalty[hazard] = np.maximum(self.v_max / np.minimum(v_a, self.v_max) - 1.0, 0.0)
             size = 2 * math.ceil(self.disc_radius_m(res) / res) + 1
             penalty = ndimage.maximum_filter(penalty, size=size, mode="constant")
@@ -263,12 +272,12 @@ class RouteSearch:
         x0, y0 = grids.origin_xy
         res = grids.resolution_m
         r = self.disc_radius_m(res)
-        exempt = float(self.disc_offsets_m.max()) + r + 0.3
+        exempt = self._exempt_radius_m(res)
         max_nodes = c.max_expansions * c.arcs + 1
         spent = 0
         for weight, budget in ((1.0, max(c.max_expansions // 3, 1)),
                                (c.heuristic_weight, c.max_expansions)):
-            nodes, _frontier, _n, end, ended, expansions, blocked, n_blocked = (
+            nodes, end, ended, expansions, blocked, n_blocked = (
                 self._core.hybrid_astar(
                     grids.dist_hard_m, grids.dist_unknown_m, grids.penalty, grids.deviation_m,
                     x0, y0, res, x, y, yaw, gx, gy, float(goal_tolerance_m),
@@ -340,7 +349,7 @@ class RouteSearch:
         :func:`~testbed.planning.search_core.route_cost`."""
         res = grids.resolution_m
         r = self.disc_radius_m(res)
-        exempt = float(self.disc_offsets_m.max()) + r + 0.3
+        exempt = self._exempt_radius_m(res)
         cost, closed, frontier = self._core.route_cost(
             np.ascontiguousarray(poses, float), grids.dist_hard_m, grids.dist_unknown_m,
             grids.penalty, grids.deviation_m, grids.origin_xy[0], grids.origin_xy[1], res,

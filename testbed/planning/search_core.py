@@ -138,7 +138,7 @@ def hybrid_astar(
     exempt_radius: float, curvatures: np.ndarray, step_m: float, n_sub: int, cell_m: float,
     n_heading: int, w_dev: float, w_curvature: float, w_switch: float, max_expansions: int,
     max_nodes: int, heuristic_weight: float,
-) -> tuple[np.ndarray, np.ndarray, int, int, int, int, np.ndarray, int]:
+) -> tuple[np.ndarray, int, int, int, np.ndarray, int]:
     """Hybrid A* from the rear-axle start pose towards ``goal``, forward arcs only.
 
     Each expansion tries the arcs of ``curvatures`` over ``step_m`` (checked at ``n_sub``
@@ -157,8 +157,7 @@ def hybrid_astar(
     when the cheapest open node cannot beat the best frontier node, or after
     ``max_expansions``.
 
-    Returns ``(nodes (n, 7): x, y, yaw, g, parent, curvature index, arc length), frontier
-    flags (n,), node_count, end node
+    Returns ``(nodes (n, 7): x, y, yaw, g, parent, curvature index, arc length), end node
     (-1: none), how it ended (0 goal, 1 frontier, 2 no route), expansions, blocked cells
     (m, 2) (iy, ix) that closed arcs, blocked count)``.
     """
@@ -167,7 +166,6 @@ def hybrid_astar(
     n_cy = math.ceil(ny * res / cell_m) + 1
     best_g = np.full(n_cx * n_cy * n_heading, np.inf)
     nodes = np.empty((max_nodes, 7))
-    frontier = np.zeros(max_nodes, np.bool_)
     blocked = np.empty((4096, 2), np.int64)
     n_blocked = 0
     two_pi = 2.0 * math.pi
@@ -225,7 +223,6 @@ def hybrid_astar(
                                          penalty, deviation, x0, y0, res, disc_offsets, w_dev)
                 px, py, pyaw = qx, qy, qyaw
             if state == FRONTIER:
-                frontier[node] = True
                 value = g + math.hypot(goal_x - x, goal_y - y)
                 if value < best_end_value:
                     best_end_value = value
@@ -253,7 +250,7 @@ def hybrid_astar(
             n_nodes += 1
     if ended == 2 and best_end >= 0:
         ended = 1
-    return nodes, frontier, n_nodes, best_end, ended, expansions, blocked, n_blocked
+    return nodes, best_end, ended, expansions, blocked, n_blocked
 
 
 def route_cost(
