@@ -65,6 +65,7 @@ from testbed.mapping import MapperConfig
 from testbed.robot.config import load_robot
 from testbed.robot.urdf import BASE_LINK
 from testbed.sensors import PyBulletRayBackend
+from testbed.sensors.lidar import quat_to_matrix
 from testbed.sim.simulation import Simulation
 from testbed.world import build_static_objects, load_scenario
 
@@ -215,7 +216,7 @@ class Episode:
         vs0 = car.state()
         lidar_pos, lidar_quat = car.lidar_pose()
         lidar_xy = lidar_pos[:2]
-        up = _body_up(lidar_quat)
+        up = quat_to_matrix(lidar_quat)[:, 2]  # the body's z axis in the world
         gradient = (float(-up[0] / up[2]), float(-up[1] / up[2]))
         ground_z = vs0.z_m - self.robot.wheel_radius_m / up[2]  # under the rear axle
         spec = PerceptionSpec(
@@ -653,9 +654,3 @@ def _relative_pose(p0, q0, p1, q1):
     rel_p = r0.inv().apply(np.asarray(p1) - np.asarray(p0))
     rel_q = (r0.inv() * Rotation.from_quat(q1)).as_quat()
     return tuple(rel_p), tuple(rel_q)
-
-
-def _body_up(quat_xyzw: Any) -> np.ndarray:
-    """The body's z axis in the world frame, from its orientation quaternion (x, y, z, w)."""
-    x, y, z, w = (float(v) for v in quat_xyzw)
-    return np.array([2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)])
