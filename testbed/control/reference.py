@@ -94,14 +94,15 @@ def nearest_segment(
     return i, float(t[i])
 
 
-def _project(geo: PathGeometry, x: float, y: float) -> float:
+def arc_length_at(geo: PathGeometry, x: float, y: float) -> float:
+    """Arc length [m] of the point of the path (geometry ``geo``) closest to ``(x, y)``."""
     i, t = nearest_segment(geo.points_xy[:-1], geo.d_xy, geo.d_len2_m2, np.array([x, y]))
     return float(geo.d_s_cum_m[i] + t * np.sqrt(geo.d_len2_m2[i]))
 
 
 def project_onto_path(path_xy: np.ndarray, x: float, y: float) -> float:
     """Arc length [m] of the point of the polyline ``path_xy (M, 2)`` closest to ``(x, y)``."""
-    return _project(path_geometry(path_xy), x, y)
+    return arc_length_at(path_geometry(path_xy), x, y)
 
 
 KNOWN_SAMPLE_M = 0.05  # how often reference_states checks that the path is in the known map (m)
@@ -134,7 +135,7 @@ def reference_states(
     heading = geo.d_heading_rad
     x, y, yaw = (float(v) for v in state)
     s_end = geo.length_m
-    s0 = _project(geo, x, y)
+    s0 = arc_length_at(geo, x, y)
     s_far = min(s0 + n_steps * step_m, s_end)
 
     def at(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -36,7 +36,7 @@ import numpy as np
 
 from testbed.config import param, validate_fields
 from testbed.control import map_view
-from testbed.control.reference import path_geometry, project_onto_path
+from testbed.control.reference import arc_length_at, path_geometry
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.planning.route_search import RouteResult, RouteSearch, RouteSearchConfig, local_goal
 
@@ -275,7 +275,7 @@ class RouteLayer:
         c = self.config
         end = route[-1]
         geo = path_geometry(ref)
-        s_end = project_onto_path(ref, float(end[0]), float(end[1]))
+        s_end = arc_length_at(geo, float(end[0]), float(end[1]))
         px = np.interp(s_end, geo.s_cum_m, geo.points_xy[:, 0])
         py = np.interp(s_end, geo.s_cum_m, geo.points_xy[:, 1])
         offset = np.array([end[0] - px, end[1] - py])

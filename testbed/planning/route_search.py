@@ -33,7 +33,7 @@ import numpy as np
 from scipy import ndimage
 
 from testbed.config import param, validate_fields
-from testbed.control.reference import path_geometry, project_onto_path
+from testbed.control.reference import arc_length_at, path_geometry
 from testbed.mapping.snapshot import MapSnapshot
 from testbed.planning import search_core
 from testbed.risk.energy import max_speed_for_energy_mps
@@ -435,7 +435,7 @@ def local_goal(reference_xy: np.ndarray, goal_xy: Any, pose_xy: Any, snapshot: M
         return float(g[0]), float(g[1])
     ref = np.asarray(reference_xy, float)
     geo = path_geometry(ref)
-    s0 = project_onto_path(ref, float(pose_xy[0]), float(pose_xy[1]))
+    s0 = arc_length_at(geo, float(pose_xy[0]), float(pose_xy[1]))
     ds = 0.5 * res
     s = np.arange(s0, geo.length_m + ds, ds)
     px = np.interp(s, geo.s_cum_m, geo.points_xy[:, 0])

@@ -25,7 +25,7 @@ import numpy as np
 
 from testbed.compiled import readonly
 from testbed.control import map_view
-from testbed.control.reference import PathGeometry, nearest_segment
+from testbed.control.reference import PathGeometry, arc_length_at, nearest_segment
 from testbed.control.verify import cell_keys
 from testbed.mapping.snapshot import MapSnapshot
 
@@ -308,7 +308,7 @@ def reference_offsets(geo: PathGeometry, origin: np.ndarray, tangent: np.ndarray
     90 degrees from the frame holds its last offset beyond that point (the next frames,
     laid further along it, take the rest)."""
     nrm = np.array([-tangent[1], tangent[0]])
-    s_o = _project_arc(geo, origin)
+    s_o = arc_length_at(geo, float(origin[0]), float(origin[1]))
     span = float(stations[-1] - stations[0]) + 2.0
     arc = np.arange(max(s_o - span, 0.0), min(s_o + span, geo.length_m) + 1e-9, sample_m)
     if arc.size < 2:
@@ -327,9 +327,3 @@ def reference_offsets(geo: PathGeometry, origin: np.ndarray, tangent: np.ndarray
     if sk.size < 2 or float(np.abs(dk).max()) < 1e-9:
         return None
     return np.interp(stations, sk, dk)
-
-
-def _project_arc(geo: PathGeometry, point: np.ndarray) -> float:
-    i, t = nearest_segment(geo.points_xy[:-1], geo.d_xy, geo.d_len2_m2, point)
-    return float(geo.d_s_cum_m[i] + t * np.sqrt(geo.d_len2_m2[i]))
-
