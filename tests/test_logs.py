@@ -99,3 +99,17 @@ def test_not_mcap_and_missing_files_raise_log_error(tmp_path) -> None:
 def test_unwritable_path_raises_log_error(tmp_path) -> None:
     with pytest.raises(LogError, match="cannot write"):
         McapLogger(tmp_path / "no" / "such" / "dir" / "a.mcap")
+
+
+def test_a_route_is_logged_as_poses_heading_along_its_segments(tmp_path) -> None:
+    path = tmp_path / "route.mcap"
+    with McapLogger(path) as log:
+        log.log_route(0.5, np.array([[0.0, 0.0], [5.0, 0.0], [8.0, 2.0]]))
+    (msg,) = read_log(path).topic("/route")
+    poses = msg.data.poses
+    assert [(p.position.x, p.position.y) for p in poses] == [(0.0, 0.0), (5.0, 0.0), (8.0, 2.0)]
+    # yaw from the quaternion about z: 0 on the first segment, atan2(2, 3) on the second (and
+    # the last point keeps the segment before it)
+    yaws = [2.0 * np.arctan2(p.orientation.z, p.orientation.w) for p in poses]
+    np.testing.assert_allclose(yaws, [0.0, np.arctan2(2.0, 3.0), np.arctan2(2.0, 3.0)],
+                               atol=1e-12)

@@ -425,11 +425,7 @@ class McapLogger:
 
     def log_plan(self, time_s: float, poses_xy_yaw: np.ndarray, z_m: float = 0.0) -> None:
         """``/plan`` foxglove.PosesInFrame of (N, 3) rear-axle poses (x, y, yaw)."""
-        poses = [
-            _pose((x, y, z_m), yaw_to_quat(yaw)) for x, y, yaw in np.asarray(poses_xy_yaw, float)
-        ]
-        msg = PosesInFrame(timestamp=_stamp(time_s), frame_id=WORLD_FRAME, poses=poses)
-        self._add(self._proto_channel("/plan", msg), time_s, msg.SerializeToString())
+        self._log_poses("/plan", time_s, np.asarray(poses_xy_yaw, float), z_m)
 
     def log_route(self, time_s: float, points_xy: np.ndarray, z_m: float = 0.0) -> None:
         """``/route`` foxglove.PosesInFrame of the (K, 2) polyline the controller follows, each
@@ -438,9 +434,13 @@ class McapLogger:
         d = np.diff(p, axis=0)
         yaw = np.arctan2(d[:, 1], d[:, 0]) if d.size else np.zeros(0)
         yaw = np.concatenate([yaw, yaw[-1:]]) if yaw.size else np.zeros(len(p))
-        poses = [_pose((x, y, z_m), yaw_to_quat(h)) for (x, y), h in zip(p, yaw, strict=True)]
+        self._log_poses(ROUTE_TOPIC, time_s, np.column_stack([p, yaw]), z_m)
+
+    def _log_poses(self, topic: str, time_s: float, poses_xy_yaw: np.ndarray,
+                   z_m: float) -> None:
+        poses = [_pose((x, y, z_m), yaw_to_quat(yaw)) for x, y, yaw in poses_xy_yaw]
         msg = PosesInFrame(timestamp=_stamp(time_s), frame_id=WORLD_FRAME, poses=poses)
-        self._add(self._proto_channel(ROUTE_TOPIC, msg), time_s, msg.SerializeToString())
+        self._add(self._proto_channel(topic, msg), time_s, msg.SerializeToString())
 
     def log_scene(self, time_s: float, meshes: Iterable[SceneMesh]) -> None:
         """``/scene`` foxglove.SceneUpdate with one triangle-list entity per static object."""
