@@ -101,39 +101,12 @@ class _SyntheticBump:
         return self.snapshot, self.forbidden
 
 
-class _MappedWorld:
+def _mapped_world(spacing_m: float) -> Any:
     """The speed-bump scenario mapped by the Lambda-Field mapper from true-terrain samples."""
+    from testbed.bench._mapped_world import MappedWorld
+    from testbed.world import load_scenario
 
-    def __init__(self, spacing_m: float) -> None:
-        from testbed.mapping.config import MapperConfig
-        from testbed.mapping.mapper import LambdaFieldMapper
-        from testbed.world import load_scenario
-        from testbed.world.geometry import terrain_height_m
-
-        sc = load_scenario(_WORLD)
-        self.world = sc.world
-        self._terrain = terrain_height_m
-        self.start = np.array([sc.start.x_m, sc.start.y_m, sc.start.yaw_rad])
-        self.reference = np.asarray(sc.reference_path_xy, float)
-        self.mapper = LambdaFieldMapper(MapperConfig(), (self.start[0], self.start[1]))
-        self.mapper.seed_flat_ground((self.start[0], self.start[1]), 3.7)
-        r = np.arange(-10.0, 10.0 + 1e-9, spacing_m)
-        gx, gy = np.meshgrid(r, r)
-        d = np.hypot(gx, gy)
-        ring = (d >= 3.7) & (d <= 10.0)
-        self._dx, self._dy = gx[ring], gy[ring]
-
-    def update(self, state: np.ndarray) -> tuple[Any, np.ndarray]:
-        x = state[0] + self._dx
-        y = state[1] + self._dy
-        z = self._terrain(self.world, x, y)
-        ok = np.isfinite(z)
-        pts = np.stack((x[ok], y[ok], z[ok]), axis=1)
-        origin = np.array([state[0], state[1], 1.0])
-        self.mapper.update(pts, origin, robot_xy=(state[0], state[1]))
-        snap = self.mapper.snapshot()
-        cx, cy = snap.cell_centers()
-        return snap, np.asarray(self.world.forbidden_mask(cx, cy), bool)
+    return MappedWorld(load_scenario(_WORLD), spacing_m)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -145,8 +118,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     scene_cls: Any = _SyntheticBump
     if not args.synthetic:
         try:
-            _MappedWorld(args.point_spacing)
-            scene_cls = _MappedWorld
+            _mapped_world(args.point_spacing)
+            scene_cls = _mapped_world
             source = "mapper fed with worlds/speed_bump.toml terrain samples"
         except (ImportError, OSError, AttributeError) as exc:  # pieces not there: synthetic
             source = f"synthetic bump map ({type(exc).__name__}: {exc})"
@@ -156,7 +129,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _scene(args: argparse.Namespace, scene_cls: Any) -> Any:
-    return scene_cls(args.point_spacing) if scene_cls is _MappedWorld else scene_cls()
+    return scene_cls(args.point_spacing) if scene_cls is _mapped_world else scene_cls()
 
 
 @dataclasses.dataclass

@@ -49,45 +49,30 @@ def _places(reference: Any, every_m: float) -> Any:
 def run(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
 
-    from testbed.mapping.config import MapperConfig
-    from testbed.mapping.mapper import LambdaFieldMapper
+    from testbed.bench._mapped_world import MappedWorld
     from testbed.planning.route_layer import RouteLayer
-    from testbed.robot.config import load_robot
     from testbed.timing import step_stats
     from testbed.world import list_scenarios, load_scenario
-    from testbed.world.geometry import terrain_height_m
 
     thresholds = [float(t) for t in args.thresholds.split(",")]
-    r = np.arange(-10.0, 10.0 + 1e-9, args.point_spacing)
-    gx, gy = np.meshgrid(r, r)
-    ring = (np.hypot(gx, gy) >= 3.7) & (np.hypot(gx, gy) <= 10.0)
-    dx, dy = gx[ring], gy[ring]
     plan_ms: list[float] = []
     search_ms: list[float] = []
     expansions: list[int] = []
     per_world: dict[str, Any] = {}
     layers: dict[str, RouteLayer] = {}
     for path in sorted(p for p in list_scenarios(_WORLDS) if p.parent == _WORLDS):
-        sc = load_scenario(path)
-        robot = load_robot(sc.robot_path)
-        layer = layers.get(str(sc.robot_path)) or RouteLayer(robot)
-        layers[str(sc.robot_path)] = layer
-        layer.warm_up()
-        places = _places(sc.reference_xy, args.every)
         world_ms: list[float] = []
+        sc = load_scenario(path)
+        places = _places(sc.reference_xy, args.every)
         for threshold in thresholds:
-            mapper = LambdaFieldMapper(MapperConfig.for_robot(robot), tuple(places[0, :2]))
-            mapper.seed_flat_ground(tuple(places[0, :2]), 3.7)
+            # a new map each time, starting where the places do: the reference's first point
+            scene = MappedWorld(sc, args.point_spacing, start_xy=tuple(places[0, :2]))
+            layer = layers.get(str(sc.robot_path)) or RouteLayer(scene.robot)
+            layers[str(sc.robot_path)] = layer
+            layer.warm_up()
             layer.reset()
             for k, pose in enumerate(places):
-                x, y = pose[0] + dx, pose[1] + dy
-                z = terrain_height_m(sc.world, x, y)
-                ok = np.isfinite(z)
-                pts = np.stack((x[ok], y[ok], z[ok]), axis=1)
-                mapper.update(pts, np.array([pose[0], pose[1], 1.0]), robot_xy=(pose[0], pose[1]))
-                snap = mapper.snapshot()
-                cx, cy = snap.cell_centers()
-                forbidden = np.asarray(sc.world.forbidden_mask(cx, cy), bool)
+                snap, forbidden = scene.update(pose)
                 t0 = time.perf_counter()
                 up = layer.update(10.0 * k, pose, snap, forbidden, sc.reference_xy, sc.goal_xy,
                                   sc.goal_tolerance_m, threshold)
