@@ -137,6 +137,50 @@ def test_rocks_heights_within_max_and_count_from_density() -> None:
     assert 10 <= n <= 20  # round(0.5 * 40) = 20 rocks, the small or merged ones not counted
 
 
+def test_features_are_named_labelled_and_measured_from_the_base_surface() -> None:
+    """Potholes, rocks and curb steps on a 3 deg slope: every feature's nodes lie where the
+    total height differs from the base by the feature's height (a pothole's depth, a step's
+    rise, a dome's height at its centre), the base is the slope alone, and feature_at finds
+    each feature at its centre and nothing on bare slope."""
+    grade = math.tan(math.radians(3.0))
+    cfg = TerrainConfig(
+        generator="slope", grade_deg=3.0, seed=2,
+        layers=(TerrainLayer(generator="potholes", count=2, diameter_m=0.5, depth_m=0.07,
+                             area_xy_m=(0.0, -1.0, 4.0, 1.0)),
+                TerrainLayer(generator="curb_steps", count=2, step_height_min_m=0.08,
+                             step_height_max_m=0.12, step_length_m=1.0, step_width_m=0.4,
+                             area_xy_m=(5.0, -1.0, 8.0, 1.0)),
+                TerrainLayer(generator="rocks", density_per_m2=1.0, rock_height_mean_m=0.06,
+                             rock_height_max_m=0.1, area_xy_m=(9.0, -1.0, 12.0, 1.0))))
+    t = tm.build_terrain(_world(cfg, bounds=(-1.0, 13.0, -2.0, 2.0)), use_cache=False)
+    gx, _ = np.meshgrid(t.xs, t.ys)
+    assert np.allclose(t.base, grade * gx, atol=1e-12)
+    kinds = [f.kind for f in t.features]
+    assert kinds.count("pothole") == 2 and kinds.count("step") == 2 and kinds.count("rock") >= 1
+    assert [f.name for f in t.features if f.kind == "step"] == ["step_0", "step_1"]
+    relief = t.heights - t.base
+    for k, f in enumerate(t.features):
+        nodes = t.labels == k
+        assert nodes.any(), f.name
+        if f.kind == "rock":
+            assert relief[nodes].max() <= f.height_m + 1e-12
+            assert relief[nodes].max() > f.height_m - 0.02  # within a grid cell of its top
+        else:
+            assert np.allclose(relief[nodes], f.height_m, atol=1e-12), f.name
+            if f.kind == "step":
+                assert 0.08 <= f.height_m <= 0.12
+        assert t.feature_at(f.x_m, f.y_m) is f or f.kind == "step"  # steps may overlap
+    assert t.feature_at(-0.5, 1.5) is None
+    n = t.base_normal(2.0, 1.5)
+    assert n == pytest.approx((-grade / math.hypot(grade, 1.0), 0.0, 1.0 / math.hypot(grade, 1.0)),
+                              abs=1e-9)
+    # the cache gives the same features back
+    again = tm.build_terrain(_world(cfg, bounds=(-1.0, 13.0, -2.0, 2.0)))
+    cached = tm.build_terrain(_world(cfg, bounds=(-1.0, 13.0, -2.0, 2.0)))
+    assert cached.features == again.features == t.features
+    assert np.array_equal(cached.labels, t.labels) and np.array_equal(cached.base, t.base)
+
+
 def test_rough_stays_within_amplitude() -> None:
     cfg = TerrainConfig(generator="rough", amplitude_m=0.015, wavelength_m=0.8)
     t = tm.build_terrain(_world(cfg), use_cache=False)

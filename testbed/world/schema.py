@@ -442,6 +442,8 @@ TERRAIN_GENERATORS: dict[str, tuple[str, ...]] = {
     "potholes": ("depth_m", "diameter_m", "count"),
     "rocks": ("rock_height_mean_m", "rock_height_max_m", "density_per_m2"),
     "washboard": ("height_m", "period_m", "direction_rad"),
+    "curb_steps": ("step_height_min_m", "step_height_max_m", "step_length_m", "step_width_m",
+                   "count"),
 }
 
 #: Defaults of the generator parameters (None: required for that generator).
@@ -452,9 +454,12 @@ TERRAIN_DEFAULTS: dict[str, object] = {
     "depth_m": 0.05, "diameter_m": 0.4, "count": 3,
     "rock_height_mean_m": 0.03, "rock_height_max_m": 0.08, "density_per_m2": 0.2,
     "height_m": 0.02, "period_m": 0.5,
+    "step_height_min_m": 0.05, "step_height_max_m": 0.15, "step_length_m": 2.0,
+    "step_width_m": 1.0,
 }
 
-TerrainGenerator = Literal["rough", "slope", "ramp", "potholes", "rocks", "washboard"]
+TerrainGenerator = Literal["rough", "slope", "ramp", "potholes", "rocks", "washboard",
+                           "curb_steps"]
 
 
 @dataclass(frozen=True)
@@ -478,6 +483,15 @@ class TerrainLayer:
       ``rock_height_max_m``, centres uniform in the area; overlapping rocks take the maximum.
     - ``washboard``: corrugations h = height_m * (1 - cos(2 pi s / period_m)) / 2 in [0, height_m],
       s the distance along ``direction_rad`` (ridges across it).
+    - ``curb_steps``: ``count`` raised rectangular platforms (``step_length_m`` x
+      ``step_width_m``) with vertical sides, heights uniform in [``step_height_min_m``,
+      ``step_height_max_m``], centres uniform in the area, headings uniform in [0, pi);
+      overlapping steps take the maximum. On the grid a vertical side is as steep as one cell
+      allows (it rises over one grid spacing).
+
+    Potholes, rocks and curb steps are the terrain's *features* (named ``pothole_K``,
+    ``rock_K``, ``step_K``); the other generators and the heightmap make its *base* surface,
+    the local ground a feature's height is measured from.
     """
 
     generator: TerrainGenerator | None = None
@@ -494,12 +508,19 @@ class TerrainLayer:
     rise_m: float | None = param(None, ge=-10.0, le=10.0, doc="ramp: total rise (m)")
     depth_m: float | None = param(None, gt=0.0, le=1.0, doc="potholes: depth (m)")
     diameter_m: float | None = param(None, gt=0.0, doc="potholes: diameter (m)")
-    count: int | None = param(None, ge=0, le=10_000, doc="potholes: number of holes")
+    count: int | None = param(None, ge=0, le=10_000,
+                              doc="potholes, curb_steps: number of holes / steps")
     rock_height_mean_m: float | None = param(None, gt=0.0, doc="rocks: mean height (m)")
     rock_height_max_m: float | None = param(None, gt=0.0, le=1.0, doc="rocks: max height (m)")
     density_per_m2: float | None = param(None, ge=0.0, le=100.0, doc="rocks: rocks per m^2")
     height_m: float | None = param(None, gt=0.0, le=1.0, doc="washboard: crest height (m)")
     period_m: float | None = param(None, gt=0.0, doc="washboard: ridge spacing (m)")
+    step_height_min_m: float | None = param(None, gt=0.0, le=1.0,
+                                            doc="curb_steps: lowest step height (m)")
+    step_height_max_m: float | None = param(None, gt=0.0, le=1.0,
+                                            doc="curb_steps: highest step height (m)")
+    step_length_m: float | None = param(None, gt=0.0, doc="curb_steps: step length (m)")
+    step_width_m: float | None = param(None, gt=0.0, doc="curb_steps: step width (m)")
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -534,6 +555,10 @@ class TerrainLayer:
                 and self.rock_height_mean_m > self.rock_height_max_m):  # type: ignore[operator]
             raise ConfigError("", "rock_height_mean_m", "must be <= rock_height_max_m",
                               self.rock_height_mean_m)
+        if (self.generator == "curb_steps"
+                and self.step_height_min_m > self.step_height_max_m):  # type: ignore[operator]
+            raise ConfigError("", "step_height_min_m", "must be <= step_height_max_m",
+                              self.step_height_min_m)
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,12 @@ to rounding.
 normals, ``2 * (nx - 1) * (ny - 1)`` surface triangles plus ``6 * (nx + ny - 2)`` for walls and
 bottom.
 
+**Features.** Potholes, rocks and curb steps are *features*, each a
+:class:`TerrainFeature` with a name (``pothole_3``); the heightmap and the other generators make
+the *base* surface, the local ground that a feature's height is measured from (a wheel meeting a
+pothole's far rim meets a step of its depth above the hole's floor). :class:`Terrain` keeps the
+base heights, a label per node (the feature setting its height) and :meth:`Terrain.feature_at`.
+
 **The cache.** :func:`build_terrain` keys a terrain by a SHA-256 of a format version, the
 terrain config, the grid's extent and the heightmap file's bytes, and keeps heights, vertices and
 faces in ``<cache>/terrain/<key>.npz`` (``$TESTBED_CACHE_DIR``, else ``$XDG_CACHE_HOME/testbed``
@@ -36,6 +42,7 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import trimesh
@@ -44,7 +51,7 @@ from testbed.errors import ConfigError
 from testbed.world.schema import TerrainConfig, TerrainLayer, WorldConfig
 
 #: Bump when what goes into a cached terrain changes.
-_FORMAT = "1"
+_FORMAT = "2"
 
 #: How many terrains :func:`build_terrain` built from scratch and loaded from the disk cache.
 CACHE_STATS: dict[str, int] = {"built": 0, "loaded": 0}
@@ -181,15 +188,60 @@ def pothole_centres(layer: TerrainLayer, area: tuple[float, float, float, float]
     return np.asarray(out, dtype=float).reshape(-1, 2)
 
 
+@dataclass(frozen=True)
+class TerrainFeature:
+    """One discrete feature of a terrain: a pothole, a rock or a curb step.
+
+    Attributes:
+        name: ``pothole_K``, ``rock_K`` or ``step_K`` (K counts that kind over all layers, in
+            layer order).
+        kind: ``pothole``, ``rock`` or ``step``.
+        x_m, y_m: its centre (m).
+        size_m: the pothole's diameter, the rock's base diameter, the step's length (m).
+        height_m: its height above the base surface (m): > 0 for rocks and steps, minus the depth
+            for potholes.
+    """
+
+    name: str
+    kind: Literal["pothole", "rock", "step"]
+    x_m: float
+    y_m: float
+    size_m: float
+    height_m: float
+
+
+_FEATURE_KINDS: tuple[Literal["pothole", "rock", "step"], ...] = ("pothole", "rock", "step")
+
+
+@dataclass
+class _Features:
+    """Features of a grid as they are generated: the list, and per node the index of the feature
+    that sets its height (-1: the base surface)."""
+
+    labels: np.ndarray
+    found: list[TerrainFeature]
+
+    def add(self, kind: Literal["pothole", "rock", "step"], x: float, y: float, size: float,
+            height: float) -> int:
+        k = sum(f.kind == kind for f in self.found)
+        self.found.append(TerrainFeature(f"{kind}_{k}", kind, float(x), float(y), float(size),
+                                         float(height)))
+        return len(self.found) - 1
+
+
 def layer_heights(layer: TerrainLayer, xs: np.ndarray, ys: np.ndarray, resolution_m: float,
-                  rng: np.random.Generator) -> np.ndarray:
-    """Heights (ny, nx) of one generator at the grid nodes, 0 outside its area."""
+                  rng: np.random.Generator, features: _Features | None = None) -> np.ndarray:
+    """Heights (ny, nx) of one generator at the grid nodes, 0 outside its area. A feature
+    generator (potholes, rocks, curb_steps) also records its features and labels their nodes in
+    ``features`` when given (a node keeps the label of the feature that sets its height)."""
     area = _area(layer, xs, ys)
     x, y = np.meshgrid(xs, ys)
     x0, y0, x1, y1 = area
     inside = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
     g = layer.generator
     h = np.zeros(x.shape)
+    label = np.full(x.shape, -1, dtype=np.int32)
+    found = features if features is not None else _Features(label, [])
     if g == "rough":
         weights = 0.5 ** np.arange(layer.octaves)  # type: ignore[arg-type]
         for k, wgt in enumerate(weights):
@@ -206,7 +258,9 @@ def layer_heights(layer: TerrainLayer, xs: np.ndarray, ys: np.ndarray, resolutio
     elif g == "potholes":
         r = layer.diameter_m / 2  # type: ignore[operator]
         for cx, cy in pothole_centres(layer, area, resolution_m, rng):
-            h[(x - cx) ** 2 + (y - cy) ** 2 <= r * r] = -layer.depth_m  # type: ignore[operator]
+            hole = (x - cx) ** 2 + (y - cy) ** 2 <= r * r
+            h[hole] = -layer.depth_m  # type: ignore[operator]
+            label[hole] = found.add("pothole", cx, cy, 2 * r, -layer.depth_m)  # type: ignore[operator]
     elif g == "rocks":
         n = round(layer.density_per_m2 * (x1 - x0) * (y1 - y0))  # type: ignore[operator]
         cx = rng.uniform(x0, x1, n)
@@ -219,32 +273,77 @@ def layer_heights(layer: TerrainLayer, xs: np.ndarray, ys: np.ndarray, resolutio
             j0, j1 = np.searchsorted(ys, [ry - rh - dy, ry + rh + dy])
             sub_x, sub_y = x[j0:j1, i0:i1], y[j0:j1, i0:i1]
             dome = np.sqrt(np.maximum(rh * rh - (sub_x - rx) ** 2 - (sub_y - ry) ** 2, 0.0))
-            h[j0:j1, i0:i1] = np.maximum(h[j0:j1, i0:i1], dome)
+            sub_h, sub_label = h[j0:j1, i0:i1], label[j0:j1, i0:i1]
+            wins = dome > sub_h
+            if wins.any():  # a rock wholly between nodes is not on the grid
+                sub_label[wins] = found.add("rock", rx, ry, 2 * rh, rh)
+                sub_h[wins] = dome[wins]
     elif g == "washboard":
         d = layer.direction_rad
         s = x * math.cos(d) + y * math.sin(d)  # type: ignore[arg-type]
         h = layer.height_m * 0.5 * (1.0 - np.cos(2 * math.pi * s / layer.period_m))  # type: ignore[operator]
+    elif g == "curb_steps":
+        half_l, half_w = layer.step_length_m / 2, layer.step_width_m / 2  # type: ignore[operator]
+        for _ in range(layer.count):  # type: ignore[arg-type]
+            cx, cy = float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1))
+            heading = float(rng.uniform(0.0, math.pi))
+            rise = float(rng.uniform(layer.step_height_min_m, layer.step_height_max_m))  # type: ignore[arg-type]
+            c, s_ = math.cos(heading), math.sin(heading)
+            u = (x - cx) * c + (y - cy) * s_
+            w = -(x - cx) * s_ + (y - cy) * c
+            wins = (np.abs(u) <= half_l) & (np.abs(w) <= half_w) & (rise > h)
+            if wins.any():
+                label[wins] = found.add("step", cx, cy, 2 * half_l, rise)
+                h[wins] = rise
     else:  # pragma: no cover - the schema checks the name
         raise ConfigError("", "generator", "unknown generator", g)
+    if features is not None:
+        # the feature's label only where its height is not masked off by the area
+        features.labels[(label >= 0) & inside] = label[(label >= 0) & inside]
     return np.where(inside, h, 0.0)
 
 
-def grid_heights(world: WorldConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(xs, ys, heights[iy, ix]) of the terrain of ``world``, computed (no cache)."""
+def is_feature_generator(layer: TerrainLayer) -> bool:
+    """True for the generators whose heights are features (potholes, rocks, curb steps)."""
+    return layer.generator in ("potholes", "rocks", "curb_steps")
+
+
+@dataclass(frozen=True)
+class GridHeights:
+    """The terrain of a world on its grid, computed: total and base heights (ny, nx, m), the
+    feature label of each node (-1: none) and the features."""
+
+    xs: np.ndarray
+    ys: np.ndarray
+    heights: np.ndarray
+    base: np.ndarray
+    labels: np.ndarray
+    features: tuple[TerrainFeature, ...]
+
+
+def grid_heights(world: WorldConfig) -> GridHeights:
+    """The terrain of ``world`` on its grid, computed (no cache). Heights add up over the
+    heightmap and the layers; a node's label is that of the last feature layer giving it a
+    non-zero height."""
     cfg = world.terrain
     assert cfg is not None
     xs, ys = grid_axes(world)
-    h = np.zeros((len(ys), len(xs)))
+    base = np.zeros((len(ys), len(xs)))
     if cfg.heightmap:
-        h += load_heightmap(cfg)
+        base += load_heightmap(cfg)
         if cfg.area_xy_m is not None:
             x, y = np.meshgrid(xs, ys)
             x0, y0, x1, y1 = cfg.area_xy_m
-            h[~((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))] = 0.0
+            base[~((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))] = 0.0
+    features = _Features(np.full(base.shape, -1, dtype=np.int32), [])
+    relief = np.zeros(base.shape)
     for i, (_, layer) in enumerate(cfg.parts()):
         rng = np.random.default_rng([cfg.seed, i])
-        h += layer_heights(layer, xs, ys, cfg.resolution_m, rng)
-    return xs, ys, h
+        if is_feature_generator(layer):
+            relief += layer_heights(layer, xs, ys, cfg.resolution_m, rng, features)
+        else:
+            base += layer_heights(layer, xs, ys, cfg.resolution_m, rng)
+    return GridHeights(xs, ys, base + relief, base, features.labels, tuple(features.found))
 
 
 # ---------------------------------------------------------------------------- the terrain
@@ -277,6 +376,30 @@ def heightfield_mesh(xs: np.ndarray, ys: np.ndarray, h: np.ndarray,
     return vertices, faces
 
 
+def _on_triangles(xs: np.ndarray, ys: np.ndarray, h: np.ndarray, x: np.ndarray, y: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(z, dz/dx, dz/dy, inside) of the grid surface ``h`` at (x, y), linear on the mesh's
+    triangles (see the module docstring)."""
+    x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+    dx, dy = float(xs[1] - xs[0]), float(ys[1] - ys[0])
+    fx = (x - xs[0]) / dx
+    fy = (y - ys[0]) / dy
+    ix = np.clip(np.floor(fx).astype(np.int64), 0, len(xs) - 2)
+    iy = np.clip(np.floor(fy).astype(np.int64), 0, len(ys) - 2)
+    s, t = fx - ix, fy - iy
+    h00, h10 = h[iy, ix], h[iy, ix + 1]
+    h01, h11 = h[iy + 1, ix], h[iy + 1, ix + 1]
+    lower = s >= t  # triangle v00, v10, v11; else v00, v11, v01
+    z = np.where(lower, h00 + s * (h10 - h00) + t * (h11 - h10),
+                 h00 + t * (h01 - h00) + s * (h11 - h01))
+    dz_ds = np.where(lower, h10 - h00, h11 - h01)
+    dz_dt = np.where(lower, h11 - h10, h01 - h00)
+    tol = 1e-9
+    inside = ((x >= xs[0] - tol) & (x <= xs[-1] + tol) & (y >= ys[0] - tol)
+              & (y <= ys[-1] + tol))
+    return z, dz_ds / dx, dz_dt / dy, inside
+
+
 @dataclass(frozen=True, eq=False)
 class Terrain:
     """The terrain grid of a world with its exact height function and mesh (read-only arrays).
@@ -286,6 +409,9 @@ class Terrain:
         heights: ``heights[iy, ix]`` at node ``(xs[ix], ys[iy])`` (m).
         mesh: the watertight mesh (see the module docstring), world frame.
         key: the cache key (SHA-256 hex) of this terrain.
+        base: the base surface at the nodes (m): the heights without the features.
+        labels: per node, the index in ``features`` of the feature setting its height, or -1.
+        features: the potholes, rocks and curb steps (see :class:`TerrainFeature`).
     """
 
     xs: np.ndarray
@@ -293,6 +419,9 @@ class Terrain:
     heights: np.ndarray
     mesh: trimesh.Trimesh
     key: str
+    base: np.ndarray
+    labels: np.ndarray
+    features: tuple[TerrainFeature, ...] = ()
 
     @property
     def resolution_xy_m(self) -> tuple[float, float]:
@@ -301,23 +430,61 @@ class Terrain:
     def height_m(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Surface height (m) at world (x, y), vectorised: linear on the mesh's triangles (see
         the module docstring); NaN outside the grid."""
-        x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
-        xs, ys, h = self.xs, self.ys, self.heights
-        dx, dy = self.resolution_xy_m
-        fx = (x - xs[0]) / dx
-        fy = (y - ys[0]) / dy
-        ix = np.clip(np.floor(fx).astype(np.int64), 0, len(xs) - 2)
-        iy = np.clip(np.floor(fy).astype(np.int64), 0, len(ys) - 2)
-        s, t = fx - ix, fy - iy
-        h00, h10 = h[iy, ix], h[iy, ix + 1]
-        h01, h11 = h[iy + 1, ix], h[iy + 1, ix + 1]
-        lower = h00 + s * (h10 - h00) + t * (h11 - h10)  # triangle v00, v10, v11 (s >= t)
-        upper = h00 + t * (h01 - h00) + s * (h11 - h01)  # triangle v00, v11, v01 (s < t)
-        z = np.where(s >= t, lower, upper)
-        tol = 1e-9
-        inside = ((x >= xs[0] - tol) & (x <= xs[-1] + tol) & (y >= ys[0] - tol)
-                  & (y <= ys[-1] + tol))
+        z, _, _, inside = _on_triangles(self.xs, self.ys, self.heights, x, y)
         return np.where(inside, z, np.nan)
+
+    def base_height_m(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Height (m) of the base surface (the terrain without its features) at world (x, y),
+        vectorised, on the same triangles; NaN outside the grid."""
+        z, _, _, inside = _on_triangles(self.xs, self.ys, self.base, x, y)
+        return np.where(inside, z, np.nan)
+
+    def base_normal(self, x: float, y: float) -> tuple[float, float, float]:
+        """Unit upward normal of the base surface's triangle at world (x, y) (clamped to the
+        grid's edge cells outside it)."""
+        _, gx, gy, _ = _on_triangles(self.xs, self.ys, self.base, np.array(x), np.array(y))
+        gx, gy = float(gx), float(gy)
+        norm = math.sqrt(gx * gx + gy * gy + 1.0)
+        return (-gx / norm, -gy / norm, 1.0 / norm)
+
+    def feature_at(self, x: float, y: float) -> TerrainFeature | None:
+        """The feature at world (x, y): that of the nearest labelled node among the 4 x 4 nodes
+        around the point's cell (a feature's cells dilated by one cell), or None."""
+        if not self.features:
+            return None
+        dx, dy = self.resolution_xy_m
+        ix = math.floor((x - self.xs[0]) / dx)
+        iy = math.floor((y - self.ys[0]) / dy)
+        i0, i1 = max(ix - 1, 0), min(ix + 3, len(self.xs))
+        j0, j1 = max(iy - 1, 0), min(iy + 3, len(self.ys))
+        if i0 >= i1 or j0 >= j1:
+            return None
+        block = self.labels[j0:j1, i0:i1]
+        jj, ii = np.nonzero(block >= 0)
+        if len(ii) == 0:
+            return None
+        d2 = (self.xs[i0 + ii] - x) ** 2 + (self.ys[j0 + jj] - y) ** 2
+        k = int(np.argmin(d2))
+        return self.features[int(block[jj[k], ii[k]])]
+
+
+_KIND_CODE = {kind: i for i, kind in enumerate(_FEATURE_KINDS)}
+
+
+def _features_array(features: tuple[TerrainFeature, ...]) -> np.ndarray:
+    return np.array([[_KIND_CODE[f.kind], f.x_m, f.y_m, f.size_m, f.height_m] for f in features],
+                    dtype=float).reshape(-1, 5)
+
+
+def _features_of(rows: np.ndarray) -> tuple[TerrainFeature, ...]:
+    out: list[TerrainFeature] = []
+    counts = dict.fromkeys(_FEATURE_KINDS, 0)
+    for code, x, y, size, height in rows:
+        kind = _FEATURE_KINDS[int(code)]
+        out.append(TerrainFeature(f"{kind}_{counts[kind]}", kind, float(x), float(y),
+                                  float(size), float(height)))
+        counts[kind] += 1
+    return tuple(out)
 
 
 def cache_key(world: WorldConfig) -> str:
@@ -347,13 +514,16 @@ def build_terrain(world: WorldConfig, *, use_cache: bool = True) -> Terrain:
             with np.load(path, allow_pickle=False) as data:
                 xs, ys, h = data["xs"], data["ys"], data["heights"]
                 vertices, faces = data["vertices"], data["faces"]
+                base, labels = data["base"], data["labels"]
+                features = _features_of(data["features"])
             mesh = trimesh.Trimesh(vertices, faces, process=False, validate=False)
-            _freeze(xs, ys, h)
+            _freeze(xs, ys, h, base, labels)
             CACHE_STATS["loaded"] += 1
-            return Terrain(xs, ys, h, mesh, key)
+            return Terrain(xs, ys, h, mesh, key, base, labels, features)
         except (OSError, ValueError, KeyError):
             pass  # a damaged cache file is rebuilt
-    xs, ys, h = grid_heights(world)
+    grid = grid_heights(world)
+    xs, ys, h = grid.xs, grid.ys, grid.heights
     z_bottom = float(h.min()) - world.ground_thickness_m
     vertices, faces = heightfield_mesh(xs, ys, h, z_bottom)
     CACHE_STATS["built"] += 1
@@ -362,13 +532,15 @@ def build_terrain(world: WorldConfig, *, use_cache: bool = True) -> Terrain:
             path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(suffix=".npz.tmp", dir=path.parent)
             with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, xs=xs, ys=ys, heights=h, vertices=vertices, faces=faces)
+                np.savez(fh, xs=xs, ys=ys, heights=h, vertices=vertices, faces=faces,
+                         base=grid.base, labels=grid.labels,
+                         features=_features_array(grid.features))
             os.replace(tmp, path)
         except OSError:
             pass  # a read-only cache only costs the rebuild next time
     mesh = trimesh.Trimesh(vertices, faces, process=False, validate=False)
-    _freeze(xs, ys, h)
-    return Terrain(xs, ys, h, mesh, key)
+    _freeze(xs, ys, h, grid.base, grid.labels)
+    return Terrain(xs, ys, h, mesh, key, grid.base, grid.labels, grid.features)
 
 
 @functools.lru_cache(maxsize=8)
