@@ -277,10 +277,11 @@ def _load(tmp_path: Path, extra: str):
      'count = 500\ndiameter_m = 1.0\n', "world.terrain.layers[0].count"),
     ('[world.terrain]\ngenerator = "slope"\n[[world.terrain.layers]]\ndepth_m = 0.1\n',
      "world.terrain.layers[0].depth_m"),
-    ('[world.terrain]\ngenerator = "rough"\n[[world.cones]]\nx_m = 5.0\ny_m = 0.0\n',
-     "world.terrain.generator"),
-    ('[world.terrain]\ngenerator = "rough"\narea_xy_m = [0.0, -1.0, 4.0, 1.0]\n'
-     '[[world.cones]]\nx_m = 4.2\ny_m = 0.0\n', "world.terrain.area_xy_m"),
+    ('[world.terrain]\ngenerator = "rough"\namplitude_m = 0.05\n[[world.cones]]\nx_m = 5.0\n'
+     'y_m = 0.0\n', "world.cones[0]"),
+    ('[world.terrain]\ngenerator = "potholes"\ncount = 1\ndiameter_m = 0.6\n'
+     'area_xy_m = [4.5, -0.5, 5.5, 0.5]\n[[world.cones]]\nx_m = 5.0\ny_m = 0.0\n',
+     "world.cones[0]"),
     ('[world.terrain]\ngenerator = "rough"\narea_xy_m = [4.0, -1.0, 0.0, 1.0]\n',
      "world.terrain.area_xy_m"),
 ])

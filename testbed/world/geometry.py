@@ -13,6 +13,7 @@ import numpy as np
 import trimesh
 
 from testbed.errors import ConfigError
+from testbed.world.placement import base_planes
 from testbed.world.schema import (
     Building,
     Cone,
@@ -34,7 +35,8 @@ def to_local(obj: ProfiledObject, x: np.ndarray, y: np.ndarray) -> tuple[np.ndar
 
 
 def profile_height_m(obj: ProfiledObject, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Surface height of one profiled object at world (x, y); NaN outside its footprint."""
+    """Surface height of one profiled object on flat ground at world (x, y); NaN outside its
+    footprint (on terrain the object's base plane adds to it: :mod:`testbed.world.placement`)."""
     u, w = to_local(obj, x, y)
     chain = obj.profile_uz()
     d = obj.depth_m / 2  # type: ignore[attr-defined]
@@ -65,9 +67,13 @@ def terrain_height_m(world: WorldConfig, x: np.ndarray, y: np.ndarray) -> np.nda
         from testbed.world.terrain import terrain_of
 
         z = terrain_of(world).height_m(x, y)  # type: ignore[union-attr]
+    planes = base_planes(world)
     for obj in world.object_specs():
         if isinstance(obj.spec, ProfiledObject):
             zo = profile_height_m(obj.spec, x, y)
+            plane = planes.get(obj.name)
+            if plane is not None:
+                zo = zo + plane.height_m(x, y)
             z = np.fmax(z, zo)  # fmax ignores the NaN outside the object's footprint
     return np.where(world.contains_xy(x, y), z, np.nan)
 
@@ -136,9 +142,13 @@ def obstacle_at(world: WorldConfig, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     width = max([len(o.name) for o in specs] + [1])
     names = np.full(x.shape, "", dtype=f"<U{width}")
     best_z = np.full(x.shape, -np.inf)
+    planes = base_planes(world)
     for obj in specs:
         if isinstance(obj.spec, ProfiledObject):
             z = profile_height_m(obj.spec, x, y)
+            plane = planes.get(obj.name)
+            if plane is not None:
+                z = z + plane.height_m(x, y)
             take = np.isfinite(z) & (z > best_z)
             names[take] = obj.name
             best_z = np.where(take, z, best_z)

@@ -14,6 +14,9 @@ them directly. Shapes:
   chamfer: :mod:`testbed.world.road`);
 - cones (32-sided), poles (32-sided cylinders), walls and buildings (boxes) standing on z = 0;
 - custom obstacles: the user's mesh file, transformed (see :class:`CustomObstacle`).
+
+On terrain, every object but a custom one is sheared onto the plane of the terrain under it
+(:mod:`testbed.world.placement`).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import numpy as np
 import trimesh
 
 from testbed.world.geometry import custom_mesh
+from testbed.world.placement import base_planes, shear_onto
 from testbed.world.schema import (
     EMBED_DEPTH_M,
     Building,
@@ -140,8 +144,12 @@ def build_static_objects(world: WorldConfig) -> tuple[StaticObject, ...]:
     else:
         top = float(terrain.heights.max())
         out = [StaticObject("ground", "ground", True, top, terrain.mesh, terrain)]
+    planes = base_planes(world)
     for obj in world.object_specs():
         mesh, height = _mesh_of(obj.spec)
+        plane = planes.get(obj.name)
+        if plane is not None:
+            mesh = trimesh.Trimesh(shear_onto(mesh.vertices, plane), mesh.faces, process=False)
         traversable = isinstance(obj.spec, ProfiledObject)
         out.append(StaticObject(obj.name, obj.kind, traversable, height, mesh))
     return tuple(out)

@@ -29,8 +29,8 @@ terrain config, the grid's extent and the heightmap file's bytes, and keeps heig
 faces in ``<cache>/terrain/<key>.npz`` (``$TESTBED_CACHE_DIR``, else ``$XDG_CACHE_HOME/testbed``
 or ``~/.cache/testbed``); a second build loads that file. :data:`CACHE_STATS` counts both.
 
-**Objects on terrain.** Objects stand on z = 0 (their meshes are not moved): a world may not place
-an object within one grid cell of an area where the terrain is not 0 (see :func:`check_terrain`).
+**Objects on terrain** stand on the plane of the terrain under them
+(:mod:`testbed.world.placement`).
 """
 
 from __future__ import annotations
@@ -554,8 +554,10 @@ def terrain_of(world: WorldConfig) -> Terrain | None:
 # ---------------------------------------------------------------------------- validation
 
 
-def _active_areas(world: WorldConfig, xs: np.ndarray, ys: np.ndarray
+def active_areas(world: WorldConfig, xs: np.ndarray, ys: np.ndarray
                   ) -> list[tuple[str, tuple[float, float, float, float]]]:
+    """(field, x_min, y_min, x_max, y_max) of every part of the terrain that may be non-zero
+    (the heightmap's area, each generator's area)."""
     cfg = world.terrain
     assert cfg is not None
     out = []
@@ -573,8 +575,7 @@ def check_terrain(world: WorldConfig) -> None:
 
     - a heightmap covers the world bounds;
     - potholes fit in their area (their placement is seeded, so it is checked here);
-    - no object's bounding box comes within one grid cell of an area with terrain (objects stand
-      on z = 0). Custom obstacles are not checked (their mesh is loaded later).
+    - every object stands on planar terrain (:func:`testbed.world.placement.check_placement`).
 
     Raises:
         ConfigError: naming the field (``terrain....``).
@@ -597,16 +598,6 @@ def check_terrain(world: WorldConfig) -> None:
             except ConfigError as exc:
                 raise ConfigError("", f"terrain.{prefix}{exc.field}", exc.reason,
                                   exc.value) from None
-    from testbed.world.schema import CustomObstacle, _bounds_of
+    from testbed.world.placement import check_placement
 
-    cell = max(float(xs[1] - xs[0]), float(ys[1] - ys[0]))
-    areas = _active_areas(world, xs, ys)
-    for obj in world.object_specs():
-        if isinstance(obj.spec, CustomObstacle):
-            continue
-        bx0, by0, bx1, by1 = _bounds_of(obj.spec)
-        for field, (x0, y0, x1, y1) in areas:
-            if bx0 <= x1 + cell and bx1 >= x0 - cell and by0 <= y1 + cell and by1 >= y0 - cell:
-                raise ConfigError("", field, f"the terrain comes within one grid cell of "
-                                  f"{obj.field} ({obj.name}); objects stand on z = 0: keep the "
-                                  "terrain off them with area_xy_m", (x0, y0, x1, y1))
+    check_placement(world)
