@@ -31,6 +31,11 @@ class MapperConfig:
         min_known_neighbours: an observed cell is measured only with at least this many of its
             eight neighbours having an elevation (1: any comparison at all; higher values trade
             coverage for fewer measurements against a half-seen neighbourhood).
+        ground_block_m: the local ground's grade is estimated per square block of this edge
+            (the median of the known neighbour differences in it, see
+            :mod:`testbed.mapping.mapper`).
+        min_ground_grade: a block whose grade (rise per run, both axes) is below this in each
+            axis counts as level; on steeper ground H is measured from its plane.
     """
 
     size_x_cells: int = param(200, ge=3, doc="window width nx (cells)")
@@ -43,6 +48,8 @@ class MapperConfig:
     min_points_per_cell: int = param(2, ge=1, le=64, doc="points needed to observe a cell")
     max_height_above_sensor_m: float = param(1.0, gt=0.0, doc="overhang cut-off (m)")
     min_known_neighbours: int = param(1, ge=1, le=8, doc="known neighbours needed to measure")
+    ground_block_m: float = param(1.0, gt=0.0, doc="block edge of the ground grade (m)")
+    min_ground_grade: float = param(0.04, ge=0.0, doc="grades below this are level (dz/dx)")
 
     def __post_init__(self) -> None:
         validate_fields(self)

@@ -28,6 +28,17 @@ Per scan (:meth:`LambdaFieldMapper.update`):
    every pole). Cells with no known neighbour have no H. (A face lying exactly on a cell
    border, with range noise, puts points in both cells; then the foot cell may be the one
    flagged: the hazard is still within one cell of the face.)
+   **On sloping ground** the difference to a neighbour is taken from the local ground plane:
+   ``elev_i - elev_j - g . (p_i - p_j)``, ``g`` the ground's gradient where cell i lies. A step
+   facing uphill would otherwise read the slope's rise per cell too low (a 6 cm border on a
+   6 deg hill: 5 cm), and one facing downhill too high. ``g`` is estimated per block of
+   ``ground_block_m`` (default 1 m: 10 x 10 cells) as the median of the known rises between
+   cells two apart along x (y) in it over their distance, which a curb face or a bump's border
+   in the block does not move. A block with fewer than a quarter of its samples known, or whose
+   grade is below ``min_ground_grade`` in both axes, counts as level (g = 0: the paper's H
+   exactly; flat worlds give the same numbers as without this). The default 0.04 (2.3 deg) is
+   1.6 times the largest grade 2 cm range noise gave a level block in tests; below it, the
+   slope moves H by at most 4 mm per cell.
 4. **Measurement.** Every cell observed in this scan that has an H counts one measurement: safe
    (``s_i += 1``) if ``H_i < h_safe_m``, else hazardous (``h_i += 1``), with H taken from the
    aggregated map after this scan's update. A cell observed with fewer than
@@ -62,6 +73,9 @@ from testbed.mapping.snapshot import MapSnapshot
 
 _Z_BITS = 28  # sort key = (cell << _Z_BITS) | quantised depth below the cut-off height
 _Z_QUANTUM_M = 1e-4
+#: Cells between the two elevations of one ground-grade sample (a longer run averages range
+#: noise down; a face in the block still moves fewer than half of the samples).
+_GRADE_SPAN_CELLS = 2
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
@@ -137,6 +151,15 @@ class LambdaFieldMapper:
         self._dirty = False  # H and lambda are recomputed lazily (see _ensure_fields)
         w = nx + 2
         self._nb_offsets = np.array([dy * w + dx for dy, dx in _NEIGHBOURS], dtype=np.int64)
+        res = config.resolution_m
+        self._nb_dx = np.array([dx * res for _, dx in _NEIGHBOURS])
+        self._nb_dy = np.array([dy * res for dy, _ in _NEIGHBOURS])
+        self._block = max(2, round(config.ground_block_m / res))
+        nby, nbx = -(-ny // self._block), -(-nx // self._block)
+        self._grade_x = np.zeros((nby, nbx))
+        self._grade_y = np.zeros((nby, nbx))
+        self._sloped = False
+        self._grade_stale = False  # the elevation moved or changed since the grade was taken
         self.scan_count = 0
 
     # ----------------------------------------------------------------------------- geometry
@@ -232,6 +255,10 @@ class LambdaFieldMapper:
         self._s.fill(0)
         self._h.fill(0)
         self._lam.fill(0.0)
+        self._grade_x.fill(0.0)
+        self._grade_y.fill(0.0)
+        self._sloped = False
+        self._grade_stale = False
         self._dirty = False
         self.scan_count = 0
 
@@ -265,6 +292,7 @@ class LambdaFieldMapper:
         interior[seed] = plane[seed]
         self._s[seed] += 1
         self._dirty = True
+        self._grade_stale = True
         return int(seed.sum())
 
     # ------------------------------------------------------------------------------ moving
@@ -285,6 +313,7 @@ class LambdaFieldMapper:
         self._lam = _shifted(self._lam, dy, dx, 0.0)
         self._gx0, self._gy0 = gx0, gy0
         self._dirty = True
+        self._grade_stale = True
 
     # ------------------------------------------------------------------------------ update
     def update(
@@ -358,8 +387,14 @@ class LambdaFieldMapper:
         E_flat[pidx] = np.fmax(E_flat[pidx], z_obs)  # fmax: a NaN (first visit) is replaced
 
         # ---- H of the observed cells from the aggregated map (gather the 8 neighbours)
+        self._update_ground_grade()
         nb = E_flat[pidx[:, None] + self._nb_offsets]
         np.subtract(E_flat[pidx][:, None], nb, out=nb)  # elev_i - elev_j
+        if self._sloped:
+            b = self._block
+            gx = self._grade_x[iy // b, ix // b]
+            gy = self._grade_y[iy // b, ix // b]
+            nb += np.outer(gx, self._nb_dx) + np.outer(gy, self._nb_dy)  # + g . (p_j - p_i)
         H_obs = np.fmax.reduce(nb, axis=1)  # NaN only if no neighbour is known
         np.maximum(H_obs, 0.0, out=H_obs)  # (keeps NaN)
         measured = H_obs == H_obs
@@ -373,18 +408,54 @@ class LambdaFieldMapper:
         return ScanUpdate(n_in, n_used, int(c_obs.size), int(measured.sum()), int(hazardous.sum()))
 
     # ----------------------------------------------------------------------------- helpers
+    def _update_ground_grade(self) -> None:
+        """The ground's grade per block (see the module docstring): ``_grade_x``, ``_grade_y``
+        (dz/dx, dz/dy per block) and ``_sloped`` (some block is not level)."""
+        b, ny, nx = self._block, self._ny, self._nx
+        E = self._E
+        nby, nbx = -(-ny // b), -(-nx // b)
+        grades = []
+        span = _GRADE_SPAN_CELLS
+        inner = E[1:-1, 1:-1]
+        for diff in (inner[:, span:] - inner[:, :-span], inner[span:, :] - inner[:-span, :]):
+            pad = np.full((nby * b, nbx * b), np.nan)
+            pad[:diff.shape[0], :diff.shape[1]] = diff
+            blocks = pad.reshape(nby, b, nbx, b).transpose(0, 2, 1, 3).reshape(nby, nbx, b * b)
+            known = np.count_nonzero(blocks == blocks, axis=2)
+            ordered = np.sort(blocks, axis=2)  # NaN last
+            mid = np.take_along_axis(ordered, np.maximum(known - 1, 0)[..., None] // 2,
+                                     axis=2)[..., 0]
+            grade = np.where(known * 4 >= b * b, mid, 0.0) / (span * self.config.resolution_m)
+            grades.append(grade)
+        gx, gy = grades
+        level = (np.abs(gx) < self.config.min_ground_grade) & (
+            np.abs(gy) < self.config.min_ground_grade)
+        self._grade_x = np.where(level, 0.0, gx)
+        self._grade_y = np.where(level, 0.0, gy)
+        self._sloped = not bool(level.all())
+        self._grade_stale = False
+
     def _ensure_fields(self) -> None:
         """Recompute H and lambda on the whole window if the map changed since last time."""
         if not self._dirty:
             return
+        if self._grade_stale:
+            self._update_ground_grade()
         cfg = self.config
         E = self._E
         ny, nx = self._ny, self._nx
         centre = E[1:-1, 1:-1]
         out = np.full((ny, nx), np.nan)
         d = np.empty_like(out)
+        res = cfg.resolution_m
+        if self._sloped:
+            b = self._block
+            gx = np.repeat(np.repeat(self._grade_x, b, axis=0), b, axis=1)[:ny, :nx] * res
+            gy = np.repeat(np.repeat(self._grade_y, b, axis=0), b, axis=1)[:ny, :nx] * res
         for dy, dx in _NEIGHBOURS:
             np.subtract(centre, E[1 + dy : 1 + dy + ny, 1 + dx : 1 + dx + nx], out=d)
+            if self._sloped:
+                d += dx * gx + dy * gy
             np.fmax(out, d, out=out)  # fmax ignores NaN (unknown neighbour)
         np.maximum(out, 0.0, out=out)  # (keeps NaN)
         self._H = out
