@@ -124,6 +124,10 @@ class Car:
         self.robot = robot
         self._names = names  # body id -> object name, shared with the simulation
         self.ground_body_ids: frozenset[int] = frozenset()  # set by the simulation
+        # the tyres' terrain contact proxies (testbed.sim.terrain_contact), set by the
+        # simulation on a terrain ground; empty on flat ground
+        self.terrain_body_ids: frozenset[int] = frozenset()
+        self._regions: dict[int, int] = {}  # wheel link -> its proxy contacts at the last call
         self._clock = clock  # callable returning the simulation time
         self._joint: dict[str, int] = {}
         self._link: dict[str, int] = {BASE_LINK: -1}
@@ -277,22 +281,50 @@ class Car:
 
         The points are ``getContactPoints(bodyA=car)``; the link states (with velocities) are
         queried when ``kinematics`` is True, or when None (default) on steps where some wheel
-        penetrates a body that is not the ground (what the impact detector needs).
+        penetrates a body that is not the ground, or, on terrain, where some wheel touches the
+        ground in two contact regions or in one after none at the last call (what the impact
+        detector needs: a wheel meets a terrain feature as a new contact region, see
+        :mod:`testbed.sim.impacts`).
         """
         points = self._contact_fn(bodyA=self.body_id)
         self._cached_points = (self._clock(), points)
         if kinematics is None:
-            ground = self.ground_body_ids
-            kinematics = False
-            for cp in points:
-                if cp[8] < 0.0 and cp[2] not in ground:
-                    kinematics = True
-                    break
+            if self.terrain_body_ids:
+                kinematics = self._terrain_needs_kinematics(points)
+            else:
+                ground = self.ground_body_ids
+                kinematics = False
+                for cp in points:
+                    if cp[8] < 0.0 and cp[2] not in ground:
+                        kinematics = True
+                        break
         if kinematics:
             return points, self._link_states_fn(
                 self.body_id, self._wheel_list, computeLinkVelocity=1
             )
         return points, None
+
+    def _terrain_needs_kinematics(self, points: tuple) -> bool:
+        """:meth:`raw_contacts`' rule on terrain. A single region rolling on is the local
+        ground (a feature's first contact is a new region: beside the one the wheel rolls on,
+        or after the wheel was in the air), and it is what most steps have: ~4 % of the steps
+        of a car at 1 m/s on ``worlds/rough_field.toml`` need the kinematics."""
+        ground, proxies = self.ground_body_ids, self.terrain_body_ids
+        regions: dict[int, int] = {}
+        needed = False
+        for cp in points:
+            if cp[8] < 0.0:
+                body = cp[2]
+                if body in proxies:
+                    link = cp[3]
+                    regions[link] = regions.get(link, 0) + 1
+                elif body not in ground:
+                    needed = True
+        last, self._regions = self._regions, regions
+        for link, n in regions.items():
+            if n > 1 or link not in last:  # two regions, or one after none
+                needed = True
+        return needed
 
     def wheel_contacts(self, kinematics: bool | None = None) -> WheelContacts:
         """Per-wheel normal force, compression, stored energy and touched objects (this step).

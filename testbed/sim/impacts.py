@@ -26,6 +26,29 @@ What is reported (see :class:`Impact`):
   last known).
 - ``contact_point_m``: world (x, y, z) of the deepest contact point at the first penetrating
   step (on the obstacle's face), e.g. to look up the mapped H there; None if not recorded.
+
+**Terrain features.** On a world with ``[world.terrain]`` the wheels touch the ground through
+one contact per contact region (:mod:`testbed.sim.terrain_contact`), all named like the ground.
+A ground contact is a wheel hitting a terrain feature when, at its first penetrating step:
+
+- its normal is tilted at least ``min_tilt_rad`` from the normal of the *base surface* (the
+  terrain without its potholes, rocks and curb steps,
+  :meth:`~testbed.world.terrain.Terrain.base_normal`) at the contact point: a slope, a ramp or
+  rough ground is the local ground, not an obstacle;
+- and it opposes the wheel's motion along that surface (normal . v_t < 0, v_t the wheel
+  centre's velocity without its component along the base normal): the far rim of a pothole,
+  not the near rim the wheel rolls down over.
+
+Its obstacle is the feature there (``pothole_3``, ``rock_12``, ``step_2``,
+:meth:`~testbed.world.terrain.Terrain.feature_at`) or ``terrain`` where there is none; its H is
+the contact point's height above the wheel's lowest point along the base normal,
+dot(contact - (centre - R n), n): for a pothole's far rim the depth the wheel dropped (the
+hole's depth when it reached the bottom), for a rock of height h first met on its flank
+R h / (R + h) (the step height with the same angle of attack); ``psi_rad`` is measured from
+the base plane. The event then follows that contact (the ground contact nearest to where it
+was, within :data:`TRACK_RADIUS_M`) as it follows an object's. The wheel-centre kinematics
+this needs are measured on the steps where a wheel gains a contact region
+(:meth:`testbed.sim.car.Car.raw_contacts`).
 """
 
 from __future__ import annotations
@@ -37,7 +60,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from testbed.robot.config import RobotConfig
-from testbed.sim.car import VehicleState, WheelContacts
+from testbed.sim.car import ObjectContact, VehicleState, WheelContact, WheelContacts
+
+#: A terrain event follows the ground contact nearest to its last point within this distance
+#: (m): a rim's contact stays on the rim's edge, the floor's moves with the wheel, 15-25 cm
+#: away; a wheel moves at most 0.75 mm per 2 kHz step at 1.5 m/s.
+TRACK_RADIUS_M = 0.02
+#: The obstacle name of a terrain impact where no discrete feature is.
+TERRAIN_OBSTACLE = "terrain"
 
 
 def paper_psi_rad(height_m: float, wheel_radius_m: float) -> float:
@@ -93,6 +123,8 @@ class _Open:
     peak_raw_energy: float = 0.0
     last_contact_s: float = 0.0
     point: tuple[float, float, float] | None = None
+    # a terrain feature's event: where its contact was at the last step it was seen
+    track: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -100,6 +132,33 @@ class _WheelMemory:
     loads: deque
     last_speed: float = 0.0
     last_touch_s: dict[str, float] = field(default_factory=dict)
+
+
+class _BaseNormals:
+    """:meth:`~testbed.world.terrain.Terrain.base_normal` in scalar Python (the detector asks it
+    at 2 kHz: ~1 us here against ~25 us through numpy's array machinery; tested equal)."""
+
+    def __init__(self, terrain: Any) -> None:
+        self._x0, self._y0 = float(terrain.xs[0]), float(terrain.ys[0])
+        self._dx, self._dy = terrain.resolution_xy_m
+        self._nx, self._ny = len(terrain.xs), len(terrain.ys)
+        self._h = terrain.base
+
+    def __call__(self, x: float, y: float) -> tuple[float, float, float]:
+        fx = (x - self._x0) / self._dx
+        fy = (y - self._y0) / self._dy
+        ix = min(max(math.floor(fx), 0), self._nx - 2)
+        iy = min(max(math.floor(fy), 0), self._ny - 2)
+        h = self._h
+        if fx - ix >= fy - iy:  # triangle v00, v10, v11 (the terrain's split)
+            h10, h11 = float(h[iy, ix + 1]), float(h[iy + 1, ix + 1])
+            gx, gy = (h10 - float(h[iy, ix])) / self._dx, (h11 - h10) / self._dy
+        else:  # triangle v00, v11, v01
+            h01 = float(h[iy + 1, ix])
+            gx = (float(h[iy + 1, ix + 1]) - h01) / self._dx
+            gy = (h01 - float(h[iy, ix])) / self._dy
+        norm = math.sqrt(gx * gx + gy * gy + 1.0)
+        return (-gx / norm, -gy / norm, 1.0 / norm)
 
 
 class ImpactDetector:
@@ -133,6 +192,7 @@ class ImpactDetector:
         self._heights: dict[str, float] = {}
         self._traversable: set[str] = set()
         self._ground: set[str] = set()
+        self._terrain: Any | None = None  # the ground's Terrain, when it has one
         self.world = world
         objs = list(objects)
         if world is not None:
@@ -145,9 +205,16 @@ class ImpactDetector:
                 self._traversable.add(o.name)
             if o.kind == "ground":
                 self._ground.add(o.name)
+                if self._terrain is None:
+                    self._terrain = getattr(o, "terrain", None)
         self.window_s = window_s
         self.rearm_s = rearm_s
         self._max_sin = math.cos(min_tilt_rad)  # sin(psi) must stay below cos(tilt)
+        base = getattr(self._terrain, "base", None)
+        self._base_normal = (_BaseNormals(self._terrain) if base is not None
+                             else getattr(self._terrain, "base_normal", None))
+        self._terrain_open = 0  # open terrain events (none: a wheel without kinematics is done)
+        self._radius_m = robot.wheel_radius_m
         self._n_avg = max(1, round(0.02 / dt_s))
         self._mem: dict[str, _WheelMemory] = {}
         self._open: dict[tuple[str, str], _Open] = {}
@@ -182,6 +249,9 @@ class ImpactDetector:
             if mem is None:
                 mem = self._mem[w.name] = _WheelMemory(deque(maxlen=self._n_avg))
             touching_now: set[str] = set()
+            if self._terrain is not None and (self._terrain_open
+                                              or w.center_velocity_mps is not None):
+                self._terrain_contacts(time_s, w, mem, touching_now)
             for oc in w.objects:
                 if not self._is_obstacle(oc.name):
                     continue
@@ -232,6 +302,76 @@ class ImpactDetector:
         self.impacts.extend(closed)
         return closed
 
+    def _terrain_contacts(self, time_s: float, w: WheelContact, mem: _WheelMemory,
+                          touching_now: set[str]) -> None:
+        """One wheel's ground contacts on terrain: follow its open feature events, open new
+        ones (see the module docstring). Adds the features it touches to ``touching_now``."""
+        ground = [oc for oc in w.objects if oc.name in self._ground]
+        if not ground:
+            return
+        claimed: set[int] = set()
+        for key, ev in self._open.items():
+            if ev.track is None or key[0] != w.name:
+                continue
+            tx, ty, tz = ev.track
+            best, best_d2 = -1, TRACK_RADIUS_M * TRACK_RADIUS_M
+            for i, oc in enumerate(ground):
+                px, py, pz = oc.point
+                d2 = (px - tx) ** 2 + (py - ty) ** 2 + (pz - tz) ** 2
+                if d2 <= best_d2:
+                    best, best_d2 = i, d2
+            if best < 0:
+                continue
+            oc = ground[best]
+            claimed.add(best)
+            ev.track = (float(oc.point[0]), float(oc.point[1]), float(oc.point[2]))
+            ev.last_contact_s = time_s
+            ev.peak_pen = max(ev.peak_pen, oc.compression_m)
+            ev.peak_raw_energy = max(ev.peak_raw_energy, oc.energy_j)
+            touching_now.add(key[1])
+            mem.last_touch_s[key[1]] = time_s
+        v, c = w.center_velocity_mps, w.center_position_m
+        if v is None or c is None:
+            return  # no kinematics this step: no contact region appeared (Car.raw_contacts)
+        for i, oc in enumerate(ground):
+            if i not in claimed:
+                self._terrain_candidate(time_s, w, oc, v, c, mem, touching_now)
+
+    def _terrain_candidate(self, time_s: float, w: WheelContact, oc: ObjectContact,
+                           v: tuple[float, float, float], c: tuple[float, float, float],
+                           mem: _WheelMemory, touching_now: set[str]) -> None:
+        """Open a feature event for ground contact ``oc`` if it is one (module docstring)."""
+        px, py, pz = oc.point
+        bx, by, bz = self._base_normal(px, py)
+        nx, ny, nz = oc.normal
+        sin_psi = (nx * bx + ny * by + nz * bz) / math.sqrt(nx * nx + ny * ny + nz * nz)
+        if sin_psi >= self._max_sin:
+            return  # along the base surface: the local ground
+        vn = v[0] * bx + v[1] * by + v[2] * bz
+        if (nx * (v[0] - vn * bx) + ny * (v[1] - vn * by) + nz * (v[2] - vn * bz)) >= 0.0:
+            return  # the wheel rolls away from it (a pothole's near rim)
+        feature = self._terrain.feature_at(px, py)
+        name = feature.name if feature is not None else TERRAIN_OBSTACLE
+        last = mem.last_touch_s.get(name, -math.inf)
+        mem.last_touch_s[name] = time_s
+        touching_now.add(name)
+        key = (w.name, name)
+        if key in self._open or time_s - last <= self.rearm_s:
+            return
+        r = self._radius_m
+        height = (px - c[0]) * bx + (py - c[1]) * by + (pz - c[2]) * bz + r
+        speed = math.hypot(v[0], v[1])
+        load = (sum(mem.loads) / len(mem.loads)) if mem.loads else 0.0
+        point = (float(px), float(py), float(pz))
+        ev = _Open(w.name, name, time_s, speed, height,
+                   math.asin(max(-1.0, min(1.0, sin_psi))), load, point=point, track=point,
+                   last_contact_s=time_s, peak_pen=oc.compression_m,
+                   peak_raw_energy=oc.energy_j)
+        climb = r * math.cos(ev.psi_rad)  # as for objects: until the centre is above it
+        ev.window_s = max(self.window_s, min(2.0, climb / max(speed, 0.05)))
+        self._open[key] = ev
+        self._terrain_open += 1
+
     def flush(self) -> list[Impact]:
         """Close and return every open impact (call at the end of a run)."""
         closed = [self._close(ev) for ev in self._open.values()]
@@ -240,6 +380,8 @@ class ImpactDetector:
         return closed
 
     def _close(self, ev: _Open) -> Impact:
+        if ev.track is not None:
+            self._terrain_open -= 1
         r = self.robot
         k = r.tyre_stiffness_n_per_m
         static = max(ev.static_load_n, 0.0) * math.sin(max(ev.psi_rad, 0.0)) / k

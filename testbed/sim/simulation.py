@@ -228,6 +228,7 @@ class Simulation:
         for b in tc.body_ids:
             self.static_objects[b] = ground
             self._names[b] = ground.name
+        self.car.terrain_body_ids = tc.body_ids  # its kinematics rule for terrain features
         tc.update()
         return tc
 
