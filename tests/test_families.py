@@ -89,6 +89,32 @@ def test_the_rough_field_family_draws_terrains_that_differ_as_declared():
     assert all(not np.array_equal(heights[0], h) for h in heights[1:])
 
 
+def test_the_slope_road_family_puts_its_curbs_and_bump_on_the_drawn_hill():
+    """Each sample's hill has the drawn grade and direction, and the road's curbs and the bump
+    stand on it: their tops lie their drawn heights above the hill (closed form)."""
+    from testbed.world import terrain_height_m
+
+    fam = load_family(WORLDS_DIR / "families" / "slope_road_random.toml")
+    assert {d.field for d in fam.distributions} == {
+        "start.x_m", "world.terrain.grade_deg", "world.terrain.direction_rad",
+        "world.road.curb_height_m", "world.speed_bumps[0].x_m", "world.speed_bumps[0].y_m",
+        "world.speed_bumps[0].height_m"}
+    directions = set()
+    for k in range(6):
+        sc = fam.sample(k)
+        terrain, road, bump = sc.world.terrain, sc.world.road, sc.world.speed_bumps[0]
+        assert 2.0 <= terrain.grade_deg <= 10.0 and -2.0 <= sc.start.x_m <= 1.0
+        directions.add(terrain.direction_rad)
+        g = math.tan(math.radians(terrain.grade_deg)) * math.cos(terrain.direction_rad)
+        curb = next(o.spec for o in sc.world.object_specs() if o.kind == "curb")
+        for x in (0.0, 10.0, 25.0):
+            top = terrain_height_m(sc.world, np.array([x]), np.array([curb.y_m]))[0]
+            assert top - g * x == pytest.approx(road.curb_height_m, abs=1e-9)
+        crest = terrain_height_m(sc.world, np.array([bump.x_m]), np.array([bump.y_m]))[0]
+        assert crest - g * bump.x_m == pytest.approx(bump.height_m, abs=1e-9)
+    assert directions == {0.0, math.pi}
+
+
 def test_generate_writes_loadable_files_distributed_as_declared(tmp_path):
     fam = _family(tmp_path, """
 [start]
