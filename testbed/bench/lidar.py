@@ -16,13 +16,21 @@ is importable) or ``numpy`` (``--numpy``). ``warmup_s`` is the first scan's time
 any timed call: it includes loading the kernels (numba's on-disk cache, or compiling them, about
 a second, on a fresh install), which no timed scan pays. The bare call is the backend's own
 ``cast`` on the same rays, as a consumer would call it.
+
+``terrain`` is the same benchmark on a terrain world (``--terrain``, default
+``worlds/rough_field_large.toml``: a 55 m x 18 m heightfield on a 5 cm grid, 800k triangles),
+Embree only: the simulation's terrain ground is a Bullet heightfield, not a mesh
+the PyBullet backend's private client can load.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 from typing import Any
+
+from testbed.bench import TERRAIN_WORLD, terrain_world
 
 NAME = "lidar"
 HELP = "lidar rays per second: sensor vs bare backend, PyBullet and Embree"
@@ -47,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dropout", type=float, default=0.0, help="dropout probability")
     parser.add_argument("--numpy", action="store_true",
                         help="run the sensor's numpy path even when numba is importable")
+    parser.add_argument("--terrain", default=TERRAIN_WORLD,
+                        help="world of the terrain case, Embree only (default "
+                        "rough_field_large.toml; 'none' skips it)")
 
 
 def _measure(sensor: Any, backend: Any, pos: np.ndarray, quat: np.ndarray, n: int) -> dict:
@@ -95,6 +106,15 @@ def _measure(sensor: Any, backend: Any, pos: np.ndarray, quat: np.ndarray, n: in
 
 def run(args: argparse.Namespace) -> dict:
     _import_heavy()
+    result = _case(Path(args.scenario), args)
+    terrain = terrain_world(args.terrain)
+    if terrain is not None:
+        result["terrain"] = _case(terrain, args)
+    return result
+
+
+def _case(path: Path, args: argparse.Namespace) -> dict[str, Any]:
+    """The benchmark on one world: Embree, and PyBullet's rays on a world without terrain."""
     import pybullet
     from pybullet_utils.bullet_client import BulletClient
 
@@ -107,7 +127,7 @@ def run(args: argparse.Namespace) -> dict:
     )
     from testbed.world import build_static_objects, load_scenario, terrain_height_m
 
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(path)
     pattern = load_pattern(args.pattern)
     objects = build_static_objects(scenario.world)
     s = scenario.start

@@ -35,6 +35,10 @@ process's wall time: ``outside_run`` (interpreter start and imports before the r
 starts, the exit after it), ``setup`` (the run's own set-up: world, worker, solver, kernels)
 and ``loop``.
 
+``terrain`` is the first controller's 3 J run with Embree on a terrain world (``--terrain``,
+default ``worlds/rough_field_large.toml``: 55 m x 18 m of heightfield on a 5 cm grid, rough
+ground with potholes and rocks; target >= 3x real time).
+
 ``--map-latency 0`` benchmarks the loop whose planner waits for the map of the scan taken at
 the same instant; ``--no-worker`` the loop with everything in one process (then the breakdown
 has ``lidar``, ``mapping`` and ``logging`` in full).
@@ -47,6 +51,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from testbed.bench import TERRAIN_WORLD, terrain_world
 from testbed.cli import note
 from testbed.cli.commands.run import NATIVE_MODES
 
@@ -74,6 +79,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scans the planner's map lags behind (see testbed run)")
     parser.add_argument("--no-worker", action="store_true",
                         help="everything in the loop's process (no worker process)")
+    parser.add_argument("--terrain", default=TERRAIN_WORLD,
+                        help="world of the terrain case, the first controller with Embree "
+                        "(default rough_field_large.toml; 'none' skips it)")
     parser.add_argument(
         "--native", choices=NATIVE_MODES, default="build",
         help="the NMPC's NLP functions as native code (default: built before the runs when "
@@ -95,8 +103,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     per_backend = per_controller[names[0]]
     first = next(iter(per_backend.values()))
     whole = _end_to_end(scenario, args.risk, args.duration) if args.end_to_end else {}
+    terrain_path = terrain_world(args.terrain)
+    terrain = {}
+    if terrain_path is not None:
+        run = _runs(args, terrain_path, names[0], ["embree"])["embree"]
+        terrain = {"terrain": {"scenario": terrain_path.stem, "target_real_time_factor": 3.0,
+                               **{k: run[k] for k in (*_SHORT, "breakdown_s", "share",
+                                                      "worker_busy_s", "setup_s")}}}
     return {
         **whole,
+        **terrain,
         "scenario": scenario.stem,
         "risk_threshold_j": args.risk,
         "controller": names[0],
