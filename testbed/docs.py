@@ -297,6 +297,12 @@ def bench_table(data: dict[str, Any]) -> str:
             [r["wall_s_per_sim_s"] for r in b["physics"]], "<= 0.1", "{:.3f}")
         row("physics", "stepSimulation alone, wall s per simulated s",
             [r["step_only_wall_s_per_sim_s"] for r in b["physics"]], "", "{:.3f}")
+        terrain = [r["terrain"] for r in b["physics"] if "terrain" in r]
+        if terrain:
+            row("physics", f"terrain (`{terrain[0]['scenario']}`, 800k triangles): wall s per "
+                "simulated s", [t["wall_s_per_sim_s"] for t in terrain], "", "{:.3f}")
+            row("physics", "terrain over the flat world [x]",
+                [t["ratio_to_flat"] for t in terrain], "<= 2")
     if "lidar" in b:
         row("lidar", "Embree, M rays/s through the sensor (VLP-16, 28,800 rays)",
             [r["backends"]["embree"]["rays_per_s"] / 1e6 for r in b["lidar"]], ">= 3")
@@ -304,6 +310,11 @@ def bench_table(data: dict[str, Any]) -> str:
             [100 * r["backends"]["embree"]["overhead"] for r in b["lidar"]], "<= 10", "{:.1f}")
         row("lidar", "PyBullet, M rays/s",
             [r["backends"]["pybullet"]["rays_per_s"] / 1e6 for r in b["lidar"]], "")
+        terrain = [r["terrain"] for r in b["lidar"] if "terrain" in r]
+        if terrain:
+            row("lidar", f"terrain (`{terrain[0]['scenario']}`, "
+                f"{terrain[0]['triangles'] / 1e3:.0f}k triangles): Embree, M rays/s",
+                [t["backends"]["embree"]["rays_per_s"] / 1e6 for t in terrain], ">= 3")
     if "mapping" in b:
         row("mapping", "M points/s, 130k-point clouds",
             [r["points_per_s"]["130000"] / 1e6 for r in b["mapping"]], ">= 10", "{:.0f}")
@@ -353,6 +364,11 @@ def bench_table(data: dict[str, Any]) -> str:
         row("loop", "`nmpc`: real-time factor with the PyBullet lidar",
             [r["backends"]["pybullet"]["real_time_factor"] for r in lp
              if "pybullet" in r["backends"]], "", "{:.2f}")
+        terrain = [r["terrain"] for r in lp if "terrain" in r]
+        if terrain:
+            row("loop", f"`nmpc` on terrain (`{terrain[0]['scenario']}`, 3 J, Embree): "
+                "real-time factor of the loop", [t["real_time_factor"] for t in terrain],
+                ">= 3", "{:.1f}")
     if "evaluate" in b:
         ev = b["evaluate"]
         row("evaluate", "runs per hour, `suites/paper.toml`, `--jobs 2`",
