@@ -12,7 +12,8 @@ is lost, and is then returned by
 What is reported (see :class:`Impact`):
 
 - ``psi_rad``: angle of the contact normal from horizontal at the first penetrating step (the
-  simulator's Psi; the paper's is arcsin((R - min(H, R)) / R)).
+  simulator's Psi; the paper's is arcsin((R - min(H, R)) / R)); for an object standing on
+  terrain, from the plane it stands on (:mod:`testbed.world.placement`), and so is its H.
 - ``peak_compression_m``: largest penetration of that obstacle's contact during the window (raw,
   includes the share of the static load the wheel transfers onto the obstacle).
 - ``static_compression_m``: W sin(psi) / k_r, the compression the wheel's static load W (its
@@ -66,6 +67,7 @@ from testbed.sim.car import ObjectContact, VehicleState, WheelContact, WheelCont
 #: (m): a rim's contact stays on the rim's edge, the floor's moves with the wheel, 15-25 cm
 #: away; a wheel moves at most 0.75 mm per 2 kHz step at 1.5 m/s.
 TRACK_RADIUS_M = 0.02
+_UP = (0.0, 0.0, 1.0)
 #: The obstacle name of a terrain impact where no discrete feature is.
 TERRAIN_OBSTACLE = "terrain"
 
@@ -195,10 +197,19 @@ class ImpactDetector:
         self._terrain: Any | None = None  # the ground's Terrain, when it has one
         self.world = world
         objs = list(objects)
+        # objects standing on terrain: their base plane (testbed.world.placement) and its normal
+        self._planes: dict[str, Any] = {}
+        self._plane_normals: dict[str, tuple[float, float, float]] = {}
         if world is not None:
             from testbed.world import build_static_objects
+            from testbed.world.placement import base_planes
 
             objs = [*build_static_objects(world), *objs]
+            self._planes = base_planes(world)
+            for name, plane in self._planes.items():
+                norm = math.sqrt(plane.dz_dx ** 2 + plane.dz_dy ** 2 + 1.0)
+                self._plane_normals[name] = (-plane.dz_dx / norm, -plane.dz_dy / norm,
+                                             1.0 / norm)
         for o in objs:
             self._heights[o.name] = float(o.height_m)
             if o.traversable:
@@ -222,8 +233,9 @@ class ImpactDetector:
 
     def _true_height(self, name: str, point: tuple[float, float, float]) -> float:
         """True H: for traversable terrain with a world, the highest terrain within 1 cm of the
-        first contact point (a bump's border, not its crest, is what the wheel hits); otherwise
-        the object's nominal height."""
+        first contact point (a bump's border, not its crest, is what the wheel hits) above the
+        plane the object stands on (z = 0 off terrain); otherwise the object's nominal
+        height."""
         nominal = self._heights.get(name, math.nan)
         if self.world is None or name not in self._traversable:
             return nominal
@@ -235,6 +247,9 @@ class ImpactDetector:
         xs = np.concatenate([[point[0]], point[0] + 0.01 * np.cos(ang)])
         ys = np.concatenate([[point[1]], point[1] + 0.01 * np.sin(ang)])
         h = float(np.max(terrain_height_m(self.world, xs, ys)))
+        plane = self._planes.get(name)
+        if plane is not None:
+            h -= float(plane.height_m(point[0], point[1]))
         return min(h, nominal) if math.isfinite(nominal) else h
 
     def _is_obstacle(self, name: str) -> bool:
@@ -261,7 +276,9 @@ class ImpactDetector:
                 if ev is None:
                     last = mem.last_touch_s.get(oc.name, -math.inf)
                     n = oc.normal
-                    sin_psi = n[2] / math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+                    up = self._plane_normals.get(oc.name, _UP)  # the ground the object is on
+                    sin_psi = (n[0] * up[0] + n[1] * up[1] + n[2] * up[2]) / math.sqrt(
+                        n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
                     if time_s - last > self.rearm_s and sin_psi < self._max_sin:
                         load = (sum(mem.loads) / len(mem.loads)) if mem.loads else 0.0
                         v = w.center_velocity_mps
