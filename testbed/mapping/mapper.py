@@ -32,11 +32,9 @@ Per scan (:meth:`LambdaFieldMapper.update`):
    ``elev_i - elev_j - g . (p_i - p_j)``, ``g`` the ground's gradient where cell i lies. A step
    facing uphill would otherwise read the slope's rise per cell too low (a 6 cm border on a
    6 deg hill: 5 cm), and one facing downhill too high. ``g`` is estimated per block of
-   ``ground_block_m`` (default 1 m: 10 x 10 cells) as the median of the known rises between
-   cells two apart along x (y) in it over their distance, which a curb face or a bump's border
-   in the block does not move. A block with fewer than a quarter of its samples known, or whose
-   grade is below ``min_ground_grade`` in both axes, counts as level (g = 0: the paper's H
-   exactly; flat worlds give the same numbers as without this). The default 0.04 (2.3 deg) is
+   ``ground_block_m`` (default 1 m: 10 x 10 cells) by :mod:`testbed.mapping.ground`; a block
+   whose grade is below ``min_ground_grade`` in both axes counts as level (g = 0: the paper's
+   H exactly; flat worlds give the same numbers as without this). The default 0.04 (2.3 deg) is
    1.6 times the largest grade 2 cm range noise gave a level block in tests; below it, the
    slope moves H by at most 4 mm per cell.
 4. **Measurement.** Every cell observed in this scan that has an H counts one measurement: safe
@@ -69,13 +67,11 @@ from typing import Any
 import numpy as np
 
 from testbed.mapping.config import MapperConfig
+from testbed.mapping.ground import block_grades, per_cell
 from testbed.mapping.snapshot import MapSnapshot
 
 _Z_BITS = 28  # sort key = (cell << _Z_BITS) | quantised depth below the cut-off height
 _Z_QUANTUM_M = 1e-4
-#: Cells between the two elevations of one ground-grade sample (a longer run averages range
-#: noise down; a face in the block still moves fewer than half of the samples).
-_GRADE_SPAN_CELLS = 2
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
@@ -409,30 +405,12 @@ class LambdaFieldMapper:
 
     # ----------------------------------------------------------------------------- helpers
     def _update_ground_grade(self) -> None:
-        """The ground's grade per block (see the module docstring): ``_grade_x``, ``_grade_y``
-        (dz/dx, dz/dy per block) and ``_sloped`` (some block is not level)."""
-        b, ny, nx = self._block, self._ny, self._nx
-        E = self._E
-        nby, nbx = -(-ny // b), -(-nx // b)
-        grades = []
-        span = _GRADE_SPAN_CELLS
-        inner = E[1:-1, 1:-1]
-        for diff in (inner[:, span:] - inner[:, :-span], inner[span:, :] - inner[:-span, :]):
-            pad = np.full((nby * b, nbx * b), np.nan)
-            pad[:diff.shape[0], :diff.shape[1]] = diff
-            blocks = pad.reshape(nby, b, nbx, b).transpose(0, 2, 1, 3).reshape(nby, nbx, b * b)
-            known = np.count_nonzero(blocks == blocks, axis=2)
-            ordered = np.sort(blocks, axis=2)  # NaN last
-            mid = np.take_along_axis(ordered, np.maximum(known - 1, 0)[..., None] // 2,
-                                     axis=2)[..., 0]
-            grade = np.where(known * 4 >= b * b, mid, 0.0) / (span * self.config.resolution_m)
-            grades.append(grade)
-        gx, gy = grades
-        level = (np.abs(gx) < self.config.min_ground_grade) & (
-            np.abs(gy) < self.config.min_ground_grade)
-        self._grade_x = np.where(level, 0.0, gx)
-        self._grade_y = np.where(level, 0.0, gy)
-        self._sloped = not bool(level.all())
+        """The ground's grade per block (:func:`testbed.mapping.ground.block_grades`):
+        ``_grade_x``, ``_grade_y`` and ``_sloped`` (some block is not level)."""
+        cfg = self.config
+        self._grade_x, self._grade_y = block_grades(
+            self._E[1:-1, 1:-1], cfg.resolution_m, self._block, cfg.min_ground_grade)
+        self._sloped = bool(np.any(self._grade_x) or np.any(self._grade_y))
         self._grade_stale = False
 
     def _ensure_fields(self) -> None:
@@ -450,8 +428,8 @@ class LambdaFieldMapper:
         res = cfg.resolution_m
         if self._sloped:
             b = self._block
-            gx = np.repeat(np.repeat(self._grade_x, b, axis=0), b, axis=1)[:ny, :nx] * res
-            gy = np.repeat(np.repeat(self._grade_y, b, axis=0), b, axis=1)[:ny, :nx] * res
+            gx = per_cell(self._grade_x, b, (ny, nx)) * res
+            gy = per_cell(self._grade_y, b, (ny, nx)) * res
         for dy, dx in _NEIGHBOURS:
             np.subtract(centre, E[1 + dy : 1 + dy + ny, 1 + dx : 1 + dx + nx], out=d)
             if self._sloped:
