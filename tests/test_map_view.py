@@ -106,9 +106,11 @@ def test_warm_up_compiles_every_kernel_the_control_step_calls() -> None:
     # A kernel left out of the warm-up is compiled inside the first control step (~1 s on a
     # fresh install, 7 ms from numba's disk cache), which a real-time budget then rejects. In
     # a fresh interpreter (the other tests compiled the kernels in this one): the warm-up
-    # compiles each kernel, and the planner's view - a strided window of the snapshot - adds
-    # no signature to any. (The count itself is not asserted: compiling fill_window afresh
-    # also registers the in-kernel calls' specialisations of the two fills.)
+    # compiles fill_window, the one kernel a control step calls, and the planner's view - a
+    # strided window of the snapshot - adds no signature to any kernel. (The whole-map fills'
+    # kernels are not warmed: no control step calls them. The counts themselves are not
+    # asserted: compiling fill_window afresh also registers the in-kernel calls'
+    # specialisations of the gap fill.)
     probe = textwrap.dedent("""
         import numpy as np
         from nmpc_scene import CAR
@@ -129,7 +131,7 @@ def test_warm_up_compiles_every_kernel_the_control_step_calls() -> None:
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                          check=True, cwd=Path(__file__).parent).stdout.split()
     after_warm_up, after_step = out[:3], out[3:]
-    assert all(int(n) >= 1 for n in after_warm_up) and after_step == after_warm_up
+    assert int(after_warm_up[2]) >= 1 and after_step == after_warm_up
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -43,18 +43,17 @@ except ImportError:  # pragma: no cover - numba is a dependency, but keep the fa
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernels now, on a tiny map, so that the first
-    control step does not pay for it (about 1 s on a fresh install)."""
+    """Compile (or load from numba's cache) the kernel a control step calls now, on a tiny
+    map, so that the first control step does not pay for it (about 3 s of CPU on a fresh
+    install). That is :func:`fill_window` only (the planner, the route layer and the shield
+    fill windows); the whole-map fills' kernels are compiled where they are first called
+    (tests, scripts): warming them too cost a cold run ~2.5 s of CPU for nothing."""
     if _kernels is None:
         return
     known = np.ones((6, 6), bool)
     known[2:4, 2:4] = False
     snap = MapSnapshot.synthetic(np.zeros((6, 6)), 0.0, known=known)
     rule = {"h_safe_m": 0.05, "wheel_radius_m": 0.25, "lambda_max_per_m2": 1.0}
-    fill_occlusion_gaps(snap, max_gap_m=0.2, **rule)
-    # on its own: after the gap fill there would be no hole left, the kernel would not run, and
-    # the first control step would compile it (7 ms)
-    fill_small_holes(snap, **rule)
     fill_window(snap, (slice(1, 5), slice(0, 6)), max_gap_m=0.2, **rule)
 
 

@@ -17,37 +17,46 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
 @numba.njit(**_JIT)
-def _gaps_along_rows(
+def _gaps_along_lines(
     known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, max_gap_cells: int,
     h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float, out_lam: np.ndarray,
-    out_h: np.ndarray, out_e: np.ndarray, filled: np.ndarray, transpose: bool,
+    out_h: np.ndarray, out_e: np.ndarray, filled: np.ndarray, along_columns: bool,
 ) -> None:
-    """One axis of :func:`occlusion_gaps`: along axis 1 of the (possibly transposed) view."""
-    rows, cols = known.shape
-    for r in range(rows):
+    """One axis of :func:`occlusion_gaps`: along the rows, or with ``along_columns`` the
+    columns (position ``c`` on line ``r`` is the cell ``(c, r)``, as on the transposed view).
+    The arrays are indexed as they are, not through transposed views: a transposed C array
+    is an F array, which numba compiles a second version of this function for."""
+    ny, nx = known.shape
+    lines, cols = (nx, ny) if along_columns else (ny, nx)
+    for r in range(lines):
         left = -1
         c = 0
         while c < cols:
-            if known[r, c]:
+            y, x = (c, r) if along_columns else (r, c)
+            if known[y, x]:
                 left = c
                 c += 1
                 continue
             start = c  # an unknown run [start, end)
-            while c < cols and not known[r, c]:
+            while c < cols:
+                y, x = (c, r) if along_columns else (r, c)
+                if known[y, x]:
+                    break
                 c += 1
             end = c
             if left < 0 or end >= cols or end - start > max_gap_cells:
                 continue
-            right = end
-            lb = max(lam[r, left], lam[r, right])
-            hb = max(hgt[r, left], hgt[r, right])
-            step = abs(elev[r, left] - elev[r, right])
+            ly, lx = (left, r) if along_columns else (r, left)
+            ry, rx = (end, r) if along_columns else (r, end)  # the run's right end
+            lb = max(lam[ly, lx], lam[ry, rx])
+            hb = max(hgt[ly, lx], hgt[ry, rx])
+            step = abs(elev[ly, lx] - elev[ry, rx])
             hb = max(hb, step)
             if step >= h_safe_m:
                 lb = max(lb, lambda_max_per_m2 * min(step / wheel_radius_m, 1.0))
-            eb = max(elev[r, left], elev[r, right])  # a filled cell lies at the higher end
+            eb = max(elev[ly, lx], elev[ry, rx])  # a filled cell lies at the higher end
             for j in range(start, end):
-                y, x = (j, r) if transpose else (r, j)
+                y, x = (j, r) if along_columns else (r, j)
                 if filled[y, x]:  # filled along the other axis: the worse of the two
                     out_lam[y, x] = max(out_lam[y, x], lb)
                     out_h[y, x] = max(out_h[y, x], hb)
@@ -68,10 +77,12 @@ def occlusion_gaps(
     """:func:`~testbed.control.map_view.fill_occlusion_gaps` into ``out_lam``, ``out_h``,
     ``out_e`` (copies of ``lam``, ``hgt`` and the elevation) and ``filled`` (all False on
     entry): rows, then columns."""
-    _gaps_along_rows(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
-                     lambda_max_per_m2, out_lam, out_h, out_e, filled, False)
-    _gaps_along_rows(known.T, lam.T, hgt.T, elev.T, max_gap_cells, h_safe_m, wheel_radius_m,
-                     lambda_max_per_m2, out_lam, out_h, out_e, filled, True)
+    # np.bool_, not a bare False/True: numba compiles a call with a constant argument for
+    # that constant's literal type, and the two calls would be two compiles (~0.6 s of CPU)
+    _gaps_along_lines(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
+                      lambda_max_per_m2, out_lam, out_h, out_e, filled, np.bool_(False))
+    _gaps_along_lines(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
+                      lambda_max_per_m2, out_lam, out_h, out_e, filled, np.bool_(True))
 
 
 @numba.njit(**_JIT)
