@@ -45,8 +45,11 @@ def pursuit(
             cap *= 2
             s_new = np.empty(cap)
             d_new = np.empty(cap)
-            s_new[:n] = s_path[:n]
-            d_new[:n] = d_path[:n]
+            # element by element: a compiled slice copy also compiles numba's message for
+            # mismatched shapes (string formatting, ~2.4 s CPU on a cold cache)
+            for k in range(n):
+                s_new[k] = s_path[k]
+                d_new[k] = d_path[k]
             s_path, d_path = s_new, d_new
         s_path[n], d_path[n] = s, d
         n += 1
