@@ -40,6 +40,8 @@ def _run_around(row: np.ndarray, j: int) -> tuple[int, int]:
     return a, b
 
 
+# called with np.int64(0), not 0, for the first run: numba compiles a call with a constant
+# argument for the constant's literal type, a second compile beside _next_run(row, b + 1)
 @numba.njit(**_JIT)
 def _next_run(row: np.ndarray, start: int) -> tuple[int, int]:
     """The first True run of ``row`` at or after ``start`` as (first, last), or (-1, -1)."""
@@ -59,7 +61,7 @@ def _nearest_run(row: np.ndarray, j: int, reach: int) -> tuple[int, int]:
     """The True run of ``row`` nearest column ``j`` (not in one) within ``reach`` columns, the
     first of two equally near; or (-1, -1)."""
     best_a, best_b, best_d = -1, -1, reach + 1
-    a, b = _next_run(row, 0)
+    a, b = _next_run(row, np.int64(0))
     while a >= 0:
         d = a - j if j < a else j - b
         if d < best_d:
@@ -96,7 +98,7 @@ def choose_band(
         else:
             best_a, best_b = -1, -1
             best_key = 0
-            a, b = _next_run(row, 0)
+            a, b = _next_run(row, np.int64(0))
             while a >= 0:  # the runs in order, keeping those that overlap the previous one
                 if a <= cur_b and b >= cur_a:
                     if policy == 1:  # left: the largest end (runs are disjoint: unique)
@@ -137,7 +139,7 @@ def band_around_route(
         row = ok[i]
         j = route_j[i]
         pa, pb = -1, -1
-        a, b = _next_run(row, 0)
+        a, b = _next_run(row, np.int64(0))
         while a >= 0:
             if a - 1 <= j <= b + 1:
                 pa, pb = a, b
