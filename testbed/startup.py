@@ -245,9 +245,12 @@ def _warm_up(module: KernelModule) -> None:
 
 def record_warm(modules: Iterable[KernelModule]) -> None:
     """Write each module's record (see :func:`is_warm`) after its warm-up ran in this process:
-    the sources of its dispatchers, of the module and of its warm-up, and numba's index files
-    of every signature compiled. A module whose kernels are not all on disk gets none."""
+    the sources of its dispatchers, of the module and of its warm-up, of the package's modules
+    it imports (a warm-up may compile their functions too: verify_kernels the shield's
+    kinematic rollout), and numba's index files of every signature compiled. A module whose
+    kernels are not all on disk gets none."""
     import importlib
+    from types import ModuleType
 
     from numba.core.dispatcher import Dispatcher
 
@@ -258,6 +261,11 @@ def record_warm(modules: Iterable[KernelModule]) -> None:
         sources = {str(module.path), str(importlib.import_module(module.warm_up).__file__)}
         indexes = []
         for value in vars(mod).values():
+            if isinstance(value, ModuleType):
+                path = getattr(value, "__file__", None)
+                if path and Path(path).is_relative_to(_PACKAGE_DIR):
+                    sources.add(str(path))
+                continue
             if not isinstance(value, Dispatcher):
                 continue
             sources.add(value.py_func.__code__.co_filename)

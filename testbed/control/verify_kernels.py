@@ -10,6 +10,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from testbed.control import kinematics
+
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
@@ -39,8 +41,12 @@ def first_bad_cell(
 
 def warm_up() -> None:
     """Compile (or load from the disk cache) the kernel for the argument types verify_plan
-    passes: read-only masks and keys, the path model's cells."""
+    passes: read-only masks and keys, the path model's cells. And the shield's rollout
+    (:func:`testbed.control.kinematics.rollout`, compiled on its first call), which every
+    check starts from: here it is compiled with the other kernels, on a cold cache in the
+    compile helper's share too (:mod:`testbed.startup`), not in the first control step."""
     mask = np.ones((2, 2), bool)
     keys = np.zeros(1, np.int64)
     mask.flags.writeable = keys.flags.writeable = False
     first_bad_cell(np.zeros((1, 2), np.int64), mask, mask, False, keys)
+    kinematics.rollout(np.zeros(3), np.zeros((1, 2)), 0.1, 1.0)
