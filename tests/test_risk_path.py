@@ -307,6 +307,26 @@ def test_the_compiled_cells_give_the_numpy_model_field_by_field() -> None:
     assert len(seen) == 4  # paths with and without off-window cells and unknown cells
 
 
+def test_the_compiled_cells_of_a_path_off_the_window_are_the_numpy_cells() -> None:
+    # Hundreds of off-window cells: the compiled set of their keys grows several times
+    # (path_kernels._added, _doubled) and must still count each cell once, in path order.
+    from testbed.risk import path as path_module
+
+    if path_module._kernels is None:
+        pytest.skip("numba not importable")
+    fp = Footprint(width_m=1.1, row_offsets_m=(1.2, 0.0))
+    m = MapSnapshot.synthetic(np.zeros((20, 20)), 0.0, resolution_m=RES)
+    for y in (-3.0, 0.5):  # wholly beside the window; crossing into it and out again
+        poses = np.column_stack([np.linspace(-4.0, 6.0, 30), np.full(30, y),
+                                 np.linspace(0.0, 0.6, 30)])
+        speeds = np.full(30, 1.0)
+        ref = path_risk(m, poses, speeds, WHEEL, fp, use_numba=False)
+        out = path_risk(m, poses, speeds, WHEEL, fp, use_numba=True)
+        assert (~m.inside(ref.cells[:, 0], ref.cells[:, 1])).sum() > 200
+        for name in ("cells", "k", "r_j", "lambdas", "expected_j", "enters_unknown"):
+            np.testing.assert_array_equal(getattr(out, name), getattr(ref, name), err_msg=name)
+
+
 @pytest.mark.parametrize("use_numba", [False, None])
 def test_the_cells_under_one_pose_are_path_risks_of_that_pose(use_numba: bool | None) -> None:
     from testbed.risk.path import footprint_at

@@ -18,6 +18,35 @@ import numpy as np
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
+# The off-window cells' keys already seen, as a set: open addressing (linear probing) in an
+# int64 array, kept at most half full. A typed dict did the same, but compiling it (numba's
+# hashing and dict code) cost a cold cache ~0.7 s of CPU; these are a few array operations.
+@numba.njit(**_JIT)
+def _added(keys: np.ndarray, used: np.ndarray, key: int) -> bool:
+    """Put ``key`` in the set ``(keys, used)`` (a power-of-two size, never full): whether it
+    was not in it yet."""
+    mask = keys.size - 1
+    slot = (key ^ (key >> np.int64(32))) & mask
+    while used[slot]:
+        if keys[slot] == key:
+            return False
+        slot = (slot + 1) & mask
+    used[slot] = True
+    keys[slot] = key
+    return True
+
+
+@numba.njit(**_JIT)
+def _doubled(keys: np.ndarray, used: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The set ``(keys, used)`` in twice the room."""
+    new_keys = np.zeros(2 * keys.size, np.int64)
+    new_used = np.zeros(2 * keys.size, np.bool_)
+    for slot in range(keys.size):
+        if used[slot]:
+            _added(new_keys, new_used, keys[slot])
+    return new_keys, new_used
+
+
 @numba.njit(**_JIT)
 def footprint_cells(
     sx: np.ndarray, sy: np.ndarray, cos_yaw: np.ndarray, sin_yaw: np.ndarray,
@@ -38,8 +67,10 @@ def footprint_cells(
     n_s, n_rows, n_lat = sx.size, offsets.size, lat.size
     ny, nx = lam_map.shape
     seen = np.zeros(ny * nx, np.bool_)
-    outside_seen = dict()  # off-window cells (rare): their keys, as in the numpy code
-    outside_seen[np.int64(-1)] = True  # types the dict; keys of real cells are >= 0
+    # off-window cells (rare): the set of their keys, as in the numpy code (see _added)
+    out_keys = np.zeros(16, np.int64)
+    out_used = np.zeros(16, np.bool_)
+    n_out = 0
     max_cells = n_s * n_rows * n_lat
     cells = np.empty((max_cells, 2), np.int64)
     row_of = np.empty(max_cells, np.int64)
@@ -77,9 +108,11 @@ def footprint_cells(
                         first = True
                 else:
                     key = ((iy + off) << np.int64(32)) | (ix + off)
-                    if key not in outside_seen:
-                        outside_seen[key] = True
+                    if _added(out_keys, out_used, key):
                         first = True
+                        n_out += 1
+                        if 2 * n_out >= out_keys.size:
+                            out_keys, out_used = _doubled(out_keys, out_used)
                 if first:
                     cells[n, 0] = iy
                     cells[n, 1] = ix
