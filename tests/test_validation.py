@@ -19,6 +19,11 @@ from testbed.sim.impacts import ImpactDetector, paper_energy_j
 from testbed.sim.rigs import box_object
 from testbed.validation import fit
 from testbed.validation.cases import (
+    NARROW_POTHOLE_DIAMETER_M,
+    OBSTACLES,
+    POTHOLE_DIAMETER_M,
+    RAMP_RUN_M,
+    TERRAIN_OBSTACLES,
     ValidationCase,
     build_scenario,
     build_world,
@@ -32,16 +37,23 @@ from testbed.validation.executor import ExecutorError, execute
 from testbed.validation.runner import ROW_COLUMNS, CaseResult
 from testbed.validation.store import SweepStore
 from testbed.world import terrain_height_m
+from testbed.world.terrain import terrain_of
 
 ROBOT = load_robot()
 R = ROBOT.wheel_radius_m
 
 
 def test_sweeps_cover_the_issue_ranges() -> None:
-    cases = full_sweep()
-    ids = [c.case_id for c in cases]
-    assert len(set(ids)) == len(ids) == 312
+    everything = full_sweep()
+    ids = [c.case_id for c in everything]
+    assert len(set(ids)) == len(ids) == 372
+    cases = [c for c in everything if c.obstacle not in TERRAIN_OBSTACLES]
+    assert len(cases) == 312
     assert {c.obstacle for c in cases} == {"bump_rubber", "bump_block", "curb_step"}
+    terrain = [c for c in everything if c.obstacle in TERRAIN_OBSTACLES]
+    assert {c.obstacle for c in terrain} == set(TERRAIN_OBSTACLES)
+    assert all(c.angle_deg == 0.0 for c in terrain) and len(terrain) == 60
+    assert {c.obstacle for c in quick_sweep()} == set(OBSTACLES)
     assert min(c.height_m for c in cases) == 0.02
     assert max(c.height_m for c in cases) > R
     assert {min(c.speed_mps for c in cases), max(c.speed_mps for c in cases)} == {0.2, 1.5}
@@ -64,6 +76,8 @@ def test_case_id_and_seed_are_stable() -> None:
     ({"obstacle": "curb_step", "height_m": 0.0, "speed_mps": 1.0}, "height_m"),
     ({"obstacle": "curb_step", "height_m": 0.1, "speed_mps": -1.0}, "speed_mps"),
     ({"obstacle": "curb_step", "height_m": 0.1, "speed_mps": 1.0, "angle_deg": 80.0},
+     "angle_deg"),
+    ({"obstacle": "pothole", "height_m": 0.1, "speed_mps": 1.0, "angle_deg": 20.0},
      "angle_deg"),
 ])
 def test_bad_case_is_a_config_error(kw, field) -> None:
@@ -94,6 +108,41 @@ def test_world_face_is_where_and_as_high_as_stated(obstacle: str, angle: float) 
     assert (sc.start.x_m, sc.start.y_m, sc.start.yaw_rad) == (0.0, 0.0, 0.0)
     # The front wheels start APPROACH_GAP_M + offset (< 0.1 m) before their first contact.
     assert 1.5 <= fx - ROBOT.wheelbase_m - math.sqrt(R**2 - (R - min(0.09, R)) ** 2) < 1.6
+
+
+@pytest.mark.parametrize("obstacle", TERRAIN_OBSTACLES)
+def test_terrain_worlds_are_where_and_as_high_as_stated(obstacle: str) -> None:
+    """Flat up to the face (1 mm before it); then: a pothole H deep under the right wheels'
+    line, its far rim one diameter on (one 5 cm grid cell); a rock of height H there; a ramp
+    rising H over 2 m; rough ground within +-H."""
+    case = ValidationCase(obstacle, 0.08, 1.0)  # type: ignore[arg-type]
+    world = build_world(case, ROBOT)
+    fx = face_x_m(case, ROBOT)
+    side = -ROBOT.track_m / 2
+    assert 1.5 <= fx - ROBOT.wheelbase_m < 1.6
+
+    def z(x: float, y: float = side) -> float:
+        return float(terrain_height_m(world, np.array([x]), np.array([y]))[0])
+
+    assert z(fx - 0.06) == 0.0 and z(fx - 0.06, -side) == 0.0
+    if obstacle in ("pothole", "pothole_narrow"):
+        d = POTHOLE_DIAMETER_M if obstacle == "pothole" else NARROW_POTHOLE_DIAMETER_M
+        assert z(fx + d / 2) == pytest.approx(-0.08, abs=1e-9)
+        assert z(fx + d + 0.06) == 0.0 and z(fx + d / 2, -side) == 0.0
+    elif obstacle == "rock":
+        terrain = terrain_of(world)
+        rock, = terrain.features
+        assert rock.height_m == 0.08
+        assert abs(rock.x_m - (fx + 0.08)) <= 0.05 and abs(rock.y_m - side) <= 0.05
+        # on the 5 cm grid the rock's top node is below its crest (6.7 cm here)
+        assert 0.06 <= float(terrain.heights.max()) <= 0.08
+    elif obstacle == "slope":
+        assert z(fx + RAMP_RUN_M / 2) == pytest.approx(0.04, abs=1e-9)
+        assert z(fx + RAMP_RUN_M + 1.0) == pytest.approx(0.08, abs=1e-9)
+    else:
+        xs = np.linspace(fx, fx + 3.0, 301)
+        hs = terrain_height_m(world, xs, np.full(301, side))
+        assert np.max(np.abs(hs)) <= 0.08 + 1e-9 and np.std(hs) > 0.005
 
 
 def _synthetic_rows(mass: float, n: int = 40) -> list[dict]:
@@ -265,12 +314,17 @@ def test_impact_records_its_contact_point() -> None:
 @pytest.mark.parametrize("argv", [
     ["validate", "--jobs", "0"],
     ["validate", "--robot", "/nonexistent/robot.toml"],
+    ["validate", "--obstacles", "pothole,rocks"],
+    ["validate", "--obstacles", ","],
 ])
 def test_cli_bad_flags_exit_2(argv, capsys) -> None:
     from testbed.cli.main import main
 
     assert main(argv) == 2
-    assert "testbed: error:" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "testbed: error:" in err and len(err.strip().splitlines()) == 1
+    if "--obstacles" in argv:
+        assert "--obstacles" in err
 
 
 def test_cli_address_needs_ray_executor(tmp_path, capsys) -> None:

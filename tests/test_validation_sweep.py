@@ -1,4 +1,4 @@
-"""`testbed validate --quick` end to end (8 physics cases with lidar and mapper, 2 processes):
+"""`testbed validate --quick` end to end (the quick sweep with lidar and mapper, 2 processes):
 the relations the issue asks for, the CSV's columns, plots, summary, resume, determinism."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 from testbed.cli.main import main
 from testbed.robot import load_robot
 from testbed.sim.impacts import paper_energy_j
-from testbed.validation.cases import ValidationCase, quick_sweep
+from testbed.validation.cases import TERRAIN_OBSTACLES, ValidationCase, quick_sweep
 from testbed.validation.closed_loop import ClosedLoopCache, quick_specs
 from testbed.validation.report import MAPPED_H_TOLERANCE_M
 from testbed.validation.runner import run_case
@@ -53,7 +53,8 @@ def test_quick_sweep_findings_and_resume(quick, capsys) -> None:
     assert p["n"] == f["impacts"]
     assert p["conservative_share"] >= 0.9
     assert 0.0 <= p["p5"] <= p["median"] <= p["p95"] <= p["max"] < 1.5
-    rows = _rows(out / "impacts.csv")
+    every_row = _rows(out / "impacts.csv")
+    rows = [r for r in every_row if r["obstacle"] not in TERRAIN_OBSTACLES]
     assert len(rows) == f["impacts"]
     for col in ("case_id", "obstacle", "angle_deg", "commanded_speed_mps", "speed_mps",
                 "height_m", "mapped_height_m", "predicted_j", "predicted_from_map_j",
@@ -61,7 +62,7 @@ def test_quick_sweep_findings_and_resume(quick, capsys) -> None:
         assert col in rows[0], col
     ratios = np.array([float(r["ratio"]) for r in rows])
     assert np.all(np.isfinite(ratios)) and np.all((ratios >= 0) & (ratios < 1.5))
-    for r in rows:
+    for r in every_row:
         v, h, mh = float(r["speed_mps"]), float(r["height_m"]), float(r["mapped_height_m"])
         # Predictions are the paper's r for the row's speed and true / mapped H (1e-9).
         assert float(r["predicted_j"]) == pytest.approx(paper_energy_j(v, h, ROBOT), rel=1e-9)
@@ -81,7 +82,7 @@ def test_quick_sweep_findings_and_resume(quick, capsys) -> None:
         (ff["mass_kg"] - ROBOT.risk_fitted_mass_kg) / ROBOT.risk_fitted_mass_kg, rel=1e-9)
     # Outputs.
     for name in ("predicted_vs_measured.png", "ratio_vs_height.png", "ratio_vs_speed.png",
-                 "mapped_vs_true_height.png"):
+                 "mapped_vs_true_height.png", "predicted_vs_measured_terrain.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     summary = (out / "summary.md").read_text()
     assert f"| all, true H | {p['n']} | {p['median']:.3f} |" in summary
@@ -146,6 +147,44 @@ def test_quick_sweep_physics_relations(quick, capsys) -> None:
         assert abs(math.degrees(float(r["psi_rad"]))) < 3.0
         v = float(r["speed_mps"])
         assert float(r["predicted_j"]) == pytest.approx(0.5 * ROBOT.mass_kg * v * v, rel=1e-9)
+
+
+def test_quick_sweep_terrain_features(quick, capsys) -> None:
+    """The terrain cases of the quick sweep: impacts on a pothole's far rim and a rock (the
+    right wheels' line) named after the feature, none on a slope; four wheel rows a case; the
+    paper's model conservative for each feature's impacts with the feature's H (measured:
+    0.07-0.74 for the pothole, 0.37-0.39 for the rock) and on the slope, where the tyres take
+    ~0.05 J and the car holds its speed (3 %)."""
+    out, argv = quick
+    if not (out / "impacts.csv").exists():
+        _run_json(argv, capsys)
+    rows = [r for r in _rows(out / "impacts.csv") if r["obstacle"] in TERRAIN_OBSTACLES]
+    by: dict[str, list[dict]] = {}
+    for r in rows:
+        by.setdefault(r["obstacle"], []).append(r)
+    assert set(by) == set(TERRAIN_OBSTACLES)
+    for feature, rs in by.items():
+        wheels = [r for r in rs if r["row_kind"] == "wheel"]
+        assert sorted(r["wheel"] for r in wheels) == sorted(
+            ["front_left_wheel", "front_right_wheel", "rear_left_wheel", "rear_right_wheel"])
+        impacts = [r for r in rs if r["row_kind"] == "impact"]
+        if feature in ("pothole", "pothole_narrow", "rock"):
+            kind = "rock" if feature == "rock" else "pothole"
+            assert impacts and all(r["hit"] == f"{kind}_0" for r in impacts)
+            assert all(r["wheel"].endswith("right_wheel") for r in impacts)
+            assert all(0.0 < float(r["height_m"]) <= float(r["nominal_height_m"]) + 0.002
+                       for r in impacts)
+        if feature == "slope":
+            assert impacts == []
+            for r in wheels:
+                assert float(r["measured_j"]) < 0.1
+                assert float(r["speed_mps"]) == pytest.approx(
+                    float(r["commanded_speed_mps"]), rel=0.03)
+    f = json.loads((out / "findings.json").read_text())
+    for feature in ("pothole", "pothole_narrow", "rock"):
+        assert f["terrain"][feature]["feature_h"]["conservative_share"] == 1.0
+    assert f["terrain"]["slope"]["wheels"]["conservative_share"] == 1.0
+    assert "## terrain features" in (out / "summary.md").read_text()
 
 
 def test_case_is_deterministic() -> None:

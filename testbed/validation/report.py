@@ -4,6 +4,12 @@ and ``summary.md`` (:func:`write_summary`).
 Mapped-H accuracy is reported over *border impacts*: each wheel's first impact of a case (its
 first contact with the face; later impacts of a car bouncing off a step it cannot climb are
 ``repeat``). :data:`MAPPED_H_TOLERANCE_M` is the tolerance the summary (and the CI test) uses.
+
+The overall numbers and the fits are those of the object cases (bumps, curb steps); the terrain
+cases (:data:`~testbed.validation.cases.TERRAIN_OBSTACLES`) are reported per feature
+(:func:`terrain_findings`): their impacts against the paper's r with the impact's H, with the
+feature's H (a pothole's depth, a rock's height) and with the mapped H, and their ``wheel`` rows
+(each tyre's largest dynamic energy over the terrain, see :mod:`testbed.validation.runner`).
 """
 
 from __future__ import annotations
@@ -17,7 +23,9 @@ from typing import Any
 import numpy as np
 
 from testbed.robot.config import RobotConfig
+from testbed.sim.impacts import paper_energy_j
 from testbed.validation import fit
+from testbed.validation.cases import TERRAIN_OBSTACLES
 from testbed.validation.closed_loop import check_runs
 
 #: |mapped H - true H| tolerance for border impacts (m): two 1 cm noise sigmas plus the rise of a
@@ -33,7 +41,19 @@ PLOTS = {
     "ratio_vs_height.png": "measured / predicted against the true H",
     "ratio_vs_speed.png": "measured / predicted against the contact speed",
     "mapped_vs_true_height.png": "the mapper's H at the impact point against the true H",
+    "predicted_vs_measured_terrain.png": "per terrain feature: measured against predicted "
+                                         "energy of its impacts and of each wheel over it",
 }
+#: Terrain features whose nominal H is the paper's H of the feature (a depth, a height).
+FEATURE_H_OBSTACLES = ("pothole", "pothole_narrow", "rock")
+
+
+def is_terrain_row(row: Mapping[str, Any]) -> bool:
+    return str(row.get("obstacle", "")) in TERRAIN_OBSTACLES
+
+
+def _is_wheel_row(row: Mapping[str, Any]) -> bool:
+    return str(row.get("row_kind", "")) == "wheel"
 
 
 def derived_columns(rows: list[Mapping[str, Any]], robot: RobotConfig) -> list[dict[str, Any]]:
@@ -48,7 +68,10 @@ def derived_columns(rows: list[Mapping[str, Any]], robot: RobotConfig) -> list[d
     fitted_map = np.where(np.isfinite(mh),
                           fit.fitted_energy_j(v, np.nan_to_num(mh), robot.risk_fitted_mass_kg, R),
                           np.nan)
-    order = fit.wheel_order(list(rows)) if rows else []
+    impact_idx = [i for i, r in enumerate(rows) if not _is_wheel_row(r)]
+    order = ["wheel"] * len(rows)  # a terrain case's wheel rows are not impacts
+    for i, o in zip(impact_idx, fit.wheel_order([rows[i] for i in impact_idx]), strict=True):
+        order[i] = o
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(pred > 0, meas / pred, np.nan)
     return [{"ratio": float(ratio[i]), "fitted_j": float(fitted[i]),
@@ -66,7 +89,10 @@ def analyse(rows: list[Mapping[str, Any]], cases: Mapping[str, Mapping[str, str]
     for ``risk_model = "fitted"``, else the paper model's error measured by this sweep).
     """
     R = robot.wheel_radius_m
-    rows = list(rows)
+    terrain_rows = [r for r in rows if is_terrain_row(r)]
+    rows = [r for r in rows if not is_terrain_row(r)]
+    cases = {k: c for k, c in cases.items()
+             if k.split("-", 1)[0] not in TERRAIN_OBSTACLES}
     derived = derived_columns(rows, robot)
     meas = fit.column(rows, "measured_j")
     pred = fit.column(rows, "predicted_j")
@@ -145,6 +171,7 @@ def analyse(rows: list[Mapping[str, Any]], cases: Mapping[str, Mapping[str, str]
         "share_within_tolerance": float(np.mean(np.abs(err) <= MAPPED_H_TOLERANCE_M))
         if err.size else math.nan,
     }
+    out["terrain"] = terrain_findings(terrain_rows, robot)
     if closed_loop_results is not None:
         paper_err = 0.0 if math.isnan(out["paper_error"]) else out["paper_error"]
         error = robot.risk_fitted_error if robot.risk_model == "fitted" else paper_err
@@ -157,6 +184,53 @@ def analyse(rows: list[Mapping[str, Any]], cases: Mapping[str, Mapping[str, str]
     return out
 
 
+def _ratios(measured: np.ndarray, predicted: np.ndarray) -> dict[str, float]:
+    """:func:`fit.ratio_stats` with the smallest ratio too."""
+    out: dict[str, float] = fit.ratio_stats(measured, predicted).as_dict()
+    ok = np.isfinite(measured) & np.isfinite(predicted) & (predicted > 0)
+    out["min"] = float(np.min(measured[ok] / predicted[ok])) if ok.any() else math.nan
+    return out
+
+
+def terrain_findings(rows: list[Mapping[str, Any]], robot: RobotConfig) -> dict[str, Any]:
+    """Per terrain feature (obstacle type): its impacts' measured / predicted with the impact's
+    H (``impact_h``), with the feature's H (``feature_h``: potholes and rocks; the far rim's H
+    in the paper is the depth) and with the mapped H (``mapped_h``); its wheel rows' against
+    their predictions (``wheels``: the feature's H, or the largest true H along the track on a
+    slope and rough ground; ``wheels_mapped_h``); the impacts' H (median, range), the largest
+    dynamic wheel energy, and the wheels' mean speed over the terrain / the commanded speed
+    (smallest)."""
+    out: dict[str, Any] = {}
+    for feature in TERRAIN_OBSTACLES:
+        sel = [r for r in rows if str(r.get("obstacle")) == feature]
+        if not sel:
+            continue
+        imp = [r for r in sel if not _is_wheel_row(r)]
+        whl = [r for r in sel if _is_wheel_row(r)]
+        meas, v = fit.column(imp, "measured_j"), fit.column(imp, "speed_mps")
+        nominal = fit.column(imp, "nominal_height_m")
+        h = fit.column(imp, "height_m")
+        f: dict[str, Any] = {
+            "cases": len({str(r["case_id"]) for r in sel}), "impacts": len(imp),
+            "impact_h": _ratios(meas, fit.column(imp, "predicted_j")),
+            "mapped_h": _ratios(meas, fit.column(imp, "predicted_from_map_j")),
+            "impact_height_m": ({"median": float(np.median(h)), "min": float(h.min()),
+                                 "max": float(h.max())} if len(imp) else None),
+        }
+        if feature in FEATURE_H_OBSTACLES:
+            feat = np.array([paper_energy_j(float(s), float(n), robot)
+                             for s, n in zip(v, nominal, strict=True)])
+            f["feature_h"] = _ratios(meas, feat)
+        wm = fit.column(whl, "measured_j")
+        f["wheels"] = _ratios(wm, fit.column(whl, "predicted_j"))
+        f["wheels_mapped_h"] = _ratios(wm, fit.column(whl, "predicted_from_map_j"))
+        f["max_wheel_j"] = float(np.max(wm)) if len(whl) else math.nan
+        speed = fit.column(whl, "speed_mps") / fit.column(whl, "commanded_speed_mps")
+        f["min_speed_ratio"] = float(np.min(speed)) if len(whl) else math.nan
+        out[feature] = f
+    return out
+
+
 def write_plots(rows: list[Mapping[str, Any]], robot: RobotConfig, out_dir: Path) -> list[Path]:
     """The four PNGs of :data:`PLOTS` in ``out_dir``; returns their paths."""
     import matplotlib
@@ -164,7 +238,8 @@ def write_plots(rows: list[Mapping[str, Any]], robot: RobotConfig, out_dir: Path
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = list(rows)
+    terrain_rows = [r for r in rows if is_terrain_row(r)]
+    rows = [r for r in rows if not is_terrain_row(r)]
     derived = derived_columns(rows, robot)
     meas = fit.column(rows, "measured_j")
     pred = fit.column(rows, "predicted_j")
@@ -208,7 +283,7 @@ def write_plots(rows: list[Mapping[str, Any]], robot: RobotConfig, out_dir: Path
     for name, x, xlabel in (("ratio_vs_height.png", h, "true H at the impact (m)"),
                             ("ratio_vs_speed.png", v, "speed at first contact (m/s)")):
         fig, ax = plt.subplots(figsize=(6.5, 4.2))
-        repeat = np.array([d["impact_order"] == "repeat" for d in derived])
+        repeat = np.array([d["impact_order"] == "repeat" for d in derived], dtype=bool)
         for ax_name, marker in (("front", "o"), ("rear", "^")):
             for ob, col in colours.items():
                 s = (axle == ax_name) & (obstacle == ob) & np.isfinite(ratio)
@@ -245,7 +320,51 @@ def write_plots(rows: list[Mapping[str, Any]], robot: RobotConfig, out_dir: Path
     ax.set_title(f"{int(ok.sum())} impacts with a mapped H")
     ax.legend(fontsize=7)
     _save(fig, "mapped_vs_true_height.png")
+    if terrain_rows:
+        _save(_terrain_figure(plt, terrain_rows, robot), "predicted_vs_measured_terrain.png")
     return paths
+
+
+def _terrain_figure(plt: Any, rows: list[Mapping[str, Any]], robot: RobotConfig) -> Any:
+    """One log-log panel per terrain feature: measured against predicted energy, y = x."""
+    features = [f for f in TERRAIN_OBSTACLES if any(r["obstacle"] == f for r in rows)]
+    from matplotlib.ticker import NullFormatter
+
+    fig, axes = plt.subplots(1, len(features), figsize=(3.6 * len(features), 3.9),
+                             squeeze=False)
+    for ax, feature in zip(axes[0], features, strict=True):
+        sel = [r for r in rows if r["obstacle"] == feature]
+        imp = [r for r in sel if not _is_wheel_row(r)]
+        whl = [r for r in sel if _is_wheel_row(r)]
+        series = [(whl, "predicted_j", dict(marker="s", facecolors="none", edgecolors="0.45"),
+                   "each wheel over it"),
+                  (imp, "predicted_j", dict(marker="o", c="tab:red"), "impacts, impact's H")]
+        if feature in FEATURE_H_OBSTACLES and imp:
+            feat = [{**r, "feature_j": paper_energy_j(float(r["speed_mps"]),
+                                                      float(r["nominal_height_m"]), robot)}
+                    for r in imp]
+            series.append((feat, "feature_j", dict(marker="x", c="tab:blue"),
+                           "impacts, feature's H"))
+        values = []
+        for part, col, style, label in series:
+            x, y = fit.column(part, col), fit.column(part, "measured_j")
+            ok = (x > 0) & (y > 0)
+            if ok.any():
+                ax.scatter(x[ok], y[ok], s=16, alpha=0.8, label=label, **style)
+                values += [*x[ok], *y[ok]]
+        lo, hi = (min(values) / 1.5, max(values) * 1.5) if values else (1e-3, 1.0)
+        ax.plot([lo, hi], [lo, hi], "k-", lw=1, label="y = x")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlim(lo, hi)
+        ax.set_ylim(lo, hi)
+        for axis in (ax.xaxis, ax.yaxis):  # decades only: minor labels overlap on short spans
+            axis.set_minor_formatter(NullFormatter())
+        ax.set_title(f"{feature} ({len({r['case_id'] for r in sel})} cases)", fontsize=9)
+        ax.set_xlabel("predicted (paper) energy (J)")
+        ax.set_ylabel("measured dynamic energy (J)")
+        ax.legend(fontsize=6)
+    return fig
 
 
 def _stats_line(name: str, s: Mapping[str, float]) -> str:
@@ -362,5 +481,42 @@ def write_summary(findings: Mapping[str, Any], out_path: Path, *, title: str) ->
                          f"{r['impacts']} | {'YES' if r['exceeds'] else 'no'} |")
         lines += ["", "Runs exceeding threshold x (1 + error): "
                   + (", ".join(cl["violations"]) if cl["violations"] else "none") + "."]
+    lines += _terrain_summary(f.get("terrain") or {})
     lines += ["", "## plots", ""] + [f"- `{k}`: {v}" for k, v in PLOTS.items()]
     out_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def _terrain_line(name: str, s: Mapping[str, float]) -> str:
+    if not s or not s.get("n"):
+        return f"| {name} | 0 | | | | | | |"
+    return (f"| {name} | {s['n']} | {s['median']:.3f} | {s['min']:.3f} | {s['p5']:.3f} | "
+            f"{s['p95']:.3f} | {s['max']:.3f} | {100 * s['conservative_share']:.1f} % |")
+
+
+def _terrain_summary(terrain: Mapping[str, Any]) -> list[str]:
+    """The summary's terrain section: one table of measured / predicted per feature."""
+    if not terrain:
+        return []
+    lines = ["", "## terrain features (measured / predicted, the paper's model)", "",
+             "Impacts: the detector's terrain impacts (a pothole's far rim, a rock's flank), "
+             "against r with the impact's H (its height above the wheel's lowest point), the "
+             "feature's H (a pothole's depth, a rock's height) and the mapped H. Wheels: each "
+             "tyre's largest dynamic energy over the terrain against r with the feature's H "
+             "(a slope, rough ground: the largest true H along its track) and the mapped H.",
+             "", "| feature, rows | N | median | min | p5 | p95 | max | conservative |",
+             "|---|---|---|---|---|---|---|---|"]
+    for feature, f in terrain.items():
+        lines.append(_terrain_line(f"{feature}, impacts, impact's H", f["impact_h"]))
+        if "feature_h" in f:
+            lines.append(_terrain_line(f"{feature}, impacts, feature's H", f["feature_h"]))
+        lines.append(_terrain_line(f"{feature}, impacts, mapped H", f["mapped_h"]))
+        lines.append(_terrain_line(f"{feature}, wheels", f["wheels"]))
+        lines.append(_terrain_line(f"{feature}, wheels, mapped H", f["wheels_mapped_h"]))
+    lines += ["", "| feature | cases | impacts | impact H (m): median [min, max] | largest "
+              "wheel energy (J) | lowest speed / commanded |", "|---|---|---|---|---|---|"]
+    for feature, f in terrain.items():
+        ih = f["impact_height_m"]
+        h = f"{ih['median']:.3f} [{ih['min']:.3f}, {ih['max']:.3f}]" if ih else "-"
+        lines.append(f"| {feature} | {f['cases']} | {f['impacts']} | {h} | "
+                     f"{f['max_wheel_j']:.3f} | {f['min_speed_ratio']:.3f} |")
+    return lines

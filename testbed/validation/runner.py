@@ -25,6 +25,17 @@ Per case (:func:`run_case`):
 
 The outcome of the case is one of ``crossed`` (all four wheels hit the face), ``stalled`` (the
 car stopped against it), ``collision`` and ``incomplete`` (time limit with fewer impacts).
+
+**Terrain cases** (:data:`~testbed.validation.cases.TERRAIN_OBSTACLES`): the impacts are the
+detector's terrain features (``hit`` names the feature); the case is ``crossed`` once the rear
+axle is a wheel radius past the terrain's end. The map is kept after every scan. Besides its
+impacts a terrain case gives one ``wheel`` row per wheel (``row_kind``): the tyre's largest
+dynamic energy while the wheel is over the terrain, 1/2 k_r (peak compression - median
+compression there)^2 (a slope or rough ground has no impact, and a rigid car rocking over a
+pothole loads the wheels beside it too), at the wheel's mean speed there, against the paper's r
+with the feature's H (a pothole's depth, a rock's height) or, for a slope and rough ground,
+the largest true H along the wheel's track (:func:`true_height_lattice`, the paper's H of the
+exact surface on the map's lattice), and with the largest mapped H along its track.
 """
 
 from __future__ import annotations
@@ -39,12 +50,14 @@ import numpy as np
 
 from testbed.mapping import LambdaFieldMapper, MapperConfig
 from testbed.robot.config import DEFAULT_ROBOT_PATH, RobotConfig, load_robot
-from testbed.sim.impacts import Impact, paper_energy_j
+from testbed.sim.impacts import Impact, paper_energy_j, paper_psi_rad
 from testbed.validation.cases import (
     APPROACH_GAP_M,
+    TERRAIN_OBSTACLES,
     ValidationCase,
     build_scenario,
     face_x_m,
+    terrain_end_x_m,
 )
 
 #: Lidar scan period of the cases (s), as in the shipped scenarios.
@@ -68,8 +81,10 @@ ROW_COLUMNS: tuple[str, ...] = (
     "outcome", "wheel", "axle", "time_s", "speed_mps", "height_m", "mapped_height_m",
     "psi_rad", "paper_psi_rad", "predicted_j", "predicted_from_map_j", "measured_j",
     "raw_measured_j", "peak_compression_m", "static_compression_m", "static_load_n",
-    "contact_x_m", "contact_y_m", "contact_z_m", "scans_before_impact",
+    "contact_x_m", "contact_y_m", "contact_z_m", "scans_before_impact", "row_kind", "hit",
 )
+#: Wheel samples of a terrain case's ``wheel`` rows: one every this many physics steps.
+WHEEL_SAMPLE_STEPS = 40
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,6 +115,27 @@ def _mapped_height(H: np.ndarray, known: np.ndarray, origin_xy: tuple[float, flo
     return float(np.max(np.where(k, H[y0:y1, x0:x1], -np.inf)))
 
 
+def true_height_lattice(world: Any, origin_xy: tuple[float, float], res: float,
+                        shape: tuple[int, int], samples: int = 5) -> np.ndarray:
+    """The paper's H of the exact surface on a map lattice (ny, nx): each cell's height is the
+    highest of ``samples`` x ``samples`` points of :func:`~testbed.world.terrain_height_m` in
+    it (the mapper keeps a cell's highest returns), H its height above its lowest
+    8-neighbour (edge cells: their neighbours in the lattice)."""
+    from testbed.world import terrain_height_m
+
+    ny, nx = shape
+    frac = (np.arange(samples) + 0.5) / samples
+    xs = origin_xy[0] + (np.arange(nx)[:, None] + frac[None, :]).ravel() * res
+    ys = origin_xy[1] + (np.arange(ny)[:, None] + frac[None, :]).ravel() * res
+    gx, gy = np.meshgrid(xs, ys)
+    z = np.asarray(terrain_height_m(world, gx, gy), dtype=float)
+    z = np.nan_to_num(z, nan=0.0).reshape(ny, samples, nx, samples).max(axis=(1, 3))
+    pad = np.pad(z, 1, mode="edge")
+    low = np.min([pad[1 + dy:ny + 1 + dy, 1 + dx:nx + 1 + dx] for dy in (-1, 0, 1)
+                  for dx in (-1, 0, 1) if dy or dx], axis=0)
+    return z - low
+
+
 def _row(case: ValidationCase, outcome: str, imp: Impact, mapped_h: float, scans: int,
          robot: RobotConfig) -> dict[str, Any]:
     point = imp.contact_point_m or (math.nan, math.nan, math.nan)
@@ -117,8 +153,54 @@ def _row(case: ValidationCase, outcome: str, imp: Impact, mapped_h: float, scans
         "peak_compression_m": imp.peak_compression_m,
         "static_compression_m": imp.static_compression_m, "static_load_n": imp.static_load_n,
         "contact_x_m": point[0], "contact_y_m": point[1], "contact_z_m": point[2],
-        "scans_before_impact": scans,
+        "scans_before_impact": scans, "row_kind": "impact", "hit": imp.obstacle,
     }
+
+
+def _wheel_rows(case: ValidationCase, outcome: str, robot: RobotConfig,
+                samples: dict[str, list[tuple[float, float, float, float, float, int]]],
+                compressions: dict[str, list[tuple[float, float]]], x_range: tuple[float, float],
+                true_h: Any, mapped_h: Any) -> list[dict[str, Any]]:
+    """The ``wheel`` rows of a terrain case (see the module docstring). ``samples``: per wheel
+    (time, x, y, z, horizontal speed, scans) of its centre; ``compressions``: per wheel (time,
+    compression) of every step; ``true_h`` / ``mapped_h``: H at (x, y[, scans])."""
+    k = robot.tyre_stiffness_n_per_m
+    lo, hi = x_range
+    rows = []
+    for wheel, smp in samples.items():
+        over = [s for s in smp if lo <= s[1] <= hi]
+        if not over:
+            continue
+        t0, t1 = over[0][0], over[-1][0]
+        comp = [(t, c) for t, c in compressions[wheel] if t0 <= t <= t1]
+        median = float(np.median([c for _, c in comp]))
+        t_peak, peak = max(comp, key=lambda tc: tc[1])
+        at = min(over, key=lambda s: abs(s[0] - t_peak))
+        speed = float(np.mean([s[4] for s in over]))
+        if case.obstacle in ("slope", "rough"):
+            h = max(true_h(s[1], s[2]) for s in over)
+        else:
+            h = case.height_m  # the feature's: a pothole's depth, a rock's height
+        mh = [m for m in (mapped_h(s[1], s[2], s[5]) for s in over) if math.isfinite(m)]
+        mapped = max(mh) if mh else math.nan
+        dyn = max(peak - median, 0.0)
+        rows.append({
+            "case_id": case.case_id, "obstacle": case.obstacle,
+            "nominal_height_m": case.height_m, "angle_deg": case.angle_deg,
+            "commanded_speed_mps": case.speed_mps, "seed": case.rng_seed, "outcome": outcome,
+            "wheel": wheel, "axle": "front" if wheel.startswith("front") else "rear",
+            "time_s": t_peak, "speed_mps": speed, "height_m": h, "mapped_height_m": mapped,
+            "psi_rad": math.nan, "paper_psi_rad": paper_psi_rad(h, robot.wheel_radius_m),
+            "predicted_j": paper_energy_j(speed, h, robot),
+            "predicted_from_map_j": (paper_energy_j(speed, mapped, robot)
+                                     if math.isfinite(mapped) else math.nan),
+            "measured_j": 0.5 * k * dyn * dyn, "raw_measured_j": 0.5 * k * peak * peak,
+            "peak_compression_m": peak, "static_compression_m": median,
+            "static_load_n": k * median, "contact_x_m": at[1], "contact_y_m": at[2],
+            "contact_z_m": at[3] - robot.wheel_radius_m, "scans_before_impact": at[5],
+            "row_kind": "wheel", "hit": "",
+        })
+    return rows
 
 
 def run_case(case: ValidationCase, robot_path: str | Path = DEFAULT_ROBOT_PATH, *,
@@ -141,6 +223,8 @@ def run_case(case: ValidationCase, robot_path: str | Path = DEFAULT_ROBOT_PATH, 
     robot = load_robot(robot_path)
     scenario = build_scenario(case, robot, Path(robot_path))
     fx = face_x_m(case, robot)
+    terrain = case.obstacle in TERRAIN_OBSTACLES
+    end_x = terrain_end_x_m(case, robot) if terrain else math.inf
     mapper = sensor = None
     if lidar:
         rng = np.random.default_rng(case.rng_seed)
@@ -167,6 +251,9 @@ def run_case(case: ValidationCase, robot_path: str | Path = DEFAULT_ROBOT_PATH, 
                     cloud = sensor.scan(pos, quat0, off / v)
                     mapper.update(cloud.points_world, cloud.origin)
                     scan_times.append(off / v)
+                    if terrain:
+                        h_cache[len(scan_times)] = (np.array(mapper.height_diff_m),
+                                                    np.array(mapper.known))
         det = sim.impact_detector()
         car.command(v, 0.0)
         steps_lidar = sim.steps_per_period(LIDAR_PERIOD_S)
@@ -179,16 +266,33 @@ def run_case(case: ValidationCase, robot_path: str | Path = DEFAULT_ROBOT_PATH, 
         collision_s = math.inf
         outcome = "incomplete"
         step = 0
+        wheel_samples: dict[str, list[tuple[float, float, float, float, float, int]]] = {}
+        wheel_comp: dict[str, list[tuple[float, float]]] = {}
+        wheel_links = list(car.wheel_links)
         while True:
             if sensor is not None and mapper is not None and step % steps_lidar == 0:
                 pos, quat = car.lidar_pose()
                 cloud = sensor.scan(pos, quat, sim.time_s)
                 mapper.update(cloud.points_world, cloud.origin)
                 scan_times.append(sim.time_s)
+                if terrain:
+                    h_cache[len(scan_times)] = (np.array(mapper.height_diff_m),
+                                                np.array(mapper.known))
             sim.step()
             step += 1
             t = sim.time_s
             contacts = car.wheel_contacts()
+            if terrain:
+                for w in contacts.wheels:
+                    wheel_comp.setdefault(w.name, []).append((t, w.compression_m))
+                if step % WHEEL_SAMPLE_STEPS == 0:
+                    # a query of its own: the contacts' kinematics stay the detector's rule's
+                    states = sim.client.getLinkStates(car.body_id, wheel_links,
+                                                      computeLinkVelocity=1)
+                    for w, ls in zip(contacts.wheels, states, strict=True):
+                        (x, y, z), (vx, vy, _) = ls[0], ls[6]
+                        wheel_samples.setdefault(w.name, []).append(
+                            (t, x, y, z, math.hypot(vx, vy), len(scan_times)))
             if mapper is not None and len(scan_times) not in h_cache and any(
                     o.name not in ground_names for w in contacts.wheels for o in w.objects):
                 h_cache[len(scan_times)] = (np.array(mapper.height_diff_m),
@@ -208,6 +312,9 @@ def run_case(case: ValidationCase, robot_path: str | Path = DEFAULT_ROBOT_PATH, 
                     if collision is not None:
                         collision_s = t
                 vs = car.state()
+                if vs.x_m > end_x + robot.wheel_radius_m:  # the rear axle is past the terrain
+                    outcome = "crossed"
+                    break
                 # "at rest" = no progress: a car pushing against a face it cannot climb jitters
                 # (its driven wheels slip), so its speed alone never settles to zero
                 moved = math.hypot(vs.x_m - rest_xy[0], vs.y_m - rest_xy[1])
@@ -243,4 +350,36 @@ def run_case(case: ValidationCase, robot_path: str | Path = DEFAULT_ROBOT_PATH, 
                 mapped = _mapped_height(cached[0], cached[1], origin, res,
                                         imp.contact_point_m[0], imp.contact_point_m[1])
         rows.append(_row(case, outcome, imp, mapped, scans, robot))
+    if terrain:
+        rows += _terrain_wheel_rows(case, outcome, robot, scenario, fx, end_x, wheel_samples,
+                                    wheel_comp, h_cache, origin, res, mapper)
     return CaseResult(case.case_id, outcome, tuple(rows), sim_time, len(scan_times), collision)
+
+
+def _terrain_wheel_rows(case: ValidationCase, outcome: str, robot: RobotConfig, scenario: Any,
+                        fx: float, end_x: float, samples: dict, compressions: dict,
+                        h_cache: dict, origin: Any, res: Any, mapper: Any
+                        ) -> list[dict[str, Any]]:
+    """:func:`_wheel_rows` of a terrain case, with the true and the mapped H looked up on the
+    mapper's lattice (the true H on the default one when the lidar was off)."""
+    if origin is None or res is None:
+        cfg = MapperConfig.for_robot(robot)
+        res = cfg.resolution_m
+        ny, nx = cfg.shape
+        origin = (fx - nx * res / 2, -ny * res / 2)
+        shape = (ny, nx)
+    else:
+        shape = mapper.snapshot().height_diff_m.shape
+    true = true_height_lattice(scenario.world, origin, res, shape)
+
+    def true_h(x: float, y: float) -> float:
+        return _mapped_height(true, np.ones(true.shape, bool), origin, res, x, y)
+
+    def mapped_h(x: float, y: float, scans: int) -> float:
+        cached = h_cache.get(scans)
+        if cached is None:
+            return math.nan
+        return _mapped_height(cached[0], cached[1], origin, res, x, y)
+
+    return _wheel_rows(case, outcome, robot, samples, compressions, (fx - 0.3, end_x + 0.3),
+                       true_h, mapped_h)

@@ -33,7 +33,8 @@ class ValidateOptions:
     """Options of :func:`validate` (the CLI flags).
 
     ``cases`` / ``closed_loop_specs`` override the sweep / the closed-loop runs chosen by
-    ``quick`` (tests use smaller ones); ``closed_loop=False`` skips the closed loop.
+    ``quick`` (tests use smaller ones); ``closed_loop=False`` skips the closed loop;
+    ``obstacles`` keeps only the cases of these obstacle types.
     """
 
     out_dir: Path
@@ -48,6 +49,7 @@ class ValidateOptions:
     fresh_closed_loop: bool = False
     cases: tuple[ValidationCase, ...] | None = None
     closed_loop_specs: tuple[ClosedLoopSpec, ...] | None = None
+    obstacles: tuple[str, ...] | None = None
 
 
 def _case_task(task: tuple[ValidationCase, str, bool]) -> CaseResult:
@@ -89,6 +91,8 @@ def validate(opts: ValidateOptions) -> dict[str, Any]:
     robot = load_robot(robot_path)
     cases = list(opts.cases) if opts.cases is not None else (
         quick_sweep() if opts.quick else full_sweep())
+    if opts.obstacles is not None:
+        cases = [c for c in cases if c.obstacle in opts.obstacles]
     store = SweepStore(out).open()
     pending = [c for c in cases if not store.done(c.case_id)]
     with _progress(opts.progress, len(pending), "open-loop cases") as advance:

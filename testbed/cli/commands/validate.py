@@ -33,10 +33,24 @@ def _handle(args: argparse.Namespace) -> int:
     robot = Path(args.robot)
     if not robot.is_file():
         raise ConfigError(str(robot), "", "robot file not found")
+    obstacles = None
+    if args.obstacles is not None:
+        from testbed.validation.cases import OBSTACLES, TERRAIN_OBSTACLES
+
+        groups = {"terrain": TERRAIN_OBSTACLES,
+                  "objects": tuple(o for o in OBSTACLES if o not in TERRAIN_OBSTACLES)}
+        names = [n.strip() for n in args.obstacles.split(",") if n.strip()]
+        bad = [n for n in names if n not in OBSTACLES and n not in groups]
+        if bad or not names:
+            raise ConfigError("", "--obstacles", "must name obstacle types ("
+                              f"{', '.join(OBSTACLES)}) or the groups terrain, objects",
+                              args.obstacles)
+        obstacles = tuple(o for n in names for o in groups.get(n, (n,)))
     opts = ValidateOptions(
         out_dir=out, quick=args.quick, jobs=args.jobs, executor=args.executor,
         address=args.address, robot_path=robot, closed_loop=not args.no_closed_loop,
         progress=not (args.json or args.quiet), fresh_closed_loop=args.fresh_closed_loop,
+        obstacles=obstacles,
     )
     f = validate(opts)
     if args.write_fit:
@@ -48,8 +62,11 @@ def _handle(args: argparse.Namespace) -> int:
         print(json.dumps(jsonable(f)))
         return 0
     p = f["paper"]
-    print(f"{f['impacts']} impacts from {f['cases']} cases ({f['computed_cases']} computed, "
-          f"{f['reused_cases']} reused) -> {out}")
+    terrain = f.get("terrain") or {}
+    n_terrain = sum(t["cases"] for t in terrain.values())
+    print(f"{f['impacts']} impacts from {f['cases']} object cases"
+          + (f" and {n_terrain} terrain cases" if n_terrain else "")
+          + f" ({f['computed_cases']} computed, {f['reused_cases']} reused) -> {out}")
     if p["n"]:
         print(f"paper model, measured / predicted: median {p['median']:.3f}, p5 {p['p5']:.3f}, "
               f"p95 {p['p95']:.3f}, max {p['max']:.3f}; conservative for "
@@ -61,6 +78,14 @@ def _handle(args: argparse.Namespace) -> int:
               f"stored {st['mass_kg']:.2f} kg (error {st['error']:.3f}): "
               f"{100 * f['fit_drift']['mass_rel']:+.1f} % from the stored fit; selected model: "
               f"{st['selected_model']}")
+    for feature, t in (f.get("terrain") or {}).items():
+        r = (t.get("feature_h") or t["impact_h"]) if t["impacts"] else t["wheels"]
+        which = ("impacts" if t["impacts"] else "wheels") + (
+            ", feature's H" if t["impacts"] and "feature_h" in t else "")
+        if r["n"]:
+            print(f"{feature}: measured / predicted ({which}): median {r['median']:.3f}, "
+                  f"[{r['min']:.3f}, {r['max']:.3f}], conservative for "
+                  f"{100 * r['conservative_share']:.1f} % of {r['n']}")
     m = f["mapped_height"]
     if m["with_map"]:
         print(f"mapped H - true H at border impacts: median {1000 * m['median_error_m']:.1f} mm,"
@@ -96,7 +121,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__.split("\n\n")[1] if __doc__ else None,
     )
     p.add_argument("--quick", action="store_true",
-                   help="small sweep (16 cases, ~70 impacts) and one short closed-loop run")
+                   help="small sweep (21 cases, ~90 impacts) and one short closed-loop run")
     p.add_argument("--out", metavar="DIR",
                    help=f"output directory (default {DEFAULT_OUT}, {DEFAULT_OUT / 'quick'} "
                         "with --quick)")
@@ -107,6 +132,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="Ray cluster to join (e.g. auto or ray://host:10001); --executor ray")
     p.add_argument("--robot", metavar="TOML", default=None,
                    help="robot file (default robots/ackermann_car.toml)")
+    p.add_argument("--obstacles", metavar="LIST",
+                   help="only these obstacle types, comma-separated (bump_rubber, bump_block, "
+                        "curb_step, pothole, pothole_narrow, rock, slope, rough, or the groups "
+                        "objects, terrain)")
     p.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop runs")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--write-fit", action="store_true",
