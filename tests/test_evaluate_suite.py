@@ -100,6 +100,58 @@ def test_the_shipped_suites_load() -> None:
     assert len(gen) >= 40
     assert {s.controller_id for s in gen} == {"nmpc", "pure-pursuit", "speed-cap"}
     assert {"bump_moved", "bump_resized", "bump_doubled", "noisy_lidar"} <= {s.family for s in gen}
+    terrain = build_matrix(load_suite(ROOT / "suites" / "terrain.toml"))
+    assert len(terrain) == 2 * 4 * 2
+    assert {s.family for s in terrain} == {"rough_field_random", "slope_road_random"}
+
+
+FAMILY = ROOT / "worlds" / "families" / "slope_road_random.toml"
+
+
+def test_a_family_in_a_suite_runs_its_samples(tmp_path) -> None:
+    """A family file with ``samples = 3`` is three scenarios ``<family>-0 .. 2``: each spec's
+    scenario is the family's sample of the suite's seed, written as a scenario file for the
+    run, with its own pair key; plain scenarios keep their run ids."""
+    from testbed.world import load_scenario
+    from testbed.world.families import load_family
+
+    text = GOOD + f"""
+[[runs]]
+scenarios = ["{FAMILY}"]
+controllers = ["speed-cap"]
+thresholds_j = [3.0]
+samples = 3
+sample_seed = 7
+"""
+    specs = build_matrix(load_suite(_suite(tmp_path, text)))
+    plain = build_matrix(load_suite(_suite(tmp_path, GOOD)))
+    assert [s.run_id for s in specs[:len(plain)]] == [s.run_id for s in plain]
+    samples = [s for s in specs if s.sample is not None]
+    assert [s.scenario for s in samples] == [f"slope_road_random-{k}" for k in range(3)]
+    assert {s.family for s in samples} == {"slope_road_random"}
+    assert len({s.pair_key for s in samples}) == 3
+    family = load_family(FAMILY)
+    for k, spec in enumerate(samples):
+        drawn = family.sample(k, 7)
+        assert spec.load_scenario().world == drawn.world
+        written = spec.scenario_file(tmp_path / "out")
+        assert written == tmp_path / "out" / "scenarios" / f"slope_road_random-{k}.toml"
+        assert load_scenario(written).world == drawn.world
+
+
+@pytest.mark.parametrize(("extra", "needle"), [
+    (f'[[runs]]\nscenarios = ["{FAMILY}"]\n', "runs[1].samples: the group has scenario "
+     "families"),
+    ("[[runs]]\nscenarios = [\"" + str(SCENE) + "\"]\nsamples = 2\n",
+     "runs[1].samples: only for scenario families"),
+    (f'[[runs]]\nscenarios = ["{FAMILY}"]\nsamples = 0\n', "runs[1].samples"),
+])
+def test_family_groups_without_samples_or_samples_without_families_are_refused(
+        tmp_path, capsys, extra, needle) -> None:
+    path = _suite(tmp_path, GOOD + extra)
+    assert main(["evaluate", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
 
 
 def test_statistics_against_hand_values() -> None:

@@ -63,6 +63,8 @@ def flatten(record: dict[str, Any]) -> dict[str, Any]:
     row["overhead_s"] = job.get("overhead_s")
     row["task_s"] = job.get("task_s")
     row["scenario_path"] = spec["scenario_path"]
+    if spec.get("sample") is not None:  # a family's sample: its own scenario
+        row["scenario_path"] += f"#{spec['sample']}"
     return row
 
 

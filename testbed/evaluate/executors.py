@@ -65,8 +65,9 @@ def _controller(name: str, options_json: str) -> tuple[Any, dict[str, Any]]:
     return _CONTROLLERS[key]
 
 
-def run_options(spec: Any, out_path: Path, worker: str) -> Any:
-    """The :class:`~testbed.loop.config.RunOptions` of a run spec."""
+def run_options(spec: Any, out_path: Path, worker: str, out_dir: Path) -> Any:
+    """The :class:`~testbed.loop.config.RunOptions` of a run spec (a family's sample is written
+    to ``out_dir/scenarios/``)."""
     from testbed.loop.config import RunOptions
 
     names = {f.name for f in dataclasses.fields(RunOptions)}
@@ -78,7 +79,7 @@ def run_options(spec: Any, out_path: Path, worker: str) -> Any:
     if spec.nmpc_time_budget_ms is not None:
         extra["nmpc_time_budget_ms"] = spec.nmpc_time_budget_ms
     return RunOptions(
-        scenario_path=Path(spec.scenario_path), out_path=out_path,
+        scenario_path=spec.scenario_file(out_dir), out_path=out_path,
         risk_threshold_j=spec.threshold_j, seed=spec.seed, duration_s=spec.duration_s,
         controller=spec.controller_name, controller_options=spec.controller_options,
         shield=spec.shield, worker=worker, **extra)
@@ -99,7 +100,8 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     job = {"pid": os.getpid(), "worker": task["worker"], "host": os.uname().nodename}
     try:
         controller, cspec = _controller(spec.controller_name, spec.controller_options_json)
-        result = ClosedLoop(run_options(spec, log_path, task["worker"]), on_note=_note,
+        result = ClosedLoop(run_options(spec, log_path, task["worker"], Path(task["out_dir"])),
+                            on_note=_note,
                             controller=controller).run().to_json()
         result["controller"] = {**cspec, "object": result.get("controller", {}).get("name")}
         metrics = run_metrics(spec, result, margin=task["margin"], penalty=task["penalty"])

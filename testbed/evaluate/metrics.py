@@ -92,9 +92,8 @@ def run_metrics(spec: RunSpec, result: dict[str, Any], *, margin: float = 0.0,
     ``result["log_path"]`` when None)."""
     from testbed.logs.reader import read_log
     from testbed.robot.config import load_robot
-    from testbed.world import load_scenario
 
-    scenario = load_scenario(spec.scenario_path)
+    scenario = spec.load_scenario()
     robot = load_robot(scenario.robot_path)
     if log is None:
         log = read_log(result["log_path"], topics=["/vehicle/state", "/control", "/impacts"])

@@ -31,6 +31,11 @@ A suite is a TOML file (paths in it are relative to the file)::
     family = "speed_bump"               # optional: else each scenario's stem less a trailing
                                         # variant index (bump_moved_2 -> bump_moved)
 
+    [[runs]]                            # scenario families (files with distributions): their
+    scenarios = ["../worlds/families/slope_road_random.toml"]   # samples 0 .. samples - 1 of
+    samples = 4                         # sample_seed (default 0), each a scenario of the
+    sample_seed = 0                     # matrix (its name: <family name>-<index>)
+
     [[criteria]]                        # optional; selects runs, then states what they must do
     controller = "nmpc"                 # selectors (all optional): controller id, threshold_j,
     threshold_j = 3.0                   # family
@@ -81,6 +86,8 @@ class GroupSettings:
     shield: bool | None = None
     expect: Expect | None = None
     family: str | None = None
+    samples: int | None = param(None, ge=1, le=10_000, doc="samples of each family scenario")
+    sample_seed: int | None = param(None, ge=0, doc="the families' seed")
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -158,7 +165,7 @@ class ControllerEntry:
 class RunGroup:
     """A ``[[runs]]`` group with the defaults filled in and the scenarios resolved."""
 
-    scenarios: tuple[Path, ...]
+    scenarios: tuple[Path, ...]  # scenario files, and family files (see ``samples``)
     thresholds_j: tuple[float, ...]
     seeds: tuple[int, ...]
     controllers: tuple[str, ...]  # controller ids
@@ -166,6 +173,9 @@ class RunGroup:
     shield: bool
     expect: Expect
     family: str | None
+    samples: int = 0  # of each family in ``scenarios``
+    sample_seed: int = 0
+    families: frozenset[Path] = frozenset()  # the scenarios that are families
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -219,6 +229,33 @@ def _check_options(source: str, where: str, entry: ControllerEntry) -> None:
         raise ConfigError(source, f"{where}.options", str(exc), entry.options) from None
 
 
+def _is_family(path: Path) -> bool:
+    from testbed.world.families import find_distributions
+    from testbed.world.scenario import _load_raw
+
+    return bool(find_distributions(_load_raw(path, ()), str(path)))
+
+
+def _check_samples(source: str, where: str, samples: int | None, seed: int,
+                   scenarios: list[Path]) -> frozenset[Path]:
+    """The families among ``scenarios``, each sample loaded (a bad draw is its error line);
+    a family needs ``samples`` and ``samples`` needs a family."""
+    from testbed.world.families import load_family
+
+    families = frozenset(p for p in scenarios if _is_family(p))
+    if families and samples is None:
+        raise ConfigError(source, f"{where}.samples", "the group has scenario families "
+                          "(files with distributions): give samples = N", None)
+    if samples is not None and not families:
+        raise ConfigError(source, f"{where}.samples", "only for scenario families (files with "
+                          "distributions); the group has none", samples)
+    for path in sorted(families):
+        family = load_family(path)
+        for k in range(samples or 0):
+            family.sample(k, seed)  # a draw the scenario rules refuse: its own error line
+    return families
+
+
 def _scenarios(source: str, where: str, patterns: tuple[str, ...], base: Path) -> list[Path]:
     from testbed.world import load_scenario
 
@@ -235,7 +272,8 @@ def _scenarios(source: str, where: str, patterns: tuple[str, ...], base: Path) -
                 raise ConfigError(source, field, "scenario file not found", pattern)
             found = [full]
         for path in found:
-            load_scenario(path)  # a bad scenario: its own one-line error, naming its file
+            if not _is_family(path):
+                load_scenario(path)  # a bad scenario: its own one-line error, naming its file
             resolved = path.resolve()
             if resolved not in out:
                 out.append(resolved)
@@ -288,6 +326,8 @@ def load_suite(path: str | Path) -> Suite:
             return default if value is None else value
 
         scenarios = _scenarios(source, where, pick("scenarios", dataclasses.MISSING), base)
+        samples, sample_seed = pick("samples", None), int(pick("sample_seed", 0))
+        families = _check_samples(source, where, samples, sample_seed, scenarios)
         ids = []
         for c_index, ref in enumerate(pick("controllers", ("nmpc",))):
             entry = _controller_entry(source, f"{where}.controllers[{c_index}]", ref, variants)
@@ -297,7 +337,8 @@ def load_suite(path: str | Path) -> Suite:
             scenarios=tuple(scenarios), thresholds_j=tuple(pick("thresholds_j", (3.0,))),
             seeds=tuple(pick("seeds", (0,))), controllers=tuple(ids),
             duration_s=pick("duration_s", None), shield=bool(pick("shield", True)),
-            expect=pick("expect", "goal"), family=g.family))
+            expect=pick("expect", "goal"), family=g.family, samples=int(samples or 0),
+            sample_seed=sample_seed, families=families))
     for i, c in enumerate(sf.criteria):
         if c.controller is not None and c.controller not in used:
             raise ConfigError(source, f"criteria[{i}].controller",
