@@ -202,6 +202,30 @@ def test_the_compiled_map_sampling_and_box_sums_match_numpy(seed: int) -> None:
             np.testing.assert_array_equal(py._footprint_free(free), nb._footprint_free(free))
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_the_kernels_binary_searches_are_numpys_searchsorted(seed: int) -> None:
+    # written out in corridor_kernels (numba's searchsorted compiles anew for every type):
+    # numpy's indices, with duplicates, keys off both ends, NaN keys and NaN last in the array
+    ck = profiles._ck
+    rng = np.random.default_rng(seed)
+    for trial in range(60):
+        n = int(rng.integers(0, 12))
+        a = np.sort(rng.choice(np.arange(-3.0, 4.0, 0.5), n))
+        if trial % 5 == 4 and n:
+            a[-int(rng.integers(1, n + 1)):] = np.nan
+        keys = [*rng.choice(np.arange(-4.0, 5.0, 0.25), 6), np.nan, -np.inf, np.inf]
+        for arr in (a, a.astype(np.int64) if not np.isnan(a).any() else a):
+            fixed = arr.copy()
+            fixed.flags.writeable = False  # the path geometry's arrays are read-only
+            for key in keys:
+                if arr.dtype == np.int64 and not np.isfinite(key):
+                    continue
+                key = arr.dtype.type(key)
+                for side, fn in (("left", ck._search_left), ("right", ck._search_right)):
+                    want = int(np.searchsorted(arr, key, side=side))
+                    assert fn(arr, key) == want == fn(fixed, key), (arr, key, side)
+
+
 def test_warm_up_compiles_every_corridor_kernel() -> None:
     # in a fresh interpreter, as the other tests compiled them in this one
     # and the controller's calls use those signatures (no compile in the first step)

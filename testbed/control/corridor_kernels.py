@@ -26,6 +26,39 @@ POLICY_CODES = {"reference": 0, "left": 1, "right": 2}
 _advance = numba.njit(cache=True, inline="always")(kinematics.advance)
 
 
+# np.searchsorted, written out: numba compiles its own searchsorted anew for every array
+# type, side and key type (~0.3 s of CPU each on a cold cache; these kernels needed four),
+# these two in a fraction of that. The same indices: numba's halving with numpy's order,
+# in which NaN sorts last.
+@numba.njit(**_JIT)
+def _search_left(a: np.ndarray, x: float) -> int:
+    """``np.searchsorted(a, x)`` for a sorted ``a``: the first index whose value is not
+    below ``x``."""
+    lo, hi = 0, a.size
+    while lo < hi:
+        mid = lo + ((hi - lo) >> 1)
+        v = a[mid]
+        if v < x or (x != x and v == v):
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@numba.njit(**_JIT)
+def _search_right(a: np.ndarray, x: float) -> int:
+    """``np.searchsorted(a, x, side="right")`` for a sorted ``a``: the first index whose
+    value is above ``x``."""
+    lo, hi = 0, a.size
+    while lo < hi:
+        mid = lo + ((hi - lo) >> 1)
+        if a[mid] <= x or x != x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 @numba.njit(**_JIT)
 def _run_around(row: np.ndarray, j: int) -> tuple[int, int]:
     """The True run of ``row`` that contains column ``j`` as (start, end), or (-1, -1)."""
@@ -215,7 +248,7 @@ def sample_grid(
             bl = hd or not kn
             if ey0 <= iy <= ey1 and ex0 <= ix <= ex1:
                 key = (iy + (1 << 20)) * (1 << 21) + ix + (1 << 20)  # verify.cell_keys
-                k = np.searchsorted(exempt_sorted, key)
+                k = _search_left(exempt_sorted, key)
                 if k < n_ex and exempt_sorted[k] == key:  # under the car now
                     bl = False
                     hd = False
@@ -307,8 +340,8 @@ def hazard_rows(
         c_hi = min(hi[i], route[i] + spread)
         if c_hi < c_lo:
             c_lo, c_hi = lo[i], hi[i]
-        a = np.searchsorted(lat, c_lo - half_width)
-        b = min(np.searchsorted(lat, c_hi + half_width, side="right"), D)
+        a = _search_left(lat, c_lo - half_width)
+        b = min(_search_right(lat, c_hi + half_width), D)
         if b <= a:
             continue  # empty: 0 and 0
         csum[0] = 0.0
@@ -338,8 +371,8 @@ def knot_windows(
     increasing), else at the station nearest the knot (the first of equals)."""
     out = np.empty(kn.size)
     for k in range(kn.size):
-        first = np.searchsorted(st, kn[k] - behind)
-        last = np.searchsorted(st, kn[k] + ahead, side="right")
+        first = _search_left(st, kn[k] - behind)
+        last = _search_right(st, kn[k] + ahead)
         if last <= first:
             best, first = np.inf, 0
             for i in range(st.size):
@@ -412,7 +445,7 @@ def reference_states(
     prev_s = s0
     for j in range(max(count, 1)):
         s = s0 if j == 0 else (s0 + sample_m if j == 1 else s0 + j * delta)
-        i = min(max(np.searchsorted(s_cum, s, side="right") - 1, 0), n_seg - 1)
+        i = min(max(_search_right(s_cum, s) - 1, 0), n_seg - 1)
         t = (s - s_cum[i]) / d_len[i]
         px = points[i, 0] + t * d_xy[i, 0]
         py = points[i, 1] + t * d_xy[i, 1]
@@ -427,7 +460,7 @@ def reference_states(
     two_pi = 2.0 * np.pi
     for k in range(n_steps + 1):
         s = min(s0 + step_m * k, s_known)
-        i = min(max(np.searchsorted(s_cum, s, side="right") - 1, 0), n_seg - 1)
+        i = min(max(_search_right(s_cum, s) - 1, 0), n_seg - 1)
         t = (s - s_cum[i]) / d_len[i]
         out[k, 0] = points[i, 0] + t * d_xy[i, 0]
         out[k, 1] = points[i, 1] + t * d_xy[i, 1]
