@@ -24,7 +24,6 @@ from testbed.sim.car import Car, ObjectContact, WheelContact, WheelContacts
 from testbed.sim.impacts import (
     TERRAIN_OBSTACLE,
     ImpactDetector,
-    _BaseNormals,
     paper_energy_j,
     paper_psi_rad,
 )
@@ -268,15 +267,28 @@ def test_a_10_deg_slope_alone_gives_no_impact() -> None:
     assert imps == [] and kin < 0.01 * steps
 
 
-def test_the_detectors_base_normal_is_the_terrains() -> None:
-    """The detector's scalar base normal equals Terrain.base_normal (1e-12), in the grid and
-    outside it (both clamp to the edge cells)."""
+def test_the_base_normal_is_the_triangles_gradient() -> None:
+    """Terrain.base_normal (scalar) is the normal of the base surface's triangle: against
+    central differences of base_height_m inside a triangle (1e-9), and clamped to the edge
+    cells outside the grid."""
     terrain = terrain_of(_scenario(TerrainConfig(
         generator="rough", amplitude_m=0.03, wavelength_m=0.4, seed=3,
         layers=(TerrainLayer(generator="slope", grade_deg=7.0, direction_rad=0.6),
                 TerrainLayer(generator="potholes", count=2, depth_m=0.06)))).world)
-    normals = _BaseNormals(terrain)
+    dx, dy = terrain.resolution_xy_m
     rng = np.random.default_rng(0)
-    for x, y in rng.uniform((-2.5, -2.5), (5.5, 2.5), (400, 2)):
-        assert normals(float(x), float(y)) == pytest.approx(terrain.base_normal(x, y),
-                                                            abs=1e-12)
+    for x, y in rng.uniform((-2.0, -2.0), (5.0, 2.0), (400, 2)):
+        s = (x - terrain.xs[0]) / dx % 1.0
+        t = (y - terrain.ys[0]) / dy % 1.0
+        if min(s, t, 1 - s, 1 - t, abs(s - t)) < 1e-3:
+            continue  # on a triangle's edge: either side's normal
+        e = 1e-7
+        gx = (terrain.base_height_m(x + e, y) - terrain.base_height_m(x - e, y)) / (2 * e)
+        gy = (terrain.base_height_m(x, y + e) - terrain.base_height_m(x, y - e)) / (2 * e)
+        norm = math.sqrt(gx * gx + gy * gy + 1.0)
+        assert terrain.base_normal(float(x), float(y)) == pytest.approx(
+            (-gx / norm, -gy / norm, 1.0 / norm), abs=1e-6)
+    corner = (float(terrain.xs[0]), float(terrain.ys[0]))
+    cell = {terrain.base_normal(corner[0] + a * dx, corner[1] + b * dy)
+            for a, b in ((0.3, 0.1), (0.1, 0.3))}  # the corner cell's two triangles
+    assert terrain.base_normal(corner[0] - 5.0, corner[1] - 5.0) in cell

@@ -136,33 +136,6 @@ class _WheelMemory:
     last_touch_s: dict[str, float] = field(default_factory=dict)
 
 
-class _BaseNormals:
-    """:meth:`~testbed.world.terrain.Terrain.base_normal` in scalar Python (the detector asks it
-    at 2 kHz: ~1 us here against ~25 us through numpy's array machinery; tested equal)."""
-
-    def __init__(self, terrain: Any) -> None:
-        self._x0, self._y0 = float(terrain.xs[0]), float(terrain.ys[0])
-        self._dx, self._dy = terrain.resolution_xy_m
-        self._nx, self._ny = len(terrain.xs), len(terrain.ys)
-        self._h = terrain.base
-
-    def __call__(self, x: float, y: float) -> tuple[float, float, float]:
-        fx = (x - self._x0) / self._dx
-        fy = (y - self._y0) / self._dy
-        ix = min(max(math.floor(fx), 0), self._nx - 2)
-        iy = min(max(math.floor(fy), 0), self._ny - 2)
-        h = self._h
-        if fx - ix >= fy - iy:  # triangle v00, v10, v11 (the terrain's split)
-            h10, h11 = float(h[iy, ix + 1]), float(h[iy + 1, ix + 1])
-            gx, gy = (h10 - float(h[iy, ix])) / self._dx, (h11 - h10) / self._dy
-        else:  # triangle v00, v11, v01
-            h01 = float(h[iy + 1, ix])
-            gx = (float(h[iy + 1, ix + 1]) - h01) / self._dx
-            gy = (h01 - float(h[iy, ix])) / self._dy
-        norm = math.sqrt(gx * gx + gy * gy + 1.0)
-        return (-gx / norm, -gy / norm, 1.0 / norm)
-
-
 class ImpactDetector:
     """Turns per-step :class:`~testbed.sim.car.WheelContacts` into :class:`Impact` events.
 
@@ -221,9 +194,7 @@ class ImpactDetector:
         self.window_s = window_s
         self.rearm_s = rearm_s
         self._max_sin = math.cos(min_tilt_rad)  # sin(psi) must stay below cos(tilt)
-        base = getattr(self._terrain, "base", None)
-        self._base_normal = (_BaseNormals(self._terrain) if base is not None
-                             else getattr(self._terrain, "base_normal", None))
+        self._base_normal = getattr(self._terrain, "base_normal", None)
         self._terrain_open = 0  # open terrain events (none: a wheel without kinematics is done)
         self._radius_m = robot.wheel_radius_m
         self._n_avg = max(1, round(0.02 / dt_s))

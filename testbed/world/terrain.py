@@ -441,9 +441,20 @@ class Terrain:
 
     def base_normal(self, x: float, y: float) -> tuple[float, float, float]:
         """Unit upward normal of the base surface's triangle at world (x, y) (clamped to the
-        grid's edge cells outside it)."""
-        _, gx, gy, _ = _on_triangles(self.xs, self.ys, self.base, np.array(x), np.array(y))
-        gx, gy = float(gx), float(gy)
+        grid's edge cells outside it). Scalar Python: the impact detector asks it at every
+        physics step (~1 us; numpy's array machinery costs ~25 us a call)."""
+        dx, dy = self.resolution_xy_m
+        fx = (x - float(self.xs[0])) / dx
+        fy = (y - float(self.ys[0])) / dy
+        ix = min(max(math.floor(fx), 0), len(self.xs) - 2)
+        iy = min(max(math.floor(fy), 0), len(self.ys) - 2)
+        h = self.base
+        if fx - ix >= fy - iy:  # triangle v00, v10, v11 (see _on_triangles)
+            h10, h11 = float(h[iy, ix + 1]), float(h[iy + 1, ix + 1])
+            gx, gy = (h10 - float(h[iy, ix])) / dx, (h11 - h10) / dy
+        else:  # triangle v00, v11, v01
+            h01 = float(h[iy + 1, ix])
+            gx, gy = (float(h[iy + 1, ix + 1]) - h01) / dx, (h01 - float(h[iy, ix])) / dy
         norm = math.sqrt(gx * gx + gy * gy + 1.0)
         return (-gx / norm, -gy / norm, 1.0 / norm)
 
