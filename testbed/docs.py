@@ -66,7 +66,7 @@ ROUTE_RUNS = (
 ROUTE_FIGURE = ROOT / "docs" / "figures" / "routes-corner_bump-0J-path_lambda.png"
 BENCHMARKS = ("physics", "lidar", "mapping", "nmpc", "route", "loop", "evaluate")
 #: the suites whose results the README shows (``testbed evaluate``)
-SUITES = ("paper", "generalization")
+SUITES = ("paper", "generalization", "terrain")
 _BLOCK = re.compile(
     r"(<!-- generated: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- end: (?P=name) -->)", re.DOTALL)
 
@@ -120,8 +120,9 @@ def _closed_loop(scenario: str | Path, risk: float, controller: str = "nmpc",
 
 def measure(runs: int = 5,
             parts: tuple[str, ...] = ("paper", "controllers", "routes", "evaluate", "bench"),
-            note: Callable[[str], None] = print) -> None:
-    """Run what the tables show and write ``docs/results/*.json``."""
+            note: Callable[[str], None] = print, suites: tuple[str, ...] = SUITES) -> None:
+    """Run what the tables show and write ``docs/results/*.json`` (of the evaluation part, the
+    ``suites`` named)."""
     RESULTS.mkdir(parents=True, exist_ok=True)
     if "paper" in parts:
         out = {**_stamp(), "runs": []}
@@ -146,7 +147,7 @@ def measure(runs: int = 5,
     if "evaluate" in parts:
         import tempfile
 
-        for suite in SUITES:
+        for suite in suites:
             note(f"testbed evaluate suites/{suite}.toml")
             with tempfile.TemporaryDirectory() as tmp:
                 # exit 1 is a suite whose criteria failed: its summary is still the result
@@ -279,6 +280,23 @@ def evaluation_table(data: dict[str, Any]) -> str:
     return "\n".join(rows) + f"\n\nMeasured {_where(data)}.\n"
 
 
+def evaluation_by_family_table(data: dict[str, Any]) -> str:
+    """:func:`evaluation_table` with a row per family, controller and threshold."""
+    s = data["summary"]
+    head, _, _ = evaluation_table(data).partition("\n\n| controller")
+    rows = [head, "", "| family | controller | threshold | runs | success | runs with a measured "
+            "impact over the threshold | largest measured impact | plans over the threshold | "
+            "shield fallbacks |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for a in s["by_family"]:
+        worst = a.get("max_measured_j")
+        rows.append(
+            f"| `{a['family']}` | `{a['controller_id']}` | {a['threshold_j']:g} J | "
+            f"{a['runs']} | {a['success_rate']:.0%} | {a['violating_runs']} | "
+            f"{'-' if worst is None else f'{worst:.2f} J'} | {a['plans_over_threshold']} | "
+            f"{a['shield_fallbacks']} |")
+    return "\n".join(rows) + f"\n\nMeasured {_where(data)}.\n"
+
+
 def _series(values: list[float], fmt: str = "{:.2f}") -> str:
     med = statistics.median(values)
     lo, hi = min(values), max(values)
@@ -393,7 +411,9 @@ RENDERERS: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "controllers": ("controllers.json", controllers_table),
     "routes": ("routes.json", routes_table),
     "benchmarks": ("bench.json", bench_table),
-    **{f"evaluate-{suite}": (f"evaluate-{suite}.json", evaluation_table) for suite in SUITES},
+    **{f"evaluate-{suite}": (f"evaluate-{suite}.json", evaluation_table)
+       for suite in SUITES if suite != "terrain"},
+    "evaluate-terrain": ("evaluate-terrain.json", evaluation_by_family_table),
 }
 
 
@@ -444,12 +464,14 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--only", choices=("paper", "controllers", "routes", "evaluate", "bench"),
                    action="append",
                    help="measure only this part (repeatable)")
+    m.add_argument("--suite", choices=SUITES, action="append",
+                   help="of the evaluation part, run only this suite (repeatable)")
     sub.add_parser("render", help="rewrite the README's generated blocks")
     sub.add_parser("check", help="exit 1 when the README's generated blocks are stale")
     args = parser.parse_args(argv)
     if args.action == "measure":
         measure(args.runs, tuple(args.only or ("paper", "controllers", "routes", "evaluate",
-                                               "bench")))
+                                               "bench")), suites=tuple(args.suite or SUITES))
         render()
         return 0
     if args.action == "render":
