@@ -9,17 +9,22 @@ decides which process does a piece of set-up work, and when.
    with :func:`worker_process`), and its perception is built by the time the controller is.
 2. **A cold numba cache is compiled on two cores.** The kernels of every ``*_kernels.py``
    module of the package whose warm-up is known (a ``warm_up()`` in that module, or in the
-   module of the same name without ``_kernels``) are compiled from their warm-ups. On a fresh
-   clone that is 15-20 s of compiling in the loop's process alone (the worker compiles the
-   lidar's meanwhile). :func:`start_compile_helper` starts a helper process that compiles
-   the stale modules from the end of the list into numba's shared on-disk cache, and
-   :func:`compile_kernels` (at the end of the episode's set-up) compiles them from the start:
-   each module is taken under a file lock, so a module is compiled once, by whichever process
-   gets to it first, and the other loads it from the cache. They meet in the middle; a module
-   added later (any new ``*_kernels.py`` with a warm-up) joins the split by itself. A module is
-   *stale* unless a record written after its warm-up (:func:`record_warm`, in the testbed
-   cache) still names the same sources and numba's index files are still there; on a warm
-   cache nothing is started and nothing changes.
+   module of the same name without ``_kernels``) and that the run may use are compiled from
+   their warm-ups. On a fresh clone that is 15-20 s of compiling in the loop's process alone
+   (the worker compiles the lidar's meanwhile). :func:`start_compile_helper` starts a helper
+   process that imports numba and waits; :func:`compile_kernels` (at the end of the episode's
+   set-up) tells it which of the stale modules the run may use, and compiles them from the
+   start of the list while the helper compiles them from the end, into numba's shared on-disk
+   cache. Those are all but the simulation's (``testbed.sim``) that the set-up has not
+   imported: the simulation is built by then and imports the kernels its world needs (a world
+   without a terrain ground never imports the terrain contact's, ~4 s of CPU not spent); the
+   controllers import theirs later, in their reset. Each module is taken under a file lock,
+   so a module is compiled once, by whichever process gets to it first, and the other loads it
+   from the cache. They meet in the middle; a module added later (any new ``*_kernels.py``
+   with a warm-up) joins the split by itself. A module is *stale* unless a record written
+   after its warm-up (:func:`record_warm`, in the testbed cache) still names the same sources
+   and numba's index files are still there; on a warm cache nothing is started and nothing
+   changes.
 3. **The command imports without the garbage collector** (:func:`hold_gc`, :func:`release_gc`)
    **and exits without the interpreter's teardown** (:func:`exit_now`): once the log is
    finished and the summary printed, unloading numba's, CasADi's and PyBullet's state took
@@ -149,6 +154,7 @@ def discard_unused() -> None:
     if helper is not None:
         helper.proc.kill()
         helper.proc.wait()
+        _close_input(helper)
         shutil.rmtree(helper.lock_dir, ignore_errors=True)
 
 
@@ -298,8 +304,8 @@ _helper: _Helper | None = None
 
 def start_compile_helper() -> bool:
     """On a cold cache (some :func:`stale_kernel_modules`), start the helper process that
-    compiles them from the end of the list; :func:`compile_kernels` does the rest. Returns
-    whether it started one."""
+    compiles those the run uses from the end of the list, once :func:`compile_kernels` has
+    named them on its standard input (it does the rest). Returns whether it started one."""
     global _helper
     if _helper is not None:
         return True
@@ -316,7 +322,7 @@ def start_compile_helper() -> bool:
             [sys.executable, "-P", "-c",
              "from testbed.startup import _helper_main; _helper_main()",
              str(lock_dir), *(f"{m.name}={m.warm_up}" for m in reversed(stale))],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             env=_child_env())
     except OSError:  # this process compiles them alone, as without a helper
         shutil.rmtree(lock_dir, ignore_errors=True)
@@ -333,15 +339,28 @@ def _done(lock_dir: Path, module: str) -> Path:
     return lock_dir / f"{module}.done"
 
 
+def _close_input(helper: _Helper) -> None:
+    with contextlib.suppress(OSError):
+        if helper.proc.stdin is not None:
+            helper.proc.stdin.close()
+
+
 def _helper_main() -> None:
     """The helper process: ``argv`` is the lock folder, then ``name=warm_up_module`` in the
-    order to compile. It stops at the first module this process's counterpart has taken (it
-    goes through the list the other way, so the rest is its own)."""
+    order to compile; the names of the modules the run uses come on standard input (all of it:
+    it waits until the run's set-up knows them; nothing when its process ended first). It
+    stops at the first module this process's counterpart has taken (it goes through the list
+    the other way, so the rest is its own)."""
     # any failure: the loop's process compiles what is left
     with contextlib.suppress(Exception):
         lock_dir = Path(sys.argv[1])
+        import numba  # noqa: F401 - while the run sets up: every compile needs it
+
+        used = set(sys.stdin.read().split())
         for item in sys.argv[2:]:
             name, _, warm_up = item.partition("=")
+            if name not in used:
+                continue
             with _lock(lock_dir, name) as fh:
                 try:
                     fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -354,18 +373,33 @@ def _helper_main() -> None:
     exit_now(0)  # nothing to tear down: the kernels are on disk
 
 
+# The packages whose kernels the episode's set-up imports when the run needs them (before
+# compile_kernels): the simulation, built for its world. Other code imports its kernels later
+# (a controller in its reset), so only these can be told unused by not being imported yet.
+_SET_UP_IMPORTS = ("testbed.sim.",)
+
+
 def compile_kernels(timeout_s: float = 600.0) -> None:
-    """This process's share of a cold compile (nothing when no helper was started): the stale
-    modules from the start of the list, each under its lock. A module the helper holds is
-    waited for and then loaded from the cache; one it never reached is compiled here. Then the
-    records of the now warm modules are written, the helper is waited for (it stops as soon as
-    it meets a module taken here) and the lock folder removed."""
+    """This process's share of a cold compile (nothing when no helper was started): of the
+    stale modules, those the run may use (all but the simulation's it has not imported: see
+    :data:`_SET_UP_IMPORTS`), named to the helper, then compiled from the start of the list,
+    each under its lock. A module the helper holds is waited for and then loaded from the
+    cache; one it never reached is compiled here. Then the records of the now warm modules are
+    written, the helper is waited for (it stops as soon as it meets a module taken here) and
+    the lock folder removed. A stale module the run does not use stays stale, for a run that
+    does."""
     global _helper
     helper, _helper = _helper, None
     if helper is None:
         return
+    used = [m for m in helper.modules
+            if m.name in sys.modules or not m.name.startswith(_SET_UP_IMPORTS)]
     try:
-        for module in helper.modules:
+        with contextlib.suppress(OSError):  # a helper that died: compiled here, all of them
+            assert helper.proc.stdin is not None
+            helper.proc.stdin.write(" ".join(m.name for m in used).encode())
+        _close_input(helper)
+        for module in used:
             with _lock(helper.lock_dir, module.name) as fh:
                 deadline = time.monotonic() + timeout_s
                 while True:  # polled: a helper that hangs must not hang the run
@@ -378,8 +412,9 @@ def compile_kernels(timeout_s: float = 600.0) -> None:
                         time.sleep(0.005)
                 _warm_up(module)  # loads what the helper compiled, compiles the rest
                 _done(helper.lock_dir, module.name).touch()
-        record_warm(helper.modules)
+        record_warm(used)
     finally:
+        _close_input(helper)  # (raised before it was named anything: the helper stops)
         with contextlib.suppress(subprocess.TimeoutExpired):
             helper.proc.wait(timeout=30.0)
         if helper.proc.poll() is None:  # pragma: no cover - a wedged helper

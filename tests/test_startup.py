@@ -110,9 +110,15 @@ def test_a_module_is_warm_while_its_record_matches_sources_and_cache(tmp_path: P
 
 
 _COLD = textwrap.dedent("""
-    import json, time
+    import importlib, json, sys, time
     from numba.core import event
     from testbed import startup
+    # the simulation's kernels are imported by the set-up when its world needs them: this one
+    # is not (a world without a terrain ground), so it is neither compiled nor recorded; the
+    # others are compiled whether imported yet or not (a controller imports its in its reset)
+    unused = "testbed.sim.terrain_contact_kernels"
+    importlib.import_module("testbed.control.map_view")
+    assert unused not in sys.modules
     compiled = []
     class Listener(event.Listener):
         def on_start(self, ev):
@@ -127,12 +133,12 @@ _COLD = textwrap.dedent("""
     after = [m.name for m in startup.stale_kernel_modules()]
     n_compiled = len(compiled)
     for m in startup.kernel_modules():  # the warm-ups again: nothing left to compile
-        if m.warm_up is not None:
+        if m.warm_up is not None and m.name != unused:
             startup._warm_up(m)
     print(json.dumps({"stale": stale, "started": started, "after": after,
                       "here": sorted(set(c for c in compiled if c.startswith("testbed"))),
                       "again": len(compiled) - n_compiled, "helper_exit": helper.poll(),
-                      "restart": startup.start_compile_helper()}))
+                      "unused_imported": unused in sys.modules}))
 """)
 
 
@@ -144,9 +150,12 @@ def test_a_cold_cache_is_compiled_once_by_two_processes(tmp_path: Path) -> None:
     facts = json.loads(proc.stdout.strip().splitlines()[-1])
     expected = sorted(m.name for m in startup.kernel_modules() if m.warm_up is not None)
     assert sorted(facts["stale"]) == expected and facts["started"]
-    assert facts["after"] == [] and facts["again"] == 0
-    assert facts["helper_exit"] == 0 and facts["restart"] is False
-    # the helper took the last module (risk.path_kernels) from the start: this process loaded it
+    # the modules the run may use are warm, each compiled once; the unused one, untouched
+    assert facts["after"] == ["testbed.sim.terrain_contact_kernels"] and facts["again"] == 0
+    assert facts["helper_exit"] == 0 and not facts["unused_imported"]
+    assert "testbed.sim" not in {c.rsplit(".", 2)[0] for c in facts["here"]}
+    # the helper took the last used module (risk.path_kernels) from the start: this process
+    # loaded it
     assert "testbed.risk.path_kernels" not in facts["here"]
     assert "testbed.control.corridor_kernels" in facts["here"]
 
