@@ -8,6 +8,7 @@ steps and hazards, and must agree exactly.
 from __future__ import annotations
 
 import dataclasses
+import math
 import subprocess
 import sys
 import textwrap
@@ -25,7 +26,9 @@ pytestmark = pytest.mark.skipif(map_view._kernels is None, reason="numba not imp
 RULE = {"h_safe_m": 0.05, "wheel_radius_m": 0.25, "lambda_max_per_m2": 1e4}
 
 
-def _random_map(rng: np.random.Generator) -> MapSnapshot:
+def _random_map(rng: np.random.Generator, sloped: bool = False) -> MapSnapshot:
+    """A random map; ``sloped``: on ground rising in x and y at grades changing per 10-cell
+    block (up to 0.2), the elevations with it."""
     ny, nx = rng.integers(20, 60, size=2)
     known = rng.random((ny, nx)) < rng.uniform(0.3, 0.95)
     known[:, : rng.integers(0, 5)] = False  # an unobserved margin
@@ -33,8 +36,15 @@ def _random_map(rng: np.random.Generator) -> MapSnapshot:
     elev[:, nx // 2 :] += rng.choice([0.0, 0.06, 0.12])  # a step across the map
     hgt = np.where(rng.random((ny, nx)) < 0.2, rng.uniform(0.0, 0.3, (ny, nx)), 0.0)
     lam = np.where(rng.random((ny, nx)) < 0.15, rng.uniform(0.0, 1e4, (ny, nx)), 0.0)
-    snap = MapSnapshot.synthetic(lam, hgt, resolution_m=0.1, known=known, elevation_m=elev)
-    return snap
+    grades: dict[str, np.ndarray] = {}
+    if sloped:
+        for name in ("grade_x", "grade_y"):
+            blocks = rng.uniform(-0.2, 0.2, (-(-ny // 10), -(-nx // 10)))
+            grades[name] = np.repeat(np.repeat(blocks, 10, 0), 10, 1)[:ny, :nx]
+        iy, ix = np.mgrid[0:ny, 0:nx] * 0.1
+        elev = elev + grades["grade_x"] * ix + grades["grade_y"] * iy
+    return MapSnapshot.synthetic(lam, hgt, resolution_m=0.1, known=known, elevation_m=elev,
+                                 **grades)
 
 
 def _same(a: MapSnapshot, b: MapSnapshot) -> None:
@@ -42,9 +52,10 @@ def _same(a: MapSnapshot, b: MapSnapshot) -> None:
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
+@pytest.mark.parametrize("sloped", [False, True])
 @pytest.mark.parametrize("seed", range(12))
-def test_kernels_fill_exactly_as_the_numpy_code(seed: int) -> None:
-    snap = _random_map(np.random.default_rng(seed))
+def test_kernels_fill_exactly_as_the_numpy_code(seed: int, sloped: bool) -> None:
+    snap = _random_map(np.random.default_rng(seed), sloped)
     for max_gap_m in (0.0, 0.3, 0.6):
         ref = fill_occlusion_gaps(snap, max_gap_m=max_gap_m, use_numba=False, **RULE)
         out = fill_occlusion_gaps(snap, max_gap_m=max_gap_m, use_numba=True, **RULE)
@@ -102,6 +113,36 @@ def test_filled_cells_carry_an_elevation_so_a_platform_stays_flat(use_numba: boo
     np.testing.assert_allclose(out.height_diff_m[1, 3:6], 0.12)  # the drop is still a hazard
 
 
+@pytest.mark.parametrize("use_numba", [False, True])
+def test_a_gap_behind_a_border_on_a_hill_is_measured_along_the_hill(use_numba: bool) -> None:
+    """A 6 cm border on a 6 deg hill, then a 4-cell unobserved gap behind it up to the hill's
+    ground (a bump's shadow, the car driving uphill): the gap's ends, five cells apart, differ
+    by 6 cm less the hill's 5.3 cm of rise between them, below H_safe; along the hill's plane the gap is a 6 cm
+    step, and is filled as a hazard. On level ground the same map without its grade is the
+    paper's fill, unchanged."""
+    grade = math.tan(math.radians(6.0))
+    nx, ny = 30, 12
+    x = (np.arange(nx) + 0.5) * 0.1
+    elev = np.tile(grade * x, (ny, 1))
+    elev[:, 10:14] += 0.06  # the bump's top, its far border at cell 13
+    known = np.ones((ny, nx), bool)
+    known[:, 14:18] = False  # the shadow behind it
+    base = {"known": known, "elevation_m": elev, "resolution_m": 0.1}
+    sloped = MapSnapshot.synthetic(np.zeros((ny, nx)), 0.0, **base,
+                                   grade_x=np.full((ny, nx), grade))
+    flat = MapSnapshot.synthetic(np.zeros((ny, nx)), 0.0, **base)
+    on_hill = fill_occlusion_gaps(sloped, max_gap_m=0.6, use_numba=use_numba, **RULE)
+    level = fill_occlusion_gaps(flat, max_gap_m=0.6, use_numba=use_numba, **RULE)
+    gap = (slice(None), slice(14, 18))
+    assert np.all(on_hill.known[gap]) and np.all(level.known[gap])
+    # along the hill: the border's 6 cm (its top 13, the ground at 18: 5 cells of the plane)
+    assert np.allclose(on_hill.height_diff_m[gap], 0.06, atol=1e-9)
+    assert np.all(on_hill.lambda_[gap] > 0)
+    # taken level: 6 cm less 5 cells of 1.05 cm, no hazard
+    assert np.allclose(level.height_diff_m[gap], 0.06 - 5 * 0.1 * grade, atol=1e-9)
+    assert np.all(level.lambda_[gap] == 0)
+
+
 def test_warm_up_compiles_every_kernel_the_control_step_calls() -> None:
     # A kernel left out of the warm-up is compiled inside the first control step (~1 s on a
     # fresh install, 7 ms from numba's disk cache), which a real-time budget then rejects. In
@@ -145,7 +186,9 @@ def test_the_compiled_window_fill_gives_the_numpy_fills(seed: int) -> None:
         lam = np.where(rng.random((ny, nx)) < 0.1, rng.uniform(0, 200, (ny, nx)), 0.0)
         hgt = np.where(rng.random((ny, nx)) < 0.2, rng.uniform(0, 0.3, (ny, nx)), 0.0)
         elev = np.where(known, rng.choice([0.0, 0.12], (ny, nx)), 0.0)
-        snap = MapSnapshot.synthetic(lam, hgt, known=known, elevation_m=elev)
+        grade = {} if trial % 2 else {"grade_x": np.full((ny, nx), 0.1),
+                                      "grade_y": np.full((ny, nx), -0.05)}
+        snap = MapSnapshot.synthetic(lam, hgt, known=known, elevation_m=elev, **grade)
         y0, x0 = int(rng.integers(0, 40)), int(rng.integers(0, 40))
         window = (slice(y0, y0 + int(rng.integers(10, 50))),
                   slice(x0, x0 + int(rng.integers(10, 70))))

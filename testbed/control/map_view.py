@@ -17,6 +17,12 @@ A filled cell takes the elevation of its higher bound (the higher gap end, the h
 neighbour), so that later fills compare real heights: the mapper reports 0 m where it has no
 elevation, which on a raised platform made every hole next to a filled cell a 12 cm step.
 
+On sloping ground elevations are compared along the ground's plane (the snapshot's
+``grade_x``, ``grade_y``, the plane the mapper measures H from): the ends of a gap behind a bump
+on a hill differ by the bump's border less (or plus) the hill's rise over the gap, which on a
+6 deg hill took a 6 cm border below H_safe; a filled cell's elevation is its higher end's,
+carried along the plane.
+
 :func:`fill_window` does both, in that order, on a window of the map (the planner's): one
 compiled pass with numba.
 
@@ -96,11 +102,12 @@ def fill_window(
     if _use_kernels(use_numba):
         assert _kernels is not None
         max_gap_cells = int(np.floor(max_gap_m / snapshot.resolution_m + 1e-9))
+        rise_x, rise_y = _rises(snapshot)
         changed, lam, hgt, known = _kernels.fill_window(
             readonly(snapshot.known, bool), readonly(snapshot.lambda_, float),
             readonly(snapshot.height_diff_m, float), readonly(snapshot.elevation_m, float),
-            y0, y1, x0, x1, max_gap_cells, h_safe_m, wheel_radius_m, lambda_max_per_m2,
-            _HOLE_NEIGHBOURS, _HOLE_PASSES)
+            rise_x, rise_y, y0, y1, x0, x1, max_gap_cells, h_safe_m, wheel_radius_m,
+            lambda_max_per_m2, _HOLE_NEIGHBOURS, _HOLE_PASSES)
         if not changed:
             return snapshot
         return snapshot.derive(lambda_=handed_over(lam), height_diff_m=handed_over(hgt),
@@ -123,6 +130,16 @@ def fill_window(
 
 def _use_kernels(use_numba: bool | None) -> bool:
     return use_kernels(use_numba, _kernels is not None)
+
+
+def _rises(snapshot: MapSnapshot) -> tuple[np.ndarray, np.ndarray]:
+    """The ground's rise per cell along x and y under each cell (m), read-only C arrays."""
+    res = snapshot.resolution_m
+    if snapshot.level:  # the snapshot's shared zeros: nothing to multiply
+        zero = readonly(snapshot.grade_x, float)
+        return zero, zero
+    return (readonly(np.asarray(snapshot.grade_x) * res, float),
+            readonly(np.asarray(snapshot.grade_y) * res, float))
 
 
 _HOLE_NEIGHBOURS = 5  # fill_small_holes' defaults, used by fill_window
@@ -156,10 +173,12 @@ def fill_small_holes(
     hgt = np.asarray(snapshot.height_diff_m, float).copy()
     elev = np.asarray(snapshot.elevation_m, float).copy()
     known = known.copy()
+    rise_x, rise_y = _rises(snapshot)
     if _use_kernels(use_numba):
         assert _kernels is not None
-        if not _kernels.small_holes(known, lam, hgt, elev, h_safe_m, wheel_radius_m,
-                                    lambda_max_per_m2, min_known_neighbours, passes):
+        if not _kernels.small_holes(known, lam, hgt, elev, rise_x, rise_y, h_safe_m,
+                                    wheel_radius_m, lambda_max_per_m2, min_known_neighbours,
+                                    passes):
             return snapshot
         return _filled(snapshot, lam, hgt, elev, known)
     ny, nx = known.shape
@@ -182,8 +201,9 @@ def fill_small_holes(
                 count += kp[sl]
                 lmax = np.maximum(lmax, lp[sl])
                 hmax = np.maximum(hmax, hp[sl])
-                top = np.maximum(top, zhi[sl])
-                bottom = np.minimum(bottom, zlo[sl])
+                along = rise_x * dx + rise_y * dy  # the plane's rise to that neighbour
+                top = np.maximum(top, zhi[sl] - along)
+                bottom = np.minimum(bottom, zlo[sl] - along)
         fill = ~known & (count >= min_known_neighbours)
         if not fill.any():
             break
@@ -245,10 +265,12 @@ def fill_occlusion_gaps(
     out_h = hgt.copy()
     out_e = np.asarray(snapshot.elevation_m, float).copy()
     filled = np.zeros(known.shape, bool)
+    rise_x, rise_y = _rises(snapshot)
     if _use_kernels(use_numba):
         assert _kernels is not None
-        _kernels.occlusion_gaps(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
-                                lambda_max_per_m2, out_lam, out_h, out_e, filled)
+        _kernels.occlusion_gaps(known, lam, hgt, elev, rise_x, rise_y, max_gap_cells, h_safe_m,
+                                wheel_radius_m, lambda_max_per_m2, out_lam, out_h, out_e,
+                                filled)
         if not filled.any():
             return snapshot
         return _filled(snapshot, out_lam, out_h, out_e, known | filled)
@@ -261,13 +283,17 @@ def fill_occlusion_gaps(
         la = lam.T if transpose else lam
         ha = hgt.T if transpose else hgt
         ea = elev.T if transpose else elev
+        ra = rise_y.T if transpose else rise_x  # the ground's rise per cell along the line
         lb = np.maximum(la[rows, a], la[rows, b])
         hb = np.maximum(ha[rows, a], ha[rows, b])
-        step = np.abs(ea[rows, a] - ea[rows, b])
+        g = 0.5 * (ra[rows, a] + ra[rows, b])
+        step = np.abs(ea[rows, a] - ea[rows, b] + g * (b - a))
         hb = np.maximum(hb, step)
         certain = lambda_max_per_m2 * np.minimum(step / wheel_radius_m, 1.0)
         lb = np.where(step >= h_safe_m, np.maximum(lb, certain), lb)
-        eb = np.maximum(ea[rows, a], ea[rows, b])  # a filled cell lies at the higher end
+        # a filled cell lies at the higher end, carried along the ground's plane
+        cols = np.broadcast_to(np.arange(k.shape[1]), k.shape)
+        eb = np.maximum(ea[rows, a] + g * (cols - a), ea[rows, b] - g * (b - cols))
         if transpose:
             fill, lb, hb, eb = fill.T, lb.T, hb.T, eb.T
         # a cell filled along both axes keeps the worse value of the two

@@ -18,14 +18,16 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 @numba.njit(**_JIT)
 def _gaps_along_lines(
-    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, max_gap_cells: int,
-    h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float, out_lam: np.ndarray,
-    out_h: np.ndarray, out_e: np.ndarray, filled: np.ndarray, along_columns: bool,
+    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, rise: np.ndarray,
+    max_gap_cells: int, h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float,
+    out_lam: np.ndarray, out_h: np.ndarray, out_e: np.ndarray, filled: np.ndarray,
+    along_columns: bool,
 ) -> None:
     """One axis of :func:`occlusion_gaps`: along the rows, or with ``along_columns`` the
     columns (position ``c`` on line ``r`` is the cell ``(c, r)``, as on the transposed view).
-    The arrays are indexed as they are, not through transposed views: a transposed C array
-    is an F array, which numba compiles a second version of this function for."""
+    ``rise``: the ground's rise per cell along that axis under each cell (m). The arrays are
+    indexed as they are, not through transposed views: a transposed C array is an F array,
+    which numba compiles a second version of this function for."""
     ny, nx = known.shape
     lines, cols = (nx, ny) if along_columns else (ny, nx)
     for r in range(lines):
@@ -50,12 +52,14 @@ def _gaps_along_lines(
             ry, rx = (end, r) if along_columns else (r, end)  # the run's right end
             lb = max(lam[ly, lx], lam[ry, rx])
             hb = max(hgt[ly, lx], hgt[ry, rx])
-            step = abs(elev[ly, lx] - elev[ry, rx])
+            g = 0.5 * (rise[ly, lx] + rise[ry, rx])  # the ground's rise per cell between
+            step = abs(elev[ly, lx] - elev[ry, rx] + g * (end - left))
             hb = max(hb, step)
             if step >= h_safe_m:
                 lb = max(lb, lambda_max_per_m2 * min(step / wheel_radius_m, 1.0))
-            eb = max(elev[ly, lx], elev[ry, rx])  # a filled cell lies at the higher end
             for j in range(start, end):
+                # a filled cell lies at the higher end, carried along the ground's plane
+                eb = max(elev[ly, lx] + g * (j - left), elev[ry, rx] - g * (end - j))
                 y, x = (j, r) if along_columns else (r, j)
                 if filled[y, x]:  # filled along the other axis: the worse of the two
                     out_lam[y, x] = max(out_lam[y, x], lb)
@@ -70,18 +74,19 @@ def _gaps_along_lines(
 
 @numba.njit(**_JIT)
 def occlusion_gaps(
-    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, max_gap_cells: int,
-    h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float, out_lam: np.ndarray,
-    out_h: np.ndarray, out_e: np.ndarray, filled: np.ndarray,
+    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, rise_x: np.ndarray,
+    rise_y: np.ndarray, max_gap_cells: int, h_safe_m: float, wheel_radius_m: float,
+    lambda_max_per_m2: float, out_lam: np.ndarray, out_h: np.ndarray, out_e: np.ndarray,
+    filled: np.ndarray,
 ) -> None:
     """:func:`~testbed.control.map_view.fill_occlusion_gaps` into ``out_lam``, ``out_h``,
     ``out_e`` (copies of ``lam``, ``hgt`` and the elevation) and ``filled`` (all False on
-    entry): rows, then columns."""
+    entry): rows, then columns; ``rise_x``, ``rise_y`` the ground's rise per cell (m)."""
     # np.bool_, not a bare False/True: numba compiles a call with a constant argument for
     # that constant's literal type, and the two calls would be two compiles (~0.6 s of CPU)
-    _gaps_along_lines(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
+    _gaps_along_lines(known, lam, hgt, elev, rise_x, max_gap_cells, h_safe_m, wheel_radius_m,
                       lambda_max_per_m2, out_lam, out_h, out_e, filled, np.bool_(False))
-    _gaps_along_lines(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
+    _gaps_along_lines(known, lam, hgt, elev, rise_y, max_gap_cells, h_safe_m, wheel_radius_m,
                       lambda_max_per_m2, out_lam, out_h, out_e, filled, np.bool_(True))
 
 
@@ -107,15 +112,17 @@ def _unobserved(known: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 @numba.njit(**_JIT)
 def _small_holes_at(
-    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, ys: np.ndarray,
-    xs: np.ndarray, h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float,
-    min_known_neighbours: int, passes: int,
+    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, rise_x: np.ndarray,
+    rise_y: np.ndarray, ys: np.ndarray, xs: np.ndarray, h_safe_m: float,
+    wheel_radius_m: float, lambda_max_per_m2: float, min_known_neighbours: int, passes: int,
 ) -> bool:
     """The hole passes over the unobserved cells ``(ys, xs)`` (every unobserved cell of
     ``known``), in place: a cell with at least ``min_known_neighbours`` observed neighbours
     takes their worst lambda and H (a step between them counts as H, and as a hazard from
-    ``h_safe_m`` on) and their highest elevation. Each pass reads the map as it was at its
-    start (the fills are written after the sweep); returns whether any cell was filled."""
+    ``h_safe_m`` on) and their highest elevation, the neighbours' elevations taken from the
+    ground's plane under the cell (``rise_x``, ``rise_y``: its rise per cell, m). Each pass
+    reads the map as it was at its start (the fills are written after the sweep); returns
+    whether any cell was filled."""
     ny, nx = known.shape
     n = ys.size
     open_ = np.ones(n, np.bool_)  # still unobserved
@@ -131,6 +138,7 @@ def _small_holes_at(
             if not open_[k]:
                 continue
             iy, ix = ys[k], xs[k]
+            gx, gy = rise_x[iy, ix], rise_y[iy, ix]
             count = 0
             lmax = 0.0
             hmax = 0.0
@@ -147,8 +155,9 @@ def _small_holes_at(
                     count += 1
                     lmax = max(lmax, lam[y, x])
                     hmax = max(hmax, hgt[y, x])
-                    top = max(top, elev[y, x])
-                    bottom = min(bottom, elev[y, x])
+                    z = elev[y, x] - (gx * dx + gy * dy)  # at the cell, along the plane
+                    top = max(top, z)
+                    bottom = min(bottom, z)
             if count < min_known_neighbours:
                 continue
             step = top - bottom
@@ -175,23 +184,25 @@ def _small_holes_at(
 
 @numba.njit(**_JIT)
 def small_holes(
-    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, h_safe_m: float,
-    wheel_radius_m: float, lambda_max_per_m2: float, min_known_neighbours: int, passes: int,
+    known: np.ndarray, lam: np.ndarray, hgt: np.ndarray, elev: np.ndarray, rise_x: np.ndarray,
+    rise_y: np.ndarray, h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float,
+    min_known_neighbours: int, passes: int,
 ) -> bool:
     """:func:`~testbed.control.map_view.fill_small_holes` in place on ``known``, ``lam``,
     ``hgt``, ``elev`` (copies owned by the caller); returns whether any cell was filled."""
     ys, xs = _unobserved(known)
     if ys.size == 0:
         return False
-    return _small_holes_at(known, lam, hgt, elev, ys, xs, h_safe_m, wheel_radius_m,
-                           lambda_max_per_m2, min_known_neighbours, passes)
+    return _small_holes_at(known, lam, hgt, elev, rise_x, rise_y, ys, xs, h_safe_m,
+                           wheel_radius_m, lambda_max_per_m2, min_known_neighbours, passes)
 
 
 @numba.njit(**_JIT)
 def fill_window(
     known_map: np.ndarray, lam_map: np.ndarray, hgt_map: np.ndarray, elev_map: np.ndarray,
-    y0: int, y1: int, x0: int, x1: int, max_gap_cells: int, h_safe_m: float,
-    wheel_radius_m: float, lambda_max_per_m2: float, min_known_neighbours: int, passes: int,
+    rise_x_map: np.ndarray, rise_y_map: np.ndarray, y0: int, y1: int, x0: int, x1: int,
+    max_gap_cells: int, h_safe_m: float, wheel_radius_m: float, lambda_max_per_m2: float,
+    min_known_neighbours: int, passes: int,
 ) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray]:
     """The occlusion gaps, then the small holes, filled on the window ``[y0:y1, x0:x1]`` of
     the map, as :func:`~testbed.control.map_view.fill_occlusion_gaps` then
@@ -214,12 +225,14 @@ def fill_window(
     lam = lam_out[y0:y1, x0:x1]
     hgt = hgt_out[y0:y1, x0:x1]
     elev = elev_map[y0:y1, x0:x1].copy()
+    rise_x = rise_x_map[y0:y1, x0:x1]
+    rise_y = rise_y_map[y0:y1, x0:x1]
     ys, xs = _unobserved(known)
     changed = False
     if 0 < ys.size < known.size and max_gap_cells > 0:
         filled = np.zeros(known.shape, np.bool_)
-        occlusion_gaps(known, lam, hgt, elev, max_gap_cells, h_safe_m, wheel_radius_m,
-                       lambda_max_per_m2, lam, hgt, elev, filled)
+        occlusion_gaps(known, lam, hgt, elev, rise_x, rise_y, max_gap_cells, h_safe_m,
+                       wheel_radius_m, lambda_max_per_m2, lam, hgt, elev, filled)
         # only unobserved cells are filled: the list keeps the rest, in order, for the holes
         n_open = 0
         for k in range(ys.size):
@@ -232,8 +245,9 @@ def fill_window(
         changed = n_open < ys.size
         ys, xs = ys[:n_open], xs[:n_open]
     if ys.size > 0:
-        changed |= _small_holes_at(known, lam, hgt, elev, ys, xs, h_safe_m, wheel_radius_m,
-                                   lambda_max_per_m2, min_known_neighbours, passes)
+        changed |= _small_holes_at(known, lam, hgt, elev, rise_x, rise_y, ys, xs, h_safe_m,
+                                   wheel_radius_m, lambda_max_per_m2, min_known_neighbours,
+                                   passes)
     if not changed:  # the map as it is (empty arrays: the caller keeps its own)
         return False, np.empty((0, 0)), np.empty((0, 0)), np.empty((0, 0), np.bool_)
     return True, lam_out, hgt_out, known_out

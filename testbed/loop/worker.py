@@ -75,7 +75,8 @@ class MapSlots:
     _HEADER = 6  # int64: step (begin), scan_count, step (end); float64: origin x, y; spare
     _FIELDS = (("lambda_", np.float64), ("height_diff_m", np.float64),
                ("elevation_m", np.float64), ("safe_count", np.int64),
-               ("hazard_count", np.int64), ("known", np.bool_), ("forbidden", np.bool_))
+               ("hazard_count", np.int64), ("known", np.bool_), ("grade_x", np.float64),
+               ("grade_y", np.float64), ("forbidden", np.bool_))
 
     def __init__(self, path: str, shape: tuple[int, int], count: int, resolution_m: float,
                  create: bool) -> None:

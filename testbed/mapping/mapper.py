@@ -242,7 +242,16 @@ class LambdaFieldMapper:
             hazard_count=self._h,
             known=self.known,
             scan_count=self.scan_count,
+            **self._grades(),
         )
+
+    def _grades(self) -> dict[str, np.ndarray]:
+        """The ground's grade per cell for a snapshot (none on level ground: the default)."""
+        if not self._sloped:
+            return {}
+        b, shape = self._block, (self._ny, self._nx)
+        return {"grade_x": per_cell(self._grade_x, b, shape),
+                "grade_y": per_cell(self._grade_y, b, shape)}
 
     def reset(self) -> None:
         """Forget everything (keeps the window position)."""

@@ -13,12 +13,15 @@ tell unknown from safe.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
 import numpy as np
 
-_ARRAYS = ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count", "known")
+_ARRAYS = ("lambda_", "height_diff_m", "elevation_m", "safe_count", "hazard_count", "known",
+           "grade_x", "grade_y")
+_OPTIONAL = ("grade_x", "grade_y")  # zeros when not given (level ground)
 _DTYPES: dict[str, Any] = {"safe_count": np.int64, "hazard_count": np.int64, "known": bool}
 
 
@@ -35,6 +38,14 @@ def _frozen(name: str, value: Any, shape: tuple[int, ...], take: bool = False) -
     if arr.shape != shape:
         raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
     return arr
+
+
+@functools.lru_cache(maxsize=8)
+def _level(shape: tuple[int, ...]) -> np.ndarray:
+    """A read-only zero grade of ``shape``, shared (snapshots of one shape are many)."""
+    zeros = np.zeros(shape)
+    zeros.flags.writeable = False
+    return zeros
 
 
 def handed_over(a: np.ndarray) -> np.ndarray:
@@ -57,6 +68,8 @@ class MapSnapshot:
         safe_count, hazard_count: the s_i and h_i measurement counts (int64).
         known: True where the cell has at least one safe/hazardous measurement.
         scan_count: number of scans integrated so far.
+        grade_x, grade_y: the local ground's grade dz/dx, dz/dy under each cell, the plane H
+            is measured from (:mod:`testbed.mapping.ground`); 0 on level ground (default).
     """
 
     origin_xy: tuple[float, float]
@@ -68,6 +81,8 @@ class MapSnapshot:
     hazard_count: np.ndarray
     known: np.ndarray
     scan_count: int = 0
+    grade_x: np.ndarray | None = None
+    grade_y: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.resolution_m) and self.resolution_m > 0):
@@ -77,8 +92,12 @@ class MapSnapshot:
         shape = np.shape(self.lambda_)
         if len(shape) != 2:
             raise ValueError(f"lambda_ must be 2-D (ny, nx), got shape {shape}")
+        for name in _OPTIONAL:
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, _level(shape))
         for name in _ARRAYS:
-            object.__setattr__(self, name, _frozen(name, getattr(self, name), shape))
+            object.__setattr__(self, name, _frozen(name, getattr(self, name), shape,
+                                                   take=name in _OPTIONAL))
 
     def derive(
         self, *, origin_xy: tuple[float, float] | None = None, **arrays: np.ndarray
@@ -106,6 +125,8 @@ class MapSnapshot:
             arr = arrays.get(name)
             if arr is None:
                 arr = getattr(self, name)  # read-only: shared
+                if name in _OPTIONAL and arr.shape != shape:
+                    arr = _level(shape)  # a map of another shape: its grade not given
             object.__setattr__(out, name, _frozen(name, arr, shape, take=True))
         return out
 
@@ -120,8 +141,14 @@ class MapSnapshot:
 
     def __reduce__(self) -> tuple:
         # through the constructor, so that an unpickled snapshot is read-only too
-        return (MapSnapshot, (self.origin_xy, self.resolution_m,
-                              *(getattr(self, name) for name in _ARRAYS), self.scan_count))
+        first = [getattr(self, name) for name in _ARRAYS if name not in _OPTIONAL]
+        return (MapSnapshot, (self.origin_xy, self.resolution_m, *first, self.scan_count,
+                              self.grade_x, self.grade_y))
+
+    @property
+    def level(self) -> bool:
+        """True when the ground is level under every cell (both grades 0 everywhere)."""
+        return not (np.any(self.grade_x) or np.any(self.grade_y))
 
     @classmethod
     def synthetic(
@@ -133,9 +160,11 @@ class MapSnapshot:
         origin_xy: tuple[float, float] = (0.0, 0.0),
         known: Any = None,
         elevation_m: Any = None,
+        grade_x: Any = None,
+        grade_y: Any = None,
     ) -> MapSnapshot:
         """A hand-built snapshot (tests, planners' unit tests): counts are zero, ``known``
-        defaults to all True, ``elevation_m`` to zeros."""
+        defaults to all True, ``elevation_m`` and the grades to zeros."""
         lam = np.asarray(lambda_, dtype=float)
         zeros = np.zeros(lam.shape)
         return cls(
@@ -147,6 +176,7 @@ class MapSnapshot:
             safe_count=zeros.astype(np.int64),
             hazard_count=zeros.astype(np.int64),
             known=np.ones(lam.shape, bool) if known is None else known,
+            grade_x=grade_x, grade_y=grade_y,
         )
 
     @property
