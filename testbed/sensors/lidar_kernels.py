@@ -281,7 +281,10 @@ def returns_points(hit, distance, dirs, origin, min_range_m, drop_uniforms, drop
         raise ValueError("hit, distance and dirs must be C-contiguous")
     if len(distance) != count or dirs.shape[0] != count or dirs.shape[1] != 3:
         raise ValueError("hit (N,), distance (N,) and dirs (N, 3) do not match")
+    # element loops, counting as they go: a slice copy and np.count_nonzero compiled numba's
+    # shape checks and their error formatting, ~2.5 s of CPU on a cold cache
     mask = np.empty(count, dtype=np.bool_)
+    kept = 0
     if dropout_prob > 0:
         p = np.float32(dropout_prob)
         h = 0
@@ -291,9 +294,12 @@ def returns_points(hit, distance, dirs, origin, min_range_m, drop_uniforms, drop
                 keep = drop_uniforms[h] >= p
                 h += 1
             mask[k] = keep
+            kept += keep
     else:
-        mask[:] = hit
-    if np.count_nonzero(mask) != n:
+        for k in range(count):
+            mask[k] = hit[k]
+            kept += hit[k]
+    if kept != n:
         raise ValueError("n is not the number of returns")
     ranges = np.empty(n, dtype=np.float32)
     world = np.empty((3, n), dtype=np.float32)
