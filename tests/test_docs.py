@@ -28,3 +28,17 @@ def test_a_table_shows_the_numbers_of_its_runs() -> None:
     assert "| 0 J | stopped | never touched | 0.00 J | 0 J (no impact) |" in table
     assert "on 2026-12-21 on a 2-core CPU X" in table
     assert docs._series([3.0, 1.0, 2.0, 10.0]) == "2.50 (1.00-10.00)"
+
+
+def test_report_offers_every_suite_the_readme_shows() -> None:
+    """``testbed report measure --suite`` names the suites without importing the docs module
+    (the command line stays light): the two lists must agree."""
+    import argparse
+
+    from testbed.cli.commands import report
+
+    parser = argparse.ArgumentParser()
+    report.register(parser.add_subparsers())
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    suite = next(a for a in sub.choices["report"]._actions if a.dest == "suite")
+    assert tuple(suite.choices) == docs.SUITES

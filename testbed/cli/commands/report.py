@@ -17,6 +17,7 @@ def _handle(args: argparse.Namespace) -> int:
     argv = [args.action]
     if args.action == "measure":
         argv += ["--runs", str(args.runs)] + [f"--only={part}" for part in args.only or ()]
+        argv += [f"--suite={suite}" for suite in args.suite or ()]
     return docs.main(argv)
 
 
@@ -29,4 +30,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--only", choices=("paper", "controllers", "routes", "evaluate", "bench"),
                    action="append",
                    help="measure: only this part (repeatable)")
+    p.add_argument("--suite", choices=("paper", "generalization", "terrain"), action="append",
+                   help="measure: of the evaluation part, only this suite (repeatable)")
     p.set_defaults(handler=_handle, tuned_allocator=True)
