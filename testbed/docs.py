@@ -303,6 +303,32 @@ def _series(values: list[float], fmt: str = "{:.2f}") -> str:
     return f"{fmt.format(med)} ({fmt.format(lo)}-{fmt.format(hi)})"
 
 
+def _span(values: list[float], fmt: str = "{:.1f}") -> str:
+    lo, hi = min(values), max(values)
+    return fmt.format(lo) if fmt.format(lo) == fmt.format(hi) else (
+        f"{fmt.format(lo)}-{fmt.format(hi)}")
+
+
+def end_to_end_text(data: dict[str, Any]) -> str:
+    """Where ``testbed run`` of the 3 J scene spends its wall time from the shell, from the
+    ``bench loop --end-to-end`` series of ``bench.json``."""
+    e2e = data["bench"]["end_to_end"]
+    sim = e2e[0]["end_to_end_sim_time_s"]
+    return (
+        f"Where a `testbed run` of the 3 J scene ({sim:.1f} s simulated) spends its wall time "
+        f"from the shell (`bench loop --end-to-end` splits it; {len(e2e)} runs): "
+        f"{_span([r['end_to_end_outside_run_s'] for r in e2e])} s outside the run's own clock "
+        "(the interpreter, the imports, the exit), "
+        f"{_span([r['end_to_end_setup_s'] for r in e2e])} s of set-up (the world's meshes, "
+        "loading the compiled kernels from numba's cache, the worker process started before "
+        f"the imports), and {_span([r['end_to_end_loop_s'] for r in e2e])} s in the loop. A "
+        f"fresh clone's first run spends {_span([r['first_run_setup_s'] for r in e2e])} s of "
+        "set-up compiling the numba kernels (shared between the run's process and a helper "
+        "process on the two cores), and until `testbed compile` has built the NMPC's native "
+        "functions it evaluates its NLP from CasADi's graphs. Measured "
+        f"{_where(data)}.\n")
+
+
 def bench_table(data: dict[str, Any]) -> str:
     b = data["bench"]
     rows = ["| benchmark | figure | median (range) | target |", "| --- | --- | --- | --- |"]
@@ -411,6 +437,7 @@ RENDERERS: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "controllers": ("controllers.json", controllers_table),
     "routes": ("routes.json", routes_table),
     "benchmarks": ("bench.json", bench_table),
+    "end-to-end": ("bench.json", end_to_end_text),
     **{f"evaluate-{suite}": (f"evaluate-{suite}.json", evaluation_table)
        for suite in SUITES if suite != "terrain"},
     "evaluate-terrain": ("evaluate-terrain.json", evaluation_by_family_table),
