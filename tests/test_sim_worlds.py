@@ -3,12 +3,19 @@ of static objects, nothing falls through anything."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from testbed.robot import load_robot
 from testbed.sim import Simulation
 from testbed.sim.static_objects import shape_kind
-from testbed.world import WORLDS_DIR, build_static_objects, list_scenarios, load_scenario
+from testbed.world import (
+    WORLDS_DIR,
+    build_static_objects,
+    list_scenarios,
+    load_scenario,
+    terrain_height_m,
+)
 
 SCENARIOS = list_scenarios(WORLDS_DIR)
 
@@ -33,8 +40,11 @@ def test_world_steps_one_second(path) -> None:
         s1 = sim.car.state()
         wc = sim.car.wheel_contacts()
         assert sim.static_object_drift_m() == 0.0
-    # Did not fall through the ground (or jump): wheel-centre height stays within 1 cm.
-    assert abs(s1.z_m - s0.z_m) < 0.01
+    # Did not fall through the ground (or jump): the car's height follows the ground under it
+    # (level, or a hill's rise over the way driven) within 1 cm.
+    ground = terrain_height_m(scenario.world, np.array([s0.x_m, s1.x_m]),
+                              np.array([s0.y_m, s1.y_m]))
+    assert abs((s1.z_m - s0.z_m) - (ground[1] - ground[0])) < 0.01
     # Every tyre carries load and is compressed like a spring, not buried: < 2 cm.
     for w in wc.wheels:
         assert w.normal_force_n > 0.0 and 0.0 < w.compression_m < 0.02, w
@@ -44,10 +54,17 @@ def test_world_steps_one_second(path) -> None:
 
 def test_world_shapes_are_primitives_or_hulls() -> None:
     """All shipped objects are convex: boxes or hulls, none needs the concave mesh path (whose
-    triangle edges kick a rolling soft sphere, see testbed.sim.static_objects)."""
+    triangle edges kick a rolling soft sphere, see testbed.sim.static_objects). Slabs and
+    buildings are boxes, except on a hill: sheared onto its plane (testbed.world.placement),
+    a box is a parallelepiped, a hull."""
+    from testbed.world.placement import base_planes
+
     for path in SCENARIOS:
-        for obj in build_static_objects(load_scenario(path).world):
+        world = load_scenario(path).world
+        on_terrain = base_planes(world)
+        for obj in build_static_objects(world):
             kind = shape_kind(obj)
             assert kind in ("box", "hull"), (path.stem, obj.name, kind)
-            if obj.kind in ("ground", "curb", "sidewalk", "building", "wall"):
+            if (obj.kind in ("ground", "curb", "sidewalk", "building", "wall")
+                    and obj.name not in on_terrain):
                 assert kind == "box", (path.stem, obj.name)
