@@ -23,6 +23,8 @@ import math
 from collections.abc import Callable, Iterable
 from typing import Any
 
+from testbed.evaluate.matrix import RunSpec
+
 Z95 = 1.959963984540054
 
 
@@ -62,9 +64,7 @@ def flatten(record: dict[str, Any]) -> dict[str, Any]:
     row.setdefault("collided", False)
     row["overhead_s"] = job.get("overhead_s")
     row["task_s"] = job.get("task_s")
-    row["scenario_path"] = spec["scenario_path"]
-    if spec.get("sample") is not None:  # a family's sample: its own scenario
-        row["scenario_path"] += f"#{spec['sample']}"
+    row["scenario_path"] = RunSpec.from_json(spec).scenario_key  # a family's sample: its own
     return row
 
 

@@ -32,8 +32,8 @@ class MapperConfig:
             eight neighbours having an elevation (1: any comparison at all; higher values trade
             coverage for fewer measurements against a half-seen neighbourhood).
         ground_block_m: the local ground's grade is estimated per square block of this edge
-            (the median of the known neighbour differences in it, see
-            :mod:`testbed.mapping.mapper`).
+            (:mod:`testbed.mapping.ground`: the median of the rises in it, then over a run of
+            blocks), and H measured from it (:mod:`testbed.mapping.mapper`).
         min_ground_grade: a block whose grade (rise per run, both axes) is below this in each
             axis counts as level; on steeper ground H is measured from its plane.
     """

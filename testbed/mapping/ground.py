@@ -24,8 +24,6 @@ import numpy as np
 GRADE_SPAN_CELLS = 2
 #: Blocks along an axis whose medians give a block's grade along it (odd).
 GRADE_RUN_BLOCKS = 5
-
-
 #: Of those, how many must have a grade of their own (else the block is level): where only
 #: the near half of a bump is seen, its ramp's blocks and one of road are all there are.
 GRADE_RUN_KNOWN = 4

@@ -179,10 +179,7 @@ class ImpactDetector:
 
             objs = [*build_static_objects(world), *objs]
             self._planes = base_planes(world)
-            for name, plane in self._planes.items():
-                norm = math.sqrt(plane.dz_dx ** 2 + plane.dz_dy ** 2 + 1.0)
-                self._plane_normals[name] = (-plane.dz_dx / norm, -plane.dz_dy / norm,
-                                             1.0 / norm)
+            self._plane_normals = {name: plane.normal for name, plane in self._planes.items()}
         for o in objs:
             self._heights[o.name] = float(o.height_m)
             if o.traversable:

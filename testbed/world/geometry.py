@@ -18,6 +18,7 @@ from testbed.world.schema import (
     Building,
     Cone,
     CustomObstacle,
+    ObjectSpec,
     Pole,
     ProfiledObject,
     Wall,
@@ -45,6 +46,14 @@ def profile_height_m(obj: ProfiledObject, x: np.ndarray, y: np.ndarray) -> np.nd
     return np.where(inside, z, np.nan)
 
 
+def _placed_height_m(obj: ObjectSpec, planes: dict, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """A profiled object's surface height where it stands: on its base plane when it stands on
+    terrain (``planes``, :func:`testbed.world.placement.base_planes`), else on z = 0."""
+    z = profile_height_m(obj.spec, x, y)  # type: ignore[arg-type]
+    plane = planes.get(obj.name)
+    return z if plane is None else z + plane.height_m(x, y)
+
+
 def terrain_height_m(world: WorldConfig, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """True height (m) of the traversable surface at world (x, y), vectorised.
 
@@ -70,11 +79,8 @@ def terrain_height_m(world: WorldConfig, x: np.ndarray, y: np.ndarray) -> np.nda
     planes = base_planes(world)
     for obj in world.object_specs():
         if isinstance(obj.spec, ProfiledObject):
-            zo = profile_height_m(obj.spec, x, y)
-            plane = planes.get(obj.name)
-            if plane is not None:
-                zo = zo + plane.height_m(x, y)
-            z = np.fmax(z, zo)  # fmax ignores the NaN outside the object's footprint
+            # fmax ignores the NaN outside the object's footprint
+            z = np.fmax(z, _placed_height_m(obj, planes, x, y))
     return np.where(world.contains_xy(x, y), z, np.nan)
 
 
@@ -145,10 +151,7 @@ def obstacle_at(world: WorldConfig, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     planes = base_planes(world)
     for obj in specs:
         if isinstance(obj.spec, ProfiledObject):
-            z = profile_height_m(obj.spec, x, y)
-            plane = planes.get(obj.name)
-            if plane is not None:
-                z = z + plane.height_m(x, y)
+            z = _placed_height_m(obj, planes, x, y)
             take = np.isfinite(z) & (z > best_z)
             names[take] = obj.name
             best_z = np.where(take, z, best_z)

@@ -46,6 +46,12 @@ class BasePlane:
             + self.dz_dy * np.asarray(y, dtype=float)
 
     @property
+    def normal(self) -> tuple[float, float, float]:
+        """The plane's unit upward normal."""
+        norm = math.sqrt(self.dz_dx ** 2 + self.dz_dy ** 2 + 1.0)
+        return (-self.dz_dx / norm, -self.dz_dy / norm, 1.0 / norm)
+
+    @property
     def grade_deg(self) -> float:
         """Steepest slope of the plane (deg)."""
         return math.degrees(math.atan(math.hypot(self.dz_dx, self.dz_dy)))
